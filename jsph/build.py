@@ -1,0 +1,209 @@
+"""From a validated flat scene to a `Simulation`: the Model, the Params, the initial State and the
+scene-specific summary.
+
+Builders are registered by ``scene.kind``. Each turns the scene's keys into a particle set, the
+list of active physics terms, the fixed/absorbing masks and the initial velocity field, and
+decides the time step (run.dt = 0: run.cfl * spacing / c_L; an explicit run.dt above the
+stability limit spacing / c_L is refused unless run.force_dt = true).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import geometry
+from .model import Model, State, build_model
+from .scene import SceneError, params_of
+from .step import initial_state
+
+
+@dataclasses.dataclass
+class Simulation:
+    scene: dict                     # flat resolved scene
+    model: Model
+    params: dict                    # dotted name -> jnp scalar (differentiable leaves)
+    n_steps: int
+    init: Callable                  # params -> State (differentiable in params)
+    summarize: Callable             # (sim, params, final State, series dict) -> dict of extra fields
+    info: dict = dataclasses.field(default_factory=dict)   # dt_limit, wave speeds, counts ...
+
+    @property
+    def dtype(self):
+        return self.model.X.dtype
+
+
+BUILDERS: dict[str, Callable] = {}
+
+
+def builder(kind):
+    def deco(fn):
+        BUILDERS[kind] = fn
+        return fn
+    return deco
+
+
+def build(flat: dict) -> Simulation:
+    kind = flat.get("scene.kind", "impact")
+    if kind not in BUILDERS:
+        _load_builders()
+    if kind not in BUILDERS:
+        raise SceneError(f"scene.kind = {kind!r}: allowed {', '.join(sorted(BUILDERS))}")
+    return BUILDERS[kind](flat)
+
+
+BUILDER_MODULES = ("pointmass", "testscenes")
+
+
+def _load_builders():
+    """Builders living in their own modules register themselves on import."""
+    import importlib
+    import importlib.util
+    for name in BUILDER_MODULES:
+        if importlib.util.find_spec(f"{__package__}.{name}") is not None:
+            importlib.import_module(f"{__package__}.{name}")
+
+
+def set_precision(flat: dict):
+    """float64 needs JAX's x64 switch before any array is made; float32 is the default."""
+    prec = flat.get("numerics.precision", "float32")
+    if prec == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def make_params(flat: dict, dtype, **extra) -> dict:
+    p = {k: jnp.asarray(v, dtype) for k, v in params_of(flat).items()}
+    p.update({k: jnp.asarray(v, dtype) for k, v in extra.items()})
+    return p
+
+
+def choose_dt(flat: dict, spacing: float, c_l: float, v_max: float = 0.0):
+    """(dt, dt_limit): the stability limit is spacing / (c_L + v_max); run.dt = 0 picks
+    run.cfl times it; a larger explicit dt is refused unless run.force_dt."""
+    limit = spacing / (c_l + v_max)
+    dt = flat.get("run.dt", 0.0)
+    if dt == 0.0:
+        return flat.get("run.cfl", 0.2) * limit, limit
+    if dt > limit and not flat.get("run.force_dt", False):
+        raise SceneError(f"run.dt = {dt:g} s is above the stability limit {limit:.4g} s "
+                         f"(spacing / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
+                         f"for {flat.get('run.cfl', 0.2):g} x the limit, or set run.force_dt = true")
+    return dt, limit
+
+
+def elastic_speeds(flat):
+    E, nu, rho = flat["material.E"], flat["material.nu"], flat["material.rho"]
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    return math.sqrt((lam + 2 * mu) / rho), math.sqrt(E / rho)
+
+
+def sph_terms(flat) -> list:
+    terms = ["sph"]
+    if flat.get("numerics.hourglass", 0.0) > 0:
+        terms.append("hourglass")
+    if flat.get("numerics.visc_alpha", 0.0) > 0 or flat.get("numerics.visc_beta", 0.0) > 0:
+        terms.append("viscosity")
+    return terms
+
+
+def _body(shape, flat, prefix, spacing, scale, lattice, body, dim):
+    inset = flat.get(f"geometry.{prefix}_inset", 0.5)
+    r = flat.get(f"geometry.{prefix}_radius", 0.0) * scale
+    if shape == "sphere":
+        return geometry.sphere(r, spacing, lattice, body, inset, dim=dim)
+    if shape == "disc":
+        return geometry.disc(r, spacing, lattice, body, inset)
+    if shape == "cylinder":
+        return geometry.cylinder(r, flat[f"geometry.{prefix}_height"] * scale, spacing, lattice, body, inset)
+    if shape == "box":
+        size = [s * scale for s in flat[f"geometry.{prefix}_size"]]
+        if len(size) != dim:
+            raise SceneError(f"geometry.{prefix}_size = {flat[f'geometry.{prefix}_size']}: needs {dim} lengths")
+        return geometry.box(size, spacing, lattice, body, inset)
+    raise SceneError(f"geometry.{prefix} = {shape!r}: unknown shape")
+
+
+@builder("impact")
+def build_impact(flat: dict) -> Simulation:
+    """Impactor (body 0) moving along -axis onto a target (body 1) whose top is at axis = 0."""
+    dtype = set_precision(flat)
+    dim = flat.get("scene.dim", 3)
+    scale = flat.get("geometry.scale", 1.0)
+    spacing = flat["discretization.spacing"] * scale
+    lattice = flat.get("discretization.lattice", "hcp")
+    h = flat.get("discretization.h_factor", 1.2) * spacing
+    imp = _body(flat["geometry.impactor"], flat, "impactor", spacing, scale, lattice, 0, dim)
+    tgt = _body(flat["geometry.target"], flat, "target", spacing, scale, lattice, 1, dim)
+    if imp.dim != dim or tgt.dim != dim:
+        raise SceneError(f"scene.dim = {dim} does not match the shapes "
+                         f"{flat['geometry.impactor']!r}/{flat['geometry.target']!r}")
+    # Target top surface at 0; impactor bottom one spacing (touching pinballs) plus the gap above.
+    tgt = tgt.translated(np.eye(dim)[-1] * -tgt.x[:, -1].max())
+    gap = flat.get("geometry.gap", 0.2) * spacing
+    imp = imp.translated(np.eye(dim)[-1] * (spacing + gap - imp.x[:, -1].min()))
+    ps = geometry.concat(imp, tgt)
+    terms = sph_terms(flat)
+    contact_on = flat.get("contact.enabled", True) or flat.get("adhesion.enabled", False)
+    if contact_on:
+        terms.append("contact")
+    if flat.get("adhesion.enabled", False):
+        terms.append("adhesion")
+    if flat.get("boundary.absorbing", False):
+        terms.append("absorbing")
+    fixed = np.zeros(ps.n, bool)
+    if flat.get("boundary.base", "fixed") == "fixed":
+        fixed = ps.sets["base"] & (ps.body == 1)
+    plastic = flat.get("material.plastic", False)
+    options = {"material": "johnson_cook" if plastic else "elastic",
+               "eos": flat.get("material.eos", "linear"),
+               "thermal_softening": flat.get("material.thermal_softening", True)}
+    extra = {}
+    if contact_on:
+        from . import contact
+        extra.update(contact.static_arrays(ps, flat))
+        options.update(contact.static_options(ps, flat))
+    if "absorbing" in terms:
+        from . import boundary
+        extra.update(boundary.static_arrays(ps, flat))
+    model = build_model(ps, h, terms, impactor=0, fixed=fixed, options=options,
+                        capacity=flat.get("discretization.neighbor_capacity", 0) or None,
+                        extra=extra, dtype=dtype)
+    c_l, c_bar = elastic_speeds(flat)
+    v_imp = flat["impact.velocity"]
+    dt, limit = choose_dt(flat, spacing, c_l, v_imp)
+    params = make_params({**flat, "run.dt": dt}, dtype)
+    n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
+    axis = np.eye(dim)[-1]
+    is_imp = jnp.asarray(ps.body == 0)
+
+    def init(p) -> State:
+        v = jnp.where(is_imp[:, None], -p["impact.velocity"] * jnp.asarray(axis, dtype), 0.0)
+        return initial_state(model, p, v)
+
+    info = {"dt_limit": limit, "c_L": c_l, "c_bar": c_bar, "bodies": {
+        "impactor": int((ps.body == 0).sum()), "target": int((ps.body == 1).sum())},
+        "spacing": spacing, "h": h, "neighbor_capacity": model.capacity}
+    return Simulation(flat, model, params, n_steps, init, summarize_impact, info)
+
+
+def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dict:
+    """Impact fields: rebound velocity (impactor centre-of-mass velocity along the impact axis,
+    positive away from the target), its history extremes, and the contact/plastic fields."""
+    com = np.asarray(series["com_velocity"])[:, 0, -1]
+    out = {"rebound_velocity": float(com[-1]),
+           "impactor_velocity_min": float(com.min()),
+           "particles_by_body": sim.info["bodies"]}
+    if sim.model.has("contact"):
+        from . import contact
+        out.update(contact.summarize(sim, params, state, series))
+    if sim.model.option("material") == "johnson_cook":
+        from . import plasticity
+        out.update(plasticity.summarize(sim, params, state, series))
+    return out

@@ -1,0 +1,148 @@
+"""Every key a scene file may hold: type, unit (SI), allowed range, meaning, and whether it is a
+differentiable parameter (a leaf of Params) or a static setting of the scene.
+
+`jsph show --help-keys` prints this table; `scene.validate` checks a scene against it and names
+the key, the value and the allowed range on any violation.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    type: type            # float, int, bool, str, list
+    unit: str
+    doc: str
+    lo: float | None = None      # allowed range (inclusive unless open_lo/open_hi)
+    hi: float | None = None
+    open_lo: bool = False
+    open_hi: bool = False
+    choices: tuple = ()
+    param: bool = False          # a differentiable float leaf of Params
+
+    def range_text(self) -> str:
+        if self.choices:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.type is bool:
+            return "true or false"
+        if self.lo is None and self.hi is None:
+            return "any"
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        return f"{'(' if self.open_lo else '['}{lo}, {hi}{')' if self.open_hi else ']'}"
+
+    def in_range(self, v) -> bool:
+        if self.choices:
+            return v in self.choices
+        if self.type not in (float, int):
+            return True
+        if isinstance(v, float) and math.isnan(v):
+            return False
+        if self.lo is not None and (v < self.lo or (self.open_lo and v == self.lo)):
+            return False
+        if self.hi is not None and (v > self.hi or (self.open_hi and v == self.hi)):
+            return False
+        return True
+
+
+POS = dict(lo=0.0, open_lo=True)        # strictly positive
+NONNEG = dict(lo=0.0)
+
+KEYS: dict[str, Key] = {
+    # scene
+    "scene.name": Key(str, "", "name reported in summaries"),
+    "scene.kind": Key(str, "", "which builder assembles the scene",
+                      choices=("impact", "two-mass", "bar", "plate")),
+    "scene.description": Key(str, "", "free text"),
+    "scene.dim": Key(int, "", "spatial dimension (2 = plane strain)", choices=(2, 3)),
+    # geometry (impact scenes)
+    "geometry.scale": Key(float, "", "multiplies every length (and the default time step)", **POS),
+    "geometry.impactor": Key(str, "", "impactor shape", choices=("sphere", "cylinder", "disc", "box")),
+    "geometry.impactor_radius": Key(float, "m", "impactor radius (sphere, cylinder, disc)", **POS),
+    "geometry.impactor_height": Key(float, "m", "impactor height (cylinder)", **POS),
+    "geometry.impactor_size": Key(list, "m", "impactor box size [x, y(, z)]"),
+    "geometry.impactor_inset": Key(float, "spacings", "lattice points kept inside the shape shrunk by this", lo=0.0, hi=1.0),
+    "geometry.target": Key(str, "", "target shape", choices=("box", "cylinder")),
+    "geometry.target_radius": Key(float, "m", "target radius (cylinder)", **POS),
+    "geometry.target_height": Key(float, "m", "target height (cylinder)", **POS),
+    "geometry.target_size": Key(list, "m", "target box size [x, y(, z)]; the last axis is the impact axis"),
+    "geometry.target_inset": Key(float, "spacings", "as impactor_inset, for the target", lo=0.0, hi=1.0),
+    "geometry.gap": Key(float, "spacings", "initial surface-to-surface gap between the bodies", lo=0.0, open_lo=True),
+    "geometry.length": Key(float, "m", "bar / plate length", **POS),
+    "geometry.width": Key(float, "m", "bar / plate width (thickness direction in 2D plates)", **POS),
+    # material
+    "material.E": Key(float, "Pa", "Young's modulus", **POS, param=True),
+    "material.nu": Key(float, "", "Poisson's ratio", lo=-1.0, hi=0.5, open_lo=True, open_hi=True, param=True),
+    "material.rho": Key(float, "kg/m^3", "density", **POS, param=True),
+    "material.plastic": Key(bool, "", "Johnson–Cook plasticity (false: Saint Venant–Kirchhoff elasticity)"),
+    "material.eos": Key(str, "", "pressure response of the plastic material", choices=("linear", "mie-gruneisen")),
+    "material.A": Key(float, "Pa", "Johnson–Cook initial yield stress, Eq. (9)", **POS, param=True),
+    "material.B": Key(float, "Pa", "Johnson–Cook hardening modulus", **NONNEG, param=True),
+    "material.N": Key(float, "", "Johnson–Cook hardening exponent", **NONNEG, param=True),
+    "material.C": Key(float, "", "Johnson–Cook strain-rate coefficient", **NONNEG, param=True),
+    "material.pdot0": Key(float, "1/s", "Johnson–Cook reference plastic strain rate", **POS, param=True),
+    "material.M": Key(float, "", "Johnson–Cook thermal-softening exponent", **POS, param=True),
+    "material.T0": Key(float, "K", "reference (initial) temperature", **POS, param=True),
+    "material.T_melt": Key(float, "K", "melting temperature", **POS, param=True),
+    "material.thermal_softening": Key(bool, "", "apply the temperature factor of Eq. (9)"),
+    "material.cp": Key(float, "J/(kg K)", "specific heat", **POS, param=True),
+    "material.taylor_quinney": Key(float, "", "fraction of plastic work turned into heat", lo=0.0, hi=1.0, param=True),
+    "material.c0": Key(float, "m/s", "Mie–Grüneisen bulk sound speed", **POS, param=True),
+    "material.s": Key(float, "", "Mie–Grüneisen Hugoniot slope", **NONNEG, param=True),
+    "material.gamma0": Key(float, "", "Mie–Grüneisen Grüneisen coefficient", **NONNEG, param=True),
+    # impact
+    "impact.velocity": Key(float, "m/s", "impactor speed toward the target", lo=0.0, open_lo=True, param=True),
+    # contact and adhesion
+    "contact.enabled": Key(bool, "", "frictionless Lagrange-multiplier contact between bodies"),
+    "contact.pinball_factor": Key(float, "spacings", "pinball radius (0: automatic, covers the surface)", lo=0.0, hi=2.0),
+    "contact.capacity": Key(int, "", "contact candidates per surface particle (0: automatic)", lo=0),
+    "contact.skin": Key(float, "spacings", "Verlet skin of the contact candidate list", lo=0.0, open_lo=True),
+    "contact.rebuild_every": Key(int, "steps", "rebuild the candidate list at least this often", lo=1),
+    "contact.iterations": Key(int, "", "projected Gauss–Seidel/Jacobi iterations per step", lo=1),
+    "contact.tolerance": Key(float, "", "relative residual tolerance of the contact solve", **POS),
+    "adhesion.enabled": Key(bool, "", "cohesive-zone adhesion of contacting pinballs, §2.5"),
+    "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),
+    "adhesion.sigma_c": Key(float, "Pa", "maximum cohesive stress (inf: no cap, Griffith)", **POS, param=True),
+    "adhesion.capacity": Key(int, "", "links per surface particle (0: automatic)", lo=0),
+    "adhesion.relaxation": Key(float, "", "smoothing of link breaking for gradients (0: the hard model)", lo=0.0, param=True),
+    # boundaries
+    "boundary.base": Key(str, "", "bottom of the target", choices=("fixed", "free")),
+    "boundary.absorbing": Key(bool, "", "impedance boundary on the target's bottom and sides, Eq. (22)"),
+    # point-mass scene
+    "two_mass.M": Key(float, "kg", "impacting mass M", **POS, param=True),
+    "two_mass.m": Key(float, "kg", "struck mass m", **POS, param=True),
+    "two_mass.V0": Key(float, "m/s", "velocity of M before the rigid impact (negative: toward m)", param=True),
+    "spring.k": Key(float, "N/m", "stiffness of the spring holding m", **NONNEG, param=True),
+    # discretisation and numerics
+    "discretization.spacing": Key(float, "m", "lattice nearest-neighbour spacing", **POS),
+    "discretization.lattice": Key(str, "", "particle lattice", choices=("sc", "hcp")),
+    "discretization.h_factor": Key(float, "spacings", "smoothing length h; the support is 2h", lo=0.6, hi=3.0),
+    "discretization.neighbor_capacity": Key(int, "", "SPH neighbour slots per particle (0: automatic)", lo=0),
+    "numerics.hourglass": Key(float, "", "Ganzenmüller hourglass coefficient (0: off)", **NONNEG, param=True),
+    "numerics.visc_alpha": Key(float, "", "artificial viscosity, linear coefficient (0 with beta 0: off)", **NONNEG, param=True),
+    "numerics.visc_beta": Key(float, "", "artificial viscosity, quadratic coefficient", **NONNEG, param=True),
+    "numerics.precision": Key(str, "", "floating point precision", choices=("float32", "float64")),
+    # run control
+    "run.t_end": Key(float, "s", "simulated time", **POS),
+    "run.dt": Key(float, "s", "time step (0: cfl * spacing / c_L)", **NONNEG, param=True),
+    "run.cfl": Key(float, "", "safety factor on spacing / c_L when run.dt = 0", lo=0.0, hi=1.0, open_lo=True),
+    "run.force_dt": Key(bool, "", "accept a run.dt above the stability limit"),
+    "run.chunk": Key(int, "steps", "steps per compiled chunk of the host driver", lo=1),
+    "run.record_every": Key(int, "steps", "time-series sampling interval", lo=1),
+}
+
+
+def suggest(name: str) -> str:
+    import difflib
+    close = difflib.get_close_matches(name, KEYS.keys(), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def help_text() -> str:
+    lines = ["key | type | unit | allowed | differentiable | meaning", "---|---|---|---|---|---"]
+    for k, v in KEYS.items():
+        lines.append(f"{k} | {v.type.__name__} | {v.unit or '-'} | {v.range_text()} | "
+                     f"{'yes' if v.param else 'no'} | {v.doc}")
+    return "\n".join(lines)

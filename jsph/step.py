@@ -1,0 +1,201 @@
+"""The explicit step, assembled from the terms a scene turns on, and the differentiable rollout.
+
+Central differences (Newmark beta = 0, gamma = 1/2) in velocity-Verlet form:
+
+    v^{n+1/2} = v^n + dt/2 a^n                       half kick
+    (contact and adhesion correct v^{n+1/2} so that x^{n+1} is admissible, §2.3–2.5)
+    x^{n+1}   = x^n + dt v^{n+1/2}                    drift
+    a^{n+1}   = f(x^{n+1}, v^{n+1/2}) / m              forces
+    v^{n+1}   = v^{n+1/2} + dt/2 a^{n+1}               half kick
+
+`make_step(model)` returns a pure `step(params, state) -> state`. Terms that the model does not
+turn on are never called, so they never enter the traced program (tests inspect the jaxpr).
+Nothing raises inside the step: failures set bits of `state.error` (see `model.ERR_*`) together
+with the first failing step and particle, and the host driver turns them into messages.
+
+Work bookkeeping: every non-conservative force term k adds dt/2 f_k^{n+1}.(v^{n+1/2} + v^{n+1})
+to `state.work[k]` (J, work done on the system), so that kinetic + stored energies - sum of works
+is constant up to the time-discretisation error.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import elastic, sph
+from .model import ERR_DET_F, ERR_NONFINITE, Model, State
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers shared by the terms
+# ---------------------------------------------------------------------------------------------
+def masses(model: Model, params):
+    """Particle masses (n,) [kg]: rho * V, or the scene's explicit masses (point-mass scenes)."""
+    if "mass" in model.extra:
+        return model.extra["mass"]
+    return params["material.rho"] * model.volume
+
+
+def longitudinal_speed(params):
+    lam, mu = elastic.lame(params["material.E"], params["material.nu"])
+    return jnp.sqrt((lam + 2.0 * mu) / params["material.rho"])
+
+
+def flag_error(state: State, bits, bad_mask):
+    """Set `bits` in state.error where `bad_mask` (n,) has any True, recording the first step and
+    particle if no error was recorded before."""
+    hit = jnp.any(bad_mask)
+    first = hit & (state.error == 0)
+    idx = jnp.argmax(bad_mask).astype(jnp.int32)
+    return state.replace(
+        error=jnp.where(hit, state.error | bits, state.error),
+        err_step=jnp.where(first, state.step, state.err_step),
+        err_index=jnp.where(first, idx, state.err_index))
+
+
+def _constrain(model: Model, v):
+    """Zero displacement on the built-in particles (§3.3 'built-in at its base')."""
+    return jnp.where(model.fixed[:, None], 0.0, v)
+
+
+# ---------------------------------------------------------------------------------------------
+# Force terms: term(model, params, state, v_half, m) -> (force (n, d), state)
+# ---------------------------------------------------------------------------------------------
+def sph_internal(model: Model, params, state: State, v_half, m):
+    """Internal forces of the SPH bodies from the constitutive law chosen by option 'material'."""
+    F = sph.deformation_gradient(model, state.x)
+    sub = dict(state.terms["sph"])
+    if model.option("material", "elastic") == "elastic":
+        lam, mu = elastic.lame(params["material.E"], params["material.nu"])
+        P, psi = elastic.svk_stress(F, lam, mu)
+        sub["strain_energy"] = jax.ops.segment_sum(model.volume * psi, model.body,
+                                                   num_segments=model.n_bodies)
+    else:
+        from . import plasticity
+        P, sub = plasticity.stress_update(model, params, sub, F, v_half)
+    sub["F"] = F
+    state = state.replace(terms={**state.terms, "sph": sub})
+    detF = jnp.linalg.det(F)
+    state = flag_error(state, ERR_DET_F, detF <= 0.0)
+    return sph.internal_force(model, P), state
+
+
+def hourglass(model: Model, params, state: State, v_half, m):
+    F = state.terms["sph"]["F"]
+    return sph.hourglass_force(model, state.x, F, params["material.E"],
+                               params["numerics.hourglass"]), state
+
+
+def viscosity(model: Model, params, state: State, v_half, m):
+    c0 = longitudinal_speed(params)
+    return sph.viscosity_force(model, state.x, v_half, m, params["material.rho"], c0,
+                               params["numerics.visc_alpha"], params["numerics.visc_beta"]), state
+
+
+# Order matters only in that 'sph' must come first (it stores F for the hourglass term).
+CONSERVATIVE = ("sph",)
+
+
+def force_terms(model: Model):
+    """The (name, function) pairs of the force terms this model turns on, in evaluation order."""
+    table = [("sph", sph_internal), ("hourglass", hourglass), ("viscosity", viscosity)]
+    if model.has("absorbing"):
+        from . import boundary
+        table.append(("absorbing", boundary.absorbing_force))
+    if model.has("spring"):
+        from . import pointmass
+        table.append(("spring", pointmass.spring_force))
+    return [(k, f) for k, f in table if model.has(k)]
+
+
+# ---------------------------------------------------------------------------------------------
+# The step
+# ---------------------------------------------------------------------------------------------
+def make_step(model: Model):
+    """Build `step(params, state) -> state` for this model's terms (plain Python `if`s on static
+    flags: a term that is off is absent from the trace)."""
+    terms = force_terms(model)
+    contact_stage = None
+    if model.has("contact"):
+        from . import contact
+        contact_stage = contact.contact_stage
+
+    def step(params, state: State) -> State:
+        dt = params["run.dt"]
+        m = masses(model, params)
+        with jax.named_scope("kick"):
+            v_half = _constrain(model, state.v + 0.5 * dt * state.a)
+        if contact_stage is not None:
+            with jax.named_scope("contact"):
+                v_half, state = contact_stage(model, params, state, v_half, m)
+        with jax.named_scope("drift"):
+            x = state.x + dt * v_half
+            state = state.replace(x=x)
+        f_total = jnp.zeros_like(x)
+        forces = {}
+        for name, term in terms:
+            with jax.named_scope(name):
+                f, state = term(model, params, state, v_half, m)
+            f_total = f_total + f
+            forces[name] = f
+        with jax.named_scope("kick"):
+            a = _constrain(model, f_total / m[:, None])
+            v = _constrain(model, v_half + 0.5 * dt * a)
+        with jax.named_scope("bookkeeping"):
+            work = dict(state.work)
+            for name, f in forces.items():
+                if name not in CONSERVATIVE:
+                    work[name] = work[name] + 0.5 * dt * jnp.sum(f * (v_half + v))
+            state = state.replace(v=v, a=a, t=state.t + dt, step=state.step + 1, work=work)
+            bad = ~(jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1))
+            state = flag_error(state, ERR_NONFINITE, bad)
+        return state
+
+    return step
+
+
+def initial_state(model: Model, params, velocity) -> State:
+    """State at t = 0 with undeformed bodies and the given velocity field (n, d) [m/s]. The
+    initial accelerations are computed by one force evaluation at rest positions."""
+    dtype = model.X.dtype
+    z = jnp.zeros((), dtype)
+    terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype),
+                     "F": jnp.broadcast_to(jnp.eye(model.dim, dtype=dtype),
+                                           (model.n, model.dim, model.dim))}}
+    if not model.has("sph"):
+        terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype)}}
+    elif model.option("material", "elastic") != "elastic":
+        from . import plasticity
+        terms["sph"].update(plasticity.initial_substate(model, params))
+    if model.has("contact"):
+        from . import contact
+        terms["contact"] = contact.initial_substate(model, params)
+    work = {name: z for name, _ in force_terms(model) if name not in CONSERVATIVE}
+    if model.has("contact"):
+        from . import contact
+        work.update(contact.initial_work(model))
+    state = State(x=model.X, v=jnp.asarray(velocity, dtype), a=jnp.zeros_like(model.X), t=z,
+                  step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32),
+                  err_step=jnp.full((), -1, jnp.int32), err_index=jnp.full((), -1, jnp.int32),
+                  terms=terms, work=work)
+    # a^0 from the forces at the reference configuration (zero for stress-free bodies, not for
+    # pre-loaded ones); the work counters are not advanced by this evaluation.
+    m = masses(model, params)
+    f_total = jnp.zeros_like(model.X)
+    for name, term in force_terms(model):
+        f, state = term(model, params, state, state.v, m)
+        f_total = f_total + f
+    return state.replace(a=_constrain(model, f_total / m[:, None]))
+
+
+def rollout(step, params, state: State, n_steps: int, observe=None, checkpoint: bool = False):
+    """Advance `state` by `n_steps` with `lax.scan`; no I/O, differentiable. If `observe` is
+    given, also return its per-step outputs stacked along a leading time axis. With
+    `checkpoint=True` the body is rematerialised in reverse mode (memory O(n_steps * |state|)
+    -> O(n_steps * |carry| ) without the per-step residuals)."""
+    def body(s, _):
+        s = step(params, s)
+        return s, (observe(params, s) if observe is not None else None)
+    if checkpoint:
+        body = jax.checkpoint(body)
+    return jax.lax.scan(body, state, None, length=n_steps)
