@@ -10,9 +10,11 @@ Library entry points (the CLI uses the same functions):
     sim = jsph.build(flat)                                        # Model, Params, initial State
     result = jsph.run(sim)                                        # host driver: chunks + summary
     result.summary["rebound_velocity"], result.series["kinetic"], result.state.x
+    run = jsph.load("run.h5")          # a run file of `jsph run --out`: nested numpy dict
 """
 from .build import Simulation, build
 from .driver import Result, SimulationError, run, simulate
+from .io import load
 from .model import Model, State
 from .scene import SceneError, builtin_names
 from .scene import load as load_scene
@@ -21,5 +23,5 @@ from .step import initial_state, make_step, rollout
 __version__ = "0.1.0"
 
 __all__ = ["Simulation", "build", "Result", "SimulationError", "run", "simulate", "Model", "State",
-           "SceneError", "builtin_names", "load_scene", "initial_state", "make_step", "rollout",
+           "SceneError", "builtin_names", "load_scene", "load", "initial_state", "make_step", "rollout",
            "__version__"]

@@ -31,6 +31,9 @@ class Simulation:
     init: Callable                  # params -> State (differentiable in params)
     summarize: Callable             # (sim, params, final State, series dict) -> dict of extra fields
     info: dict = dataclasses.field(default_factory=dict)   # dt_limit, wave speeds, counts ...
+    # Host hook (sim, params, state) -> (sim, state) called by the driver when a chunk stops on
+    # ERR_DISTORTION alone: the reference-configuration update of plasticity.rereference_simulation.
+    rereference: Callable | None = None
 
     @property
     def dtype(self):
@@ -84,15 +87,22 @@ def make_params(flat: dict, dtype, **extra) -> dict:
 
 
 def choose_dt(flat: dict, spacing: float, c_l: float, v_max: float = 0.0):
-    """(dt, dt_limit): the stability limit is spacing / (c_L + v_max); run.dt = 0 picks
-    run.cfl times it; a larger explicit dt is refused unless run.force_dt."""
-    limit = spacing / (c_l + v_max)
+    """(dt, dt_limit): the stability limit is min(spacing, 0.85 h) / (c_L + v_max); run.dt = 0
+    picks run.cfl times it; a larger explicit dt is refused unless run.force_dt.
+
+    Evidence (power iteration on the linearised SPH force operator, benchmarks/throughput.py): the
+    central-difference limit 2/omega_max of an HCP block is 0.74, 0.76, 0.83, 0.97, 1.22, 1.54 and
+    2.06 spacing/c_L for h = 0.7, 0.8, 0.9, 1.0, 1.2, 1.5 and 2.0 spacings (2D and SC lattices are
+    higher). spacing/c_L alone is above the true limit when h < 1.0 spacing; 0.85 h keeps a margin
+    there and leaves the default h = 1.2 spacing at spacing/c_L (0.82 of the measured limit)."""
+    h = flat.get("discretization.h_factor", 1.2) * spacing
+    limit = min(spacing, 0.85 * h) / (c_l + v_max)
     dt = flat.get("run.dt", 0.0)
     if dt == 0.0:
         return flat.get("run.cfl", 0.2) * limit, limit
     if dt > limit and not flat.get("run.force_dt", False):
         raise SceneError(f"run.dt = {dt:g} s is above the stability limit {limit:.4g} s "
-                         f"(spacing / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
+                         f"(min(spacing, 0.85 h) / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
                          f"for {flat.get('run.cfl', 0.2):g} x the limit, or set run.force_dt = true")
     return dt, limit
 
@@ -130,6 +140,25 @@ def _body(shape, flat, prefix, spacing, scale, lattice, body, dim):
     raise SceneError(f"geometry.{prefix} = {shape!r}: unknown shape")
 
 
+def check_bodies_apart(ps, min_distance: float):
+    """Refuse a start where particles of different bodies are closer than `min_distance` [m]
+    (their pinballs would overlap: the contact stage would start with a violated constraint and
+    push them apart with a spurious impulse). Raises SceneError naming the pair and the gap."""
+    from .neighbors import pairs_within
+    i, j = pairs_within(ps.x, min_distance * (1.0 - 1e-6))
+    cross = ps.body[i] != ps.body[j]
+    if not np.any(cross):
+        return
+    i, j = i[cross], j[cross]
+    d = np.linalg.norm(ps.x[i] - ps.x[j], axis=1)
+    k = int(np.argmin(d))
+    a, b = int(i[k]), int(j[k])
+    raise SceneError(f"bodies overlap at the start: particle {a} (body {int(ps.body[a])}) and "
+                     f"particle {b} (body {int(ps.body[b])}) are {d[k]:.4g} m apart, less than the "
+                     f"touching distance {min_distance:.4g} m ({int(cross.sum())} such pairs); "
+                     f"move the bodies apart (geometry.gap, in spacings, must be > 0)")
+
+
 @builder("impact")
 def build_impact(flat: dict) -> Simulation:
     """Impactor (body 0) moving along -axis onto a target (body 1) whose top is at axis = 0."""
@@ -147,8 +176,11 @@ def build_impact(flat: dict) -> Simulation:
     # Target top surface at 0; impactor bottom one spacing (touching pinballs) plus the gap above.
     tgt = tgt.translated(np.eye(dim)[-1] * -tgt.x[:, -1].max())
     gap = flat.get("geometry.gap", 0.2) * spacing
-    imp = imp.translated(np.eye(dim)[-1] * (spacing + gap - imp.x[:, -1].min()))
+    from .contact import touching_distance
+    imp = imp.translated(np.eye(dim)[-1] * (touching_distance(flat, spacing) + gap
+                                            - imp.x[:, -1].min()))
     ps = geometry.concat(imp, tgt)
+    check_bodies_apart(ps, touching_distance(flat, spacing))
     terms = sph_terms(flat)
     contact_on = flat.get("contact.enabled", True) or flat.get("adhesion.enabled", False)
     if contact_on:
@@ -161,10 +193,17 @@ def build_impact(flat: dict) -> Simulation:
     if flat.get("boundary.base", "fixed") == "fixed":
         fixed = ps.sets["base"] & (ps.body == 1)
     plastic = flat.get("material.plastic", False)
+    rereference = plastic and flat.get("numerics.rereference", True)
     options = {"material": "johnson_cook" if plastic else "elastic",
                "eos": flat.get("material.eos", "linear"),
                "thermal_softening": flat.get("material.thermal_softening", True)}
     extra = {}
+    param_defaults = {}
+    if plastic:
+        param_defaults = _plastic_defaults(flat)
+        options["rereference"] = bool(rereference)
+        # masses stay rho * initial volume when a reference update replaces model.volume
+        extra["volume0"] = jnp.asarray(ps.volume, dtype)
     if contact_on:
         from . import contact
         extra.update(contact.static_arrays(ps, flat))
@@ -172,13 +211,17 @@ def build_impact(flat: dict) -> Simulation:
     if "absorbing" in terms:
         from . import boundary
         extra.update(boundary.static_arrays(ps, flat))
+    # float static arrays in the run's precision (a float64 numpy array would promote a float32
+    # step under jax_enable_x64)
+    extra = {k: (jnp.asarray(v, dtype) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
+             for k, v in extra.items()}
     model = build_model(ps, h, terms, impactor=0, fixed=fixed, options=options,
                         capacity=flat.get("discretization.neighbor_capacity", 0) or None,
                         extra=extra, dtype=dtype)
     c_l, c_bar = elastic_speeds(flat)
     v_imp = flat["impact.velocity"]
     dt, limit = choose_dt(flat, spacing, c_l, v_imp)
-    params = make_params({**flat, "run.dt": dt}, dtype)
+    params = make_params({**param_defaults, **flat, "run.dt": dt}, dtype)
     n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
     axis = np.eye(dim)[-1]
     is_imp = jnp.asarray(ps.body == 0)
@@ -190,7 +233,27 @@ def build_impact(flat: dict) -> Simulation:
     info = {"dt_limit": limit, "c_L": c_l, "c_bar": c_bar, "bodies": {
         "impactor": int((ps.body == 0).sum()), "target": int((ps.body == 1).sum())},
         "spacing": spacing, "h": h, "neighbor_capacity": model.capacity}
-    return Simulation(flat, model, params, n_steps, init, summarize_impact, info)
+    rr = None
+    if rereference:
+        from .plasticity import rereference_simulation as rr
+    return Simulation(flat, model, params, n_steps, init, summarize_impact, info, rr)
+
+
+JC_KEYS = ("A", "B", "N", "C", "pdot0", "M", "T0", "T_melt", "cp", "taylor_quinney")
+
+
+def _plastic_defaults(flat) -> dict:
+    """Check the Johnson–Cook keys are present (SceneError naming the missing ones) and return the
+    defaults of the optional plastic parameters: the re-reference threshold (Green strain 0.5) and
+    the Mie–Grüneisen constants of aluminium (Steinberg 1996) when material.eos asks for them."""
+    missing = [f"material.{k}" for k in JC_KEYS if f"material.{k}" not in flat]
+    if missing:
+        raise SceneError(f"material.plastic = true needs {', '.join(missing)} (Johnson–Cook, Eq. (9))")
+    out = {"numerics.rereference_strain": 0.5}
+    if flat.get("material.eos", "linear") == "mie-gruneisen":
+        from .eos import STEINBERG_AL
+        out.update(STEINBERG_AL)
+    return out
 
 
 def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dict:
@@ -206,4 +269,10 @@ def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dic
     if sim.model.option("material") == "johnson_cook":
         from . import plasticity
         out.update(plasticity.summarize(sim, params, state, series))
+    if "rereferences" in sim.info:
+        out["rereferences"] = sim.info["rereferences"]
+    # merged into the driver's summary["energy"] (kinetic, internal, plastic_dissipation, adhesion,
+    # absorbed, balance_error ...)
+    from .diagnostics import energy_parts
+    out["energy"] = energy_parts(series)
     return out

@@ -51,3 +51,55 @@ def total_energy(obs) -> jnp.ndarray:
     w = sum(obs["work"].values()) if obs["work"] else 0.0
     stored = obs["internal"].sum(-1) + sum(v for k, v in obs.items() if k.startswith("stored_"))
     return obs["kinetic"].sum(-1) + stored - w
+
+
+def energy_parts(series) -> dict:
+    """Where the energy went, from a recorded time series (final values, J), and the balance error:
+
+    kinetic, internal (stored elastic), plastic_dissipation (plastic work; `heat` is the
+    Taylor–Quinney share of it), adhesion (consumed by the cohesive links), absorbed (taken out by
+    the absorbing boundary, Eq. (22)), dissipated_<term> for the other non-conservative terms
+    (artificial viscosity, hourglass control, contact ...), stored_<name> for any other stored
+    entry, and
+
+        balance_error = (E_initial - sum of all parts) / E_initial
+
+    with E_initial the total energy of the first record (the impactor's kinetic energy for an
+    impact); max_balance_error is the largest |.| over the run."""
+    import numpy as np
+    work = {k: np.asarray(v) for k, v in series["work"].items()}
+    stored = {k: np.asarray(v) for k, v in series.items() if k.startswith("stored_")}
+    ke = np.asarray(series["kinetic"]).sum(-1)
+    ie = np.asarray(series["internal"]).sum(-1)
+    total = ke + ie + sum(stored.values(), 0.0) - sum(work.values(), 0.0)
+    e0 = float(np.asarray(total)[0])
+    ref = abs(e0) if e0 != 0 else 1.0
+    out = {"kinetic": float(ke[-1]), "internal": float(ie[-1]),
+           "plastic_dissipation": float(stored["stored_plastic"][-1]) if "stored_plastic" in stored else 0.0,
+           "adhesion": 0.0, "absorbed": 0.0}
+    if "heat" in series:
+        out["heat"] = float(np.asarray(series["heat"])[-1])
+    for k, v in stored.items():
+        if k == "stored_plastic":
+            continue
+        if "adhesion" in k:
+            out["adhesion"] += float(v[-1])
+        else:
+            out[k] = float(v[-1])
+    # jsph.contact counts the work of all its impulses (contact and adhesion) in work["contact"]
+    # and the energy consumed by the links, sum W of Eq. (13), in the "adhesion_consumed" record.
+    adhesion = float(np.asarray(series["adhesion_consumed"])[-1]) if "adhesion_consumed" in series else 0.0
+    out["adhesion"] += adhesion
+    for k, v in work.items():
+        if k == "absorbing":
+            out["absorbed"] += float(-v[-1])
+        elif k == "contact":
+            out["dissipated_contact"] = float(-v[-1]) - adhesion
+        elif "adhesion" in k:
+            out["adhesion"] += float(-v[-1])
+        else:
+            out[f"dissipated_{k}"] = float(-v[-1])
+    out["initial"] = e0
+    out["balance_error"] = float((e0 - total[-1]) / ref)
+    out["max_balance_error"] = float(np.max(np.abs(e0 - total)) / ref)
+    return out

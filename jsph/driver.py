@@ -10,8 +10,11 @@ Two run paths share one step:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
 import sys
+import threading
 import time
 from typing import Callable
 
@@ -21,7 +24,7 @@ import numpy as np
 
 from .build import Simulation
 from .diagnostics import make_observe, total_energy
-from .model import ERROR_NAMES, State
+from .model import ERR_DISTORTION, ERROR_NAMES, State
 from .step import make_step, rollout
 
 
@@ -43,16 +46,18 @@ class Result:
 
 
 def make_advance(sim: Simulation, chunk: int, every: int = 1):
-    """advance(params, state, n_end) -> (state, records): `chunk` guarded steps; records are
-    sampled every `every` steps (chunk must be a multiple of every)."""
-    step = make_step(sim.model)
-    observe = make_observe(sim.model)
+    """advance(model, params, state, n_end) -> (state, records): `chunk` guarded steps; records
+    are sampled every `every` steps (chunk must be a multiple of every). The model is an argument
+    (not a closure) so its arrays are not baked into the compiled program as constants."""
 
-    def guarded(params, s, n_end):
-        go = (s.step < n_end) & (s.error == 0)
-        return jax.lax.cond(go, lambda s: step(params, s), lambda s: s, s)
+    def advance(model, params, state, n_end):
+        step = make_step(model)
+        observe = make_observe(model)
 
-    def advance(params, state, n_end):
+        def guarded(params, s, n_end):
+            go = (s.step < n_end) & (s.error == 0)
+            return jax.lax.cond(go, lambda s: step(params, s), lambda s: s, s)
+
         def outer(s, _):
             s = jax.lax.fori_loop(0, every, lambda _, s: guarded(params, s, n_end), s)
             rec = observe(params, s)
@@ -80,22 +85,55 @@ def describe_error(sim: Simulation, state: State) -> str:
         body = int(sim.model.body[i])
         pos = np.asarray(sim.model.X[i])
         where = f" at particle {i} (body {body}, reference position {np.array2string(pos, precision=3)} m)"
+        bad = _nonfinite_fields(sim.model.n, state, i)
+        if bad:
+            where += f"; non-finite there: {', '.join(bad)}"
     step = int(state.err_step)
     t = step * float(sim.params["run.dt"])
     hint = ""
     if code & 1:
         hint = "; the run went unstable: lower run.cfl / run.dt or raise numerics.visc_alpha"
+    if sim.model.has("contact") and code & (4 | 8):     # ERR_CONTACT_OVERFLOW | ERR_LINK_OVERFLOW
+        from . import contact
+        hint += "; " + contact.describe_overflow(sim.model, state)
     return f"step {step} (t = {t:.4g} s): {' and '.join(names)}{where}{hint}"
 
 
-def run(sim: Simulation, params=None, *, progress: bool | None = None, chunk: int | None = None,
+def _nonfinite_fields(n: int, state: State, i: int) -> list:
+    """Names of the per-particle fields (x, v, a, sph.sigma, sph.T ...) that are NaN/inf at
+    particle i of the (frozen) failing state: the quantity that went unstable."""
+    fields = {"position": state.x, "velocity": state.v, "acceleration": state.a}
+    for term, sub in state.terms.items():
+        if isinstance(sub, dict):
+            fields.update({f"{term}.{k}": a for k, a in sub.items()
+                           if np.ndim(a) >= 1 and np.shape(a)[0] == n})
+    out = []
+    for name, a in fields.items():
+        try:
+            if not np.all(np.isfinite(np.asarray(a[i]))):
+                out.append(name)
+        except (TypeError, ValueError):     # integer or non-numeric fields
+            continue
+    return out
+
+
+def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None,
         every: int | None = None, on_chunk: Callable | None = None, state: State | None = None,
-        throw: bool = True) -> Result:
+        throw: bool = True, handle_sigint: bool = True, on_model: Callable | None = None) -> Result:
     """Run the simulation to sim.n_steps on the host.
 
-    on_chunk(state, records) is called after every chunk (records: numpy dict of that chunk).
-    `state` resumes from a given state (restart). With throw=False an error is reported in the
-    summary instead of raised."""
+    progress: True (a tqdm bar with ETA and particle-steps/s), "log" (one plain line to stderr
+    at most every few seconds, for batch logs), False, or None (a bar when stderr is a TTY).
+    on_chunk(state, records) is called once with the starting state and its single record, then
+    after every chunk (records: numpy dict of that chunk's recorded steps, key "step" included);
+    `state` is the state after the last of them. `state=` resumes from a given state (restart):
+    the chunks stay aligned to multiples of `chunk` counted from step 0 when the restart state
+    was taken at a chunk boundary, so a resumed run repeats the uninterrupted run's arithmetic.
+    on_model(sim) is called with the new Simulation whenever the host replaces the model (the
+    reference-configuration update), so that a writer's restart points carry the current model.
+    Ctrl-C (SIGINT, main thread, handle_sigint=True) stops after the chunk in progress and
+    returns with `interrupted=True`; a second Ctrl-C aborts at once (KeyboardInterrupt). With
+    throw=False an error is reported in the summary instead of raised."""
     params = sim.params if params is None else params
     every = every or sim.scene.get("run.record_every", 1)
     chunk = chunk or sim.scene.get("run.chunk", 500)
@@ -104,34 +142,56 @@ def run(sim: Simulation, params=None, *, progress: bool | None = None, chunk: in
     t0 = time.perf_counter()
     state = sim.init(params) if state is None else state
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
-    compiled = advance.lower(params, state, n_end).compile()
+    compiled = advance.lower(sim.model, params, state, n_end).compile()
     compile_seconds = time.perf_counter() - t0
     obs0 = jax.device_get(make_observe(sim.model)(params, state))
     obs0["step"] = np.asarray(state.step)
     records = [jax.tree_util.tree_map(lambda a: np.asarray(a)[None], obs0)]
+    if on_chunk is not None:
+        on_chunk(state, records[0])
     if progress is None:
         progress = sys.stderr.isatty()
-    bar = _progress(sim, progress, int(state.step))
+    bar = _Progress(sim, progress, int(state.step), compile_seconds)
     interrupted = False
     t_run = time.perf_counter()
     start_step = int(state.step)
-    try:
-        while int(state.step) < sim.n_steps and int(state.error) == 0:
-            prev = int(state.step)
-            state, rec = compiled(params, state, n_end)
-            rec = jax.device_get(rec)
-            steps = np.asarray(rec["step"])
-            keep = np.concatenate([[steps[0] > prev], steps[1:] > steps[:-1]])
-            rec = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], rec)
-            records.append(rec)
-            if on_chunk is not None:
-                on_chunk(state, rec)
-            if bar is not None:
-                bar.update(int(state.step) - prev)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if bar is not None:
+    with _graceful_sigint(handle_sigint) as stop:
+        try:
+            while int(state.step) < sim.n_steps and int(state.error) == 0:
+                if stop is not None and stop.requested:
+                    interrupted = True
+                    break
+                prev = int(state.step)
+                new_state, rec = compiled(sim.model, params, state, n_end)
+                rec = jax.device_get(rec)
+                steps = np.asarray(rec["step"])
+                keep = np.concatenate([[steps[0] > prev], steps[1:] > steps[:-1]])
+                rec = jax.tree_util.tree_map(lambda a: np.asarray(a)[keep], rec)
+                # `state` advances only once the chunk is recorded everywhere, so that an abort
+                # (second Ctrl-C) never leaves the returned state ahead of what on_chunk wrote.
+                with _shielded(stop):       # a second Ctrl-C waits until the chunk is recorded
+                    if on_chunk is not None:
+                        on_chunk(new_state, rec)
+                    records.append(rec)
+                    state = new_state
+                bar.update(int(state.step), float(state.t))
+                if getattr(sim, "rereference", None) is not None and int(state.error) == ERR_DISTORTION:
+                    # Reference-configuration update (issue 4, plasticity.rereference_simulation):
+                    # the chunk froze at the step whose distortion passed the threshold; the host
+                    # makes the current configuration the reference and the run goes on. The model
+                    # is an argument of the compiled chunk, so only a grown neighbour capacity
+                    # recompiles.
+                    old_model = sim.model
+                    sim, state = sim.rereference(sim, params, state)
+                    if on_model is not None:
+                        on_model(sim)
+                    if not _same_shapes(old_model, sim.model):
+                        compiled = advance.lower(sim.model, params, state, n_end).compile()
+            else:
+                interrupted = stop is not None and stop.requested and int(state.step) < sim.n_steps
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
             bar.close()
     jax.block_until_ready(state)
     wall = time.perf_counter() - t_run
@@ -148,20 +208,119 @@ def run(sim: Simulation, params=None, *, progress: bool | None = None, chunk: in
     return result
 
 
+class _StopRequest:
+    requested = False
+    shielded = False        # inside on_chunk: an abort is deferred to its end
+    abort_pending = False
+
+
+@contextlib.contextmanager
+def _shielded(stop):
+    if stop is None:
+        yield
+        return
+    stop.shielded = True
+    try:
+        yield
+    finally:
+        stop.shielded = False
+    if stop.abort_pending:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _graceful_sigint(enabled: bool):
+    """Turn the first SIGINT into a stop request checked between chunks (the compiled chunk is
+    never cut in the middle, so the state stays consistent with what was written); a second one
+    raises KeyboardInterrupt as usual. Only in the main thread (signal handlers live there)."""
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    stop = _StopRequest()
+
+    def handler(signum, frame):
+        if stop.requested:
+            if stop.shielded:           # never cut a write of the output file in half
+                stop.abort_pending = True
+                return
+            raise KeyboardInterrupt
+        stop.requested = True
+        print("\njsph: interrupt: stopping after the current chunk (Ctrl-C again to abort now)",
+              file=sys.stderr, flush=True)
+
+    try:
+        old = signal.signal(signal.SIGINT, handler)
+    except ValueError:          # not the main interpreter thread after all
+        yield None
+        return
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _same_shapes(a, b) -> bool:
+    """Same pytree structure, shapes and dtypes (a compiled chunk accepts both)."""
+    la, ta = jax.tree_util.tree_flatten(a)
+    lb, tb = jax.tree_util.tree_flatten(b)
+    return ta == tb and all(np.shape(x) == np.shape(y) and jnp.result_type(x) == jnp.result_type(y)
+                            for x, y in zip(la, lb))
+
+
 def _concat(records):
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *records)
 
 
-def _progress(sim, enabled, initial):
-    if not enabled:
-        return None
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm is a dependency
-        return None
-    return tqdm(total=sim.n_steps, initial=initial, unit="step", dynamic_ncols=True,
-                desc=sim.scene.get("scene.name", "run"),
-                postfix={"particles": sim.model.n})
+class _Progress:
+    """Progress between chunks: a tqdm bar (ETA from tqdm, particle-steps/s in the postfix), a
+    plain line every few seconds (mode "log"), or nothing."""
+
+    LOG_INTERVAL = 5.0     # seconds between log lines
+
+    def __init__(self, sim, mode, initial: int, compile_seconds: float):
+        self.n, self.total, self.initial = sim.model.n, sim.n_steps, initial
+        self.mode, self.bar = mode, None
+        self.t0 = self.t_last = time.perf_counter()
+        self.logged = False
+        if mode == "log":
+            print(f"jsph: {sim.scene.get('scene.name', 'run')}: {self.n} particles, "
+                  f"{self.total} steps, compiled in {compile_seconds:.1f} s",
+                  file=sys.stderr, flush=True)
+        elif mode:
+            try:
+                from tqdm.auto import tqdm
+            except ImportError:  # pragma: no cover - tqdm is a dependency
+                self.mode = False
+                return
+            self.bar = tqdm(total=self.total, initial=initial, unit="step", dynamic_ncols=True,
+                            desc=sim.scene.get("scene.name", "run"), file=sys.stderr)
+        self.step = initial
+
+    def update(self, step: int, t: float):
+        now = time.perf_counter()
+        rate = self.n * (step - self.initial) / max(now - self.t0, 1e-9)
+        if self.bar is not None:
+            self.bar.update(step - self.step)
+            self.bar.set_postfix_str(f"{rate:.3g} particle-steps/s, t = {t:.4g} s", refresh=False)
+        elif self.mode == "log" and (not self.logged or now - self.t_last >= self.LOG_INTERVAL
+                                     or step >= self.total):
+            left = (self.total - step) * self.n / rate if rate > 0 else float("inf")
+            print(f"jsph: step {step}/{self.total} ({100.0 * step / self.total:.0f}%), "
+                  f"t = {t:.4g} s, {rate:.3g} particle-steps/s, ETA {_hms(left)}",
+                  file=sys.stderr, flush=True)
+            self.t_last, self.logged = now, True
+        self.step = step
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _hms(seconds: float) -> str:
+    if not np.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600:d}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
 def energy_summary(series: dict) -> dict:
@@ -186,5 +345,8 @@ def make_summary(sim: Simulation, params, state: State, series: dict, wall: floa
            "precision": str(np.dtype(sim.dtype)), "device": jax.devices()[0].device_kind,
            "dt_limit": sim.info.get("dt_limit"), "error": None,
            "energy": energy_summary(series)}
-    out.update(sim.summarize(sim, params, state, series))
+    extra = dict(sim.summarize(sim, params, state, series))
+    if isinstance(extra.get("energy"), dict):       # scene-specific energy parts join "energy"
+        out["energy"].update(extra.pop("energy"))
+    out.update(extra)
     return out

@@ -54,36 +54,49 @@ def cell_volume(lattice: str, spacing: float, dim: int) -> float:
     raise ValueError(f"discretization.lattice must be one of {LATTICES}, got {lattice!r}")
 
 
-def lattice_points(lattice: str, spacing: float, lo, hi) -> np.ndarray:
-    """All points of the lattice inside the box [lo, hi] (dim = len(lo)); the lattice is laid out so that the box is covered symmetrically about its centre."""
+def lattice_points(lattice: str, spacing: float, lo, hi, fit: float | None = None) -> np.ndarray:
+    """All points of the lattice inside the box [lo, hi] (dim = len(lo)); the lattice is laid out so
+    that the box is covered symmetrically about its centre.
+
+    With `fit` (a margin in metres), each axis is placed so that the most points fit in
+    [lo + fit, hi - fit]: a point at the centre when that number is odd, half a step off it when it is
+    even. A box of 8 spacings then holds 8 points along that axis, not 7 (bodies cut from the box,
+    like `box`, get their full size)."""
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
     dim = lo.size
     s = spacing
+
+    def off(d, step):
+        """Offset of axis d's points from the centre: step/2 when an even number fits."""
+        if fit is None:
+            return 0.0
+        count = math.floor((hi[d] - lo[d] - 2.0 * fit) / step + 1e-9) + 1
+        return 0.5 * step if count % 2 == 0 else 0.0
     if lattice == "sc":
-        axes = [_centred_axis(lo[d], hi[d], s) for d in range(dim)]
+        axes = [_centred_axis(lo[d], hi[d], s, shift=off(d, s)) for d in range(dim)]
         grid = np.meshgrid(*axes, indexing="ij")
         return np.stack([g.ravel() for g in grid], axis=1)
     if lattice != "hcp":
         raise ValueError(f"discretization.lattice must be one of {LATTICES}, got {lattice!r}")
     if dim == 2:
         dy = s * math.sqrt(3.0) / 2.0
-        ys, ky = _centred_axis(lo[1], hi[1], dy, index=True)
+        ys, ky = _centred_axis(lo[1], hi[1], dy, shift=off(1, dy), index=True)
         pts = []
         for k, y in zip(ky, ys):
-            xs = _centred_axis(lo[0], hi[0], s, shift=0.5 * s * (k % 2))
+            xs = _centred_axis(lo[0], hi[0], s, shift=off(0, s) + 0.5 * s * (k % 2))
             pts.append(np.stack([xs, np.full_like(xs, y)], axis=1))
         return np.concatenate(pts) if pts else np.zeros((0, 2))
     dz = s * math.sqrt(2.0 / 3.0)
     dy = s * math.sqrt(3.0) / 2.0
-    zs, kz = _centred_axis(lo[2], hi[2], dz, index=True)
+    zs, kz = _centred_axis(lo[2], hi[2], dz, shift=off(2, dz), index=True)
     pts = []
     for k, z in zip(kz, zs):
         # A layers at (0, 0), B layers shifted to the centroid of an A triangle.
         bx, by = (0.5 * s, s / (2.0 * math.sqrt(3.0))) if k % 2 else (0.0, 0.0)
-        ys, ky = _centred_axis(lo[1], hi[1], dy, shift=by, index=True)
+        ys, ky = _centred_axis(lo[1], hi[1], dy, shift=off(1, dy) + by, index=True)
         for j, y in zip(ky, ys):
-            xs = _centred_axis(lo[0], hi[0], s, shift=bx + 0.5 * s * (j % 2))
+            xs = _centred_axis(lo[0], hi[0], s, shift=off(0, s) + bx + 0.5 * s * (j % 2))
             pts.append(np.stack([xs, np.full_like(xs, y), np.full_like(xs, z)], axis=1))
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
@@ -116,8 +129,8 @@ def box(size, spacing: float, lattice: str = "sc", body: int = 0, inset: float =
     dim = size.size
     o = np.zeros(dim) if origin is None else np.asarray(origin, dtype=np.float64)
     lo, hi = o - size / 2, o + size / 2
-    x = lattice_points(lattice, spacing, lo, hi)
     m = inset * spacing
+    x = lattice_points(lattice, spacing, lo, hi, fit=m)
     keep = np.all((x >= lo + m - 1e-9 * spacing) & (x <= hi - m + 1e-9 * spacing), axis=1)
 
     def sets(xk):

@@ -21,6 +21,7 @@ class Key:
     open_hi: bool = False
     choices: tuple = ()
     param: bool = False          # a differentiable float leaf of Params
+    hint: str = ""               # why the range is what it is (added to range errors)
 
     def range_text(self) -> str:
         if self.choices:
@@ -72,9 +73,18 @@ KEYS: dict[str, Key] = {
     "geometry.gap": Key(float, "spacings", "initial surface-to-surface gap between the bodies", lo=0.0, open_lo=True),
     "geometry.length": Key(float, "m", "bar / plate length", **POS),
     "geometry.width": Key(float, "m", "bar / plate width (thickness direction in 2D plates)", **POS),
+    "geometry.clamp": Key(float, "m", "plate: length of the clamped (zero-displacement) root, added before the free length", **NONNEG),
+    # initial excitation of the bar / plate validation scenes (jsph.testscenes)
+    "excitation.shape": Key(str, "", "bar: 'mode' (first free-free longitudinal mode) or 'pulse' (Gaussian "
+                            "axial velocity pulse at the centre); plate: 'mode' (first cantilever bending mode)",
+                            choices=("mode", "pulse")),
+    "excitation.velocity": Key(float, "m/s", "peak velocity of the initial excitation", **POS, param=True),
+    "excitation.width": Key(float, "m", "standard deviation of the Gaussian pulse", **POS),
     # material
     "material.E": Key(float, "Pa", "Young's modulus", **POS, param=True),
-    "material.nu": Key(float, "", "Poisson's ratio", lo=-1.0, hi=0.5, open_lo=True, open_hi=True, param=True),
+    "material.nu": Key(float, "", "Poisson's ratio", lo=-1.0, hi=0.5, open_lo=True, open_hi=True, param=True,
+                       hint="nu = 0.5 is the incompressible limit (infinite bulk modulus and wave speed), "
+                            "which an explicit solid solver cannot run; nu <= -1 is not a stable material"),
     "material.rho": Key(float, "kg/m^3", "density", **POS, param=True),
     "material.plastic": Key(bool, "", "Johnson–Cook plasticity (false: Saint Venant–Kirchhoff elasticity)"),
     "material.eos": Key(str, "", "pressure response of the plastic material", choices=("linear", "mie-gruneisen")),
@@ -93,15 +103,20 @@ KEYS: dict[str, Key] = {
     "material.s": Key(float, "", "Mie–Grüneisen Hugoniot slope", **NONNEG, param=True),
     "material.gamma0": Key(float, "", "Mie–Grüneisen Grüneisen coefficient", **NONNEG, param=True),
     # impact
-    "impact.velocity": Key(float, "m/s", "impactor speed toward the target", lo=0.0, open_lo=True, param=True),
+    "impact.velocity": Key(float, "m/s", "impactor speed toward the target", lo=0.0, open_lo=True, param=True,
+                           hint="the impactor must move toward the target: give its speed, > 0; the "
+                                "builder places it above the target and moves it along -z, or -y in 2D"),
     # contact and adhesion
     "contact.enabled": Key(bool, "", "frictionless Lagrange-multiplier contact between bodies"),
     "contact.pinball_factor": Key(float, "spacings", "pinball radius (0: automatic, covers the surface)", lo=0.0, hi=2.0),
     "contact.capacity": Key(int, "", "contact candidates per surface particle (0: automatic)", lo=0),
+    "contact.cell_capacity": Key(int, "", "surface particles per cell of the contact grid (0: automatic)", lo=0),
     "contact.skin": Key(float, "spacings", "Verlet skin of the contact candidate list", lo=0.0, open_lo=True),
     "contact.rebuild_every": Key(int, "steps", "rebuild the candidate list at least this often", lo=1),
     "contact.iterations": Key(int, "", "projected Gauss–Seidel/Jacobi iterations per step", lo=1),
     "contact.tolerance": Key(float, "", "relative residual tolerance of the contact solve", **POS),
+    "contact.fixed_iterations": Key(bool, "", "always run contact.iterations sweeps (needed for reverse-mode AD; false: stop at the tolerance)"),
+    "contact.active_capacity": Key(int, "", "engaged contact constraints per step (0: automatic)", lo=0),
     "adhesion.enabled": Key(bool, "", "cohesive-zone adhesion of contacting pinballs, §2.5"),
     "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),
     "adhesion.sigma_c": Key(float, "Pa", "maximum cohesive stress (inf: no cap, Griffith)", **POS, param=True),
@@ -124,6 +139,8 @@ KEYS: dict[str, Key] = {
     "numerics.visc_alpha": Key(float, "", "artificial viscosity, linear coefficient (0 with beta 0: off)", **NONNEG, param=True),
     "numerics.visc_beta": Key(float, "", "artificial viscosity, quadratic coefficient", **NONNEG, param=True),
     "numerics.precision": Key(str, "", "floating point precision", choices=("float32", "float64")),
+    "numerics.rereference": Key(bool, "", "Johnson–Cook: update the reference configuration when the distortion passes numerics.rereference_strain"),
+    "numerics.rereference_strain": Key(float, "", "Green-strain norm |E|_F relative to the current reference that triggers a reference update", **POS, param=True),
     # run control
     "run.t_end": Key(float, "s", "simulated time", **POS),
     "run.dt": Key(float, "s", "time step (0: cfl * spacing / c_L)", **NONNEG, param=True),

@@ -72,6 +72,7 @@ class Model:
     w_ref: Any                     # (n, K) W(|X_i - X_j|) reference kernel values
     dwdr_ref: Any                  # (n, K) dW/dr at |X_i - X_j|
     extra: Any                     # dict of per-term static arrays (contact, absorbing, ...)
+    pairs: Any = None              # dict of slot-major per-pair arrays (K, n, ...) (sph.pair_arrays)
 
     def has(self, term: str) -> bool:
         return term in self.terms
@@ -155,6 +156,8 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
         gw, wref, dwdr = np.zeros((ps.n, 0, d)), np.zeros((ps.n, 0)), np.zeros((ps.n, 0))
         L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
     f = (lambda a: jnp.asarray(a, dtype=dtype))
+    from .sph import pair_arrays     # sph imports this module: import here, at build time
+    pairs = pair_arrays(ps.x, nl.idx, nl.mask, gw, L, ps.volume, wref, dwdr, dtype)
     fixed = np.zeros(ps.n, bool) if fixed is None else np.asarray(fixed, bool)
     return Model(
         dim=ps.dim, n=ps.n, h=float(h), spacing=float(ps.spacing),
@@ -164,7 +167,7 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
         fixed=jnp.asarray(fixed), surface=jnp.asarray(ps.surface),
         sets={k: jnp.asarray(v) for k, v in ps.sets.items()},
         nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), gw=f(gw), L=f(L), gw_sum=f(gws),
-        w_ref=f(wref), dwdr_ref=f(dwdr), extra=extra or {})
+        w_ref=f(wref), dwdr_ref=f(dwdr), extra=extra or {}, pairs=pairs)
 
 
 def gather(a, idx):

@@ -95,8 +95,10 @@ def validate(flat: dict) -> dict:
                 raise SceneError(f"{key} = {value!r}: expected a list of positive lengths in {spec.unit}")
             value = [float(x) for x in value]
         if not spec.in_range(value):
-            raise SceneError(f"{key} = {value!r} is out of range: allowed {spec.range_text()}"
-                             f"{' ' + spec.unit if spec.unit and not spec.choices else ''}")
+            what = "not allowed" if spec.choices else "out of range"
+            raise SceneError(f"{key} = {value!r} is {what}: allowed {spec.range_text()}"
+                             f"{' ' + spec.unit if spec.unit and not spec.choices else ''}"
+                             f"{'; ' + spec.hint if spec.hint else ''}")
         out[key] = value
     return out
 
@@ -122,7 +124,9 @@ def dumps(flat: dict) -> str:
     for key in sorted(flat, key=lambda k: order.index(k) if k in order else len(order)):
         table, name = key.rsplit(".", 1)
         tables.setdefault(table, []).append((name, flat[key], KEYS.get(key)))
-    lines = []
+    lines = [f"# jsph scene {flat.get('scene.name', '')!r}, fully resolved. Edit and run it with "
+             f"`jsph run FILE.toml`;", "# every key, its unit (SI) and allowed range: "
+             "`jsph show --help-keys`.", ""]
     for table, items in tables.items():
         lines.append(f"[{table}]")
         for name, value, spec in items:

@@ -10,20 +10,97 @@ The force is minus the derivative of the discrete strain energy sum_i V_i psi(F_
 x_i (symmetric neighbour lists), so a pair's contributions are equal and opposite and a
 frame-invariant energy conserves linear and angular momentum.
 
+Layout (why it is faster on CPU): XLA's CPU gather costs about 1.3 ns per gathered row of 3 floats
+and 3.4 ns per row of 9 (measured here), and materialising (n, K, d, d) intermediates or small
+batched matrix products (einsum) cost far more than the arithmetic. So
+the pair sums are loops over the K neighbour slots (`lax.fori_loop`, partly unrolled): slot k
+gathers one row per particle (n, c) and adds its contribution to an (n, ...) accumulator that
+stays in cache. The per-pair reference data is precomputed once, slot-major, by `pair_arrays`
+(`model.pairs`), and read as contiguous (n, d) slabs. Empty slots point at the particle itself
+(x_j - x_i = 0) and carry zero reference weights, so they add exactly nothing and no sentinel row
+has to be padded onto the gathered arrays.
+
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .model import Model, gather
+from .model import Model
+
+
+UNROLL = 4      # slots per loop iteration: amortises the loop overhead, keeps code size small
+
+
+def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
+    """Per-pair reference data of the pair loops, slot-major (host numpy in, jnp of `dtype` out):
+
+    - ``j``    (K, n) int32 neighbour index, empty slots -> the particle itself
+    - ``g``    (K, n, d) L_i gw_ij   (F_i = sum_j (x_j - x_i) (x) g_ij)                [1/m]
+    - ``c``    (K, n, d) L_j gw_ij   (f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij])      [1/m]
+    - ``gsum`` (n, d)    sum_j g_ij                                                 [1/m]
+    - ``Xij``  (K, n, d) X_j - X_i                                                  [m]
+    - ``hg``   (K, n) V_i V_j W_ij / |X_ij|^2, the hourglass pair weight              [m^(d-2)]
+    - ``dwdr`` (K, n) dW/dr(|X_ij|), the viscosity pair slope                        [1/m^(d+1)]
+    all zero on empty slots."""
+    nbr, mask = np.asarray(nbr), np.asarray(mask)
+    n, K = nbr.shape
+    self_idx = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], (n, K))
+    j = np.where(mask, nbr, self_idx).astype(np.int32)
+    gw = np.where(mask[..., None], gw, 0.0)
+    L = np.asarray(L, np.float64)
+    g = np.einsum("iab,ikb->kia", L, gw)                         # L_i gw_ij
+    c = np.einsum("ikab,ikb->kia", L[j], gw)                      # L_j gw_ij
+    vol = np.asarray(volume, np.float64)
+    X = np.asarray(X, np.float64)
+    Xij = np.where(mask[..., None], X[j] - X[:, None, :], 0.0)
+    R2 = np.where(mask, np.sum(Xij**2, axis=-1), 1.0)
+    f = lambda a: jnp.asarray(a, dtype)
+    return {"j": jnp.asarray(np.ascontiguousarray(j.T)), "g": f(g), "c": f(c),
+            "gsum": f(g.sum(axis=0)), "Xij": f(np.transpose(Xij, (1, 0, 2))),
+            "hg": f(np.where(mask, vol[:, None] * vol[j] * w_ref / R2, 0.0).T),
+            "dwdr": f(np.where(mask, dwdr_ref, 0.0).T)}
+
+
+def _slot_sum(fn, K, init):
+    """sum_k fn(k) over the K neighbour slots, accumulated in a loop (no (K, n, ...) arrays)."""
+    if K == 0:
+        return init
+    return jax.lax.fori_loop(0, K, lambda k, acc: jax.tree_util.tree_map(jnp.add, acc, fn(k)),
+                             init, unroll=min(UNROLL, K))
+
+
+# Inside the slot loops every small vector/matrix is a list of (n,) columns: XLA's CPU emitter
+# vectorises along n, while reductions over a trailing axis of size 3 (or broadcasts into one)
+# compile to scalar code that ran 10x slower here.
+def _cols(a, lo, hi):
+    return [a[..., c] for c in range(lo, hi)]
+
+
+def _dot(u, w):
+    return sum(a * b for a, b in zip(u, w))
+
+
+def _unit_cols(u):
+    """Unit vector (columns) and squared length of the columns u; zero and gradient-safe (double
+    `where`) where u = 0. One rsqrt instead of a sqrt and a division."""
+    r2 = _dot(u, u)
+    ok = r2 > 0
+    inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, r2, 1.0)), 0.0)
+    return [a * inv for a in u], r2
 
 
 def deformation_gradient(model: Model, x):
     """F (n, d, d) from current positions x (n, d)."""
-    dx = gather(x, model.nbr) - x[:, None, :]                     # x_j - x_i, (n, K, d)
-    G = jnp.einsum("ika,ikb->iab", dx, model.gw)                  # sum (x_j - x_i) (x) gw_ij
-    return G @ jnp.swapaxes(model.L, 1, 2)
+    pr = model.pairs
+    j, g = pr["j"], pr["g"]
+
+    def slot(k):
+        dx = x[j[k]] - x                                          # x_j - x_i, (n, d)
+        return dx[:, :, None] * g[k][:, None, :]                  # (x_j - x_i) (x) L_i gw_ij
+    return _slot_sum(slot, j.shape[0], jnp.zeros((model.n, d, d), x.dtype))
 
 
 def velocity_gradient_rate(model: Model, v):
@@ -33,18 +110,17 @@ def velocity_gradient_rate(model: Model, v):
 
 def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
-    A = P @ model.L                                                # (n, d, d) P_i L_i
-    Aj = gather(A, model.nbr)                                      # (n, K, d, d)
-    own = jnp.einsum("iab,ib->ia", A, model.gw_sum)
-    nb = jnp.einsum("ikab,ikb->ia", Aj, model.gw)
-    return model.volume[:, None] * (own + nb)
+    pr = model.pairs
+    j, c = pr["j"], pr["c"]
+    n, d = model.n, model.dim
+    own = jnp.einsum("iab,ib->ia", P, pr["gsum"])                # P_i sum_j L_i gw_ij
+    P2 = P.reshape(n, d * d)
 
-
-def _unit(d):
-    r2 = jnp.sum(d * d, axis=-1, keepdims=True)
-    ok = r2 > 0
-    r = jnp.sqrt(jnp.where(ok, r2, 1.0))
-    return jnp.where(ok, d / r, 0.0), jnp.where(ok, r, 0.0)[..., 0]
+    def slot(k):
+        Pj, ck = P2[j[k]], _cols(c[k], 0, d)                        # (n, d*d), d x (n,)
+        return tuple(_dot(_cols(Pj, a * d, a * d + d), ck) for a in range(d))   # P_j L_j gw_ij
+    nb = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, P.dtype) for _ in range(d)))
+    return model.volume[:, None] * (own + jnp.stack(nb, axis=-1))
 
 
 def hourglass_force(model: Model, x, F, E, alpha):
@@ -55,17 +131,24 @@ def hourglass_force(model: Model, x, F, E, alpha):
 
     with X_ij = X_j - X_i, x_ij = x_j - x_i. Zero for any affine motion; central and pairwise
     antisymmetric, so momentum (linear and angular) is conserved. alpha is dimensionless."""
-    Xij = gather(model.X, model.nbr) - model.X[:, None, :]
-    xij = gather(x, model.nbr) - x[:, None, :]
-    Fj = gather(F, model.nbr)
-    pred = jnp.einsum("ikab,ikb->ika", F[:, None] + Fj, Xij)
-    e, _ = _unit(xij)
-    delta = jnp.sum((pred - 2.0 * xij) * e, axis=-1)              # (n, K), delta_i + delta_j
-    R2 = jnp.where(model.nbr_mask, jnp.sum(Xij * Xij, axis=-1), 1.0)
-    Vj = gather(model.volume, model.nbr)
-    c = 0.5 * alpha * E * model.volume[:, None] * Vj * model.w_ref / R2
-    c = jnp.where(model.nbr_mask, c, 0.0)
-    return -jnp.sum((c * delta)[..., None] * e, axis=1)
+    pr = model.pairs
+    j, Xij, hg = pr["j"], pr["Xij"], pr["hg"]
+    n, d = model.n, model.dim
+    xF = jnp.concatenate([x, F.reshape(n, d * d)], axis=1)       # one row gather per slot
+    xi, Fi = _cols(x, 0, d), F.reshape(n, d * d)
+
+    def slot(k):
+        row = xF[j[k]]                                             # (n, d + d*d)
+        e, _ = _unit_cols([row[..., a] - xi[a] for a in range(d)])
+        X = _cols(Xij[k], 0, d)
+        delta = 0.0
+        for a in range(d):
+            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], X)
+            delta = delta + (pred - 2.0 * (row[..., a] - xi[a])) * e[a]   # delta_i + delta_j along e
+        s = hg[k] * delta
+        return tuple(s * e[a] for a in range(d))
+    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
+    return -(0.5 * alpha * E) * jnp.stack(f, axis=-1)
 
 
 def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
@@ -76,12 +159,21 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
         f_i = -sum_j m_i m_j Pi_ij dW/dr(R_ij) x^_ij,   only where v_ij.x_ij < 0
 
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
-    h = model.h
-    xij = x[:, None, :] - gather(x, model.nbr)
-    vij = v[:, None, :] - gather(v, model.nbr)
-    e, r = _unit(xij)
-    vr = jnp.sum(vij * xij, axis=-1)
-    mu = h * vr / (r * r + 0.01 * h * h)
-    pi = jnp.where((vr < 0) & model.nbr_mask, (-alpha * c0 * mu + beta * mu * mu) / rho, 0.0)
-    mj = gather(mass, model.nbr)
-    return -jnp.sum((mass[:, None] * mj * pi * model.dwdr_ref)[..., None] * e, axis=1)
+    pr = model.pairs
+    j, dwdr = pr["j"], pr["dwdr"]
+    h, n, d = model.h, model.n, model.dim
+    xvm = jnp.concatenate([x, v, mass[:, None]], axis=1)         # one row gather per slot
+    xi, vi = _cols(x, 0, d), _cols(v, 0, d)
+
+    def slot(k):
+        row = xvm[j[k]]                                            # (n, 2d + 1)
+        xij = [xi[a] - row[..., a] for a in range(d)]
+        vij = [vi[a] - row[..., d + a] for a in range(d)]
+        e, r2 = _unit_cols(xij)
+        vr = _dot(vij, xij)
+        mu = h * vr / (r2 + 0.01 * h * h)
+        pi = jnp.where(vr < 0, (-alpha * c0 * mu + beta * mu * mu) / rho, 0.0)
+        s = row[..., 2 * d] * pi * dwdr[k]
+        return tuple(s * e[a] for a in range(d))
+    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
+    return -mass[:, None] * jnp.stack(f, axis=-1)

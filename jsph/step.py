@@ -33,6 +33,8 @@ def masses(model: Model, params):
     """Particle masses (n,) [kg]: rho * V, or the scene's explicit masses (point-mass scenes)."""
     if "mass" in model.extra:
         return model.extra["mass"]
+    if "volume0" in model.extra:    # re-referenced bodies: model.volume is the current volume
+        return params["material.rho"] * model.extra["volume0"]
     return params["material.rho"] * model.volume
 
 
@@ -72,7 +74,9 @@ def sph_internal(model: Model, params, state: State, v_half, m):
                                                    num_segments=model.n_bodies)
     else:
         from . import plasticity
-        P, sub = plasticity.stress_update(model, params, sub, F, v_half)
+        P, sub, flags = plasticity.stress_update(model, params, sub, F, v_half)
+        for bit, bad in flags.items():          # non-finite stress, distortion (re-reference)
+            state = flag_error(state, bit, bad)
     sub["F"] = F
     state = state.replace(terms={**state.terms, "sph": sub})
     detF = jnp.linalg.det(F)

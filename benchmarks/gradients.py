@@ -1,0 +1,79 @@
+"""Cost of gradients: a forward run, a forward-mode derivative (jvp) and a reverse-mode gradient
+(sqrt-checkpointed) of the rebound velocity with respect to adhesion.G_c, and the compiled
+temporary memory of reverse mode against the step count, with and without checkpointing.
+
+    python benchmarks/gradients.py [--scene sphere] [--quick]
+
+Writes benchmarks/results/gradients.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+
+def timed(fn, *args, repeats=3):
+    import jax
+    lowered = jax.jit(fn).lower(*args)
+    t = time.perf_counter()
+    comp = lowered.compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(comp(*args))
+        times.append(time.perf_counter() - t)
+    mem = comp.memory_analysis()
+    temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
+    return {"compile_seconds": compile_s, "seconds": sorted(times)[len(times) // 2],
+            "temp_bytes": temp}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scene", default="sphere")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--steps", type=int, default=200)
+    args = ap.parse_args()
+    import jax
+    import jax.numpy as jnp
+    import jsph
+    from jsph import gradients
+    sets = ["material.plastic=false"] + (["discretization.spacing=5e-6"] if args.quick else [])
+    sets.append("numerics.precision=float32")
+    sim = jsph.build(jsph.load_scene(args.scene, sets))
+    sim.n_steps = args.steps
+    wrt, of = "adhesion.G_c", "rebound_velocity"
+    x0 = sim.params[wrt]
+    f_plain = gradients.scalar_fn(sim, of, wrt)
+    f_ckpt = gradients.scalar_fn(sim, of, wrt, checkpoint=True)
+    out = {"scene": args.scene, "overrides": sets, "particles": sim.model.n, "steps": args.steps,
+           "wrt": wrt, "of": of}
+    out["forward_run"] = timed(f_plain, x0)
+    out["jvp"] = timed(lambda x: jax.jvp(f_plain, (x,), (jnp.ones_like(x),)), x0)
+    out["reverse_sqrt_checkpoint"] = timed(jax.grad(f_ckpt), x0)
+    out["jvp_over_forward"] = out["jvp"]["seconds"] / out["forward_run"]["seconds"]
+    out["reverse_over_forward"] = out["reverse_sqrt_checkpoint"]["seconds"] / out["forward_run"]["seconds"]
+    mem = []
+    for n in ((16, 64, 256) if args.quick else (16, 64, 256, 1024)):
+        sim.n_steps = n
+        row = {"steps": n}
+        for name, ck in (("plain", False), ("sqrt_checkpoint", True)):
+            f = gradients.scalar_fn(sim, of, wrt, checkpoint=ck)
+            comp = jax.jit(jax.grad(f)).lower(x0).compile()
+            m = comp.memory_analysis()
+            row[name + "_temp_bytes"] = getattr(m, "temp_size_in_bytes", None) if m is not None else None
+        mem.append(row)
+        print(json.dumps(row), flush=True)
+    out["reverse_memory_vs_steps"] = mem
+    from _common import write
+    print(write("gradients.json", out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,201 @@
+"""The Cold Spray sphere study of Profizi et al. (2016), §4: Table 3, Fig. 8 and Figs. 9–11.
+
+    python benchmarks/paper_sphere.py                      # paper resolution: 80 + 32 runs (hours here)
+    python benchmarks/paper_sphere.py --quick              # 5 µm spacing, 40x40x20 µm block
+    python benchmarks/paper_sphere.py --quick --only table3 --velocities 300 600 900 --gc 0.02 0.05
+    python benchmarks/paper_sphere.py --sweep              # Table 3 as vmapped sweeps (jsph.sweep)
+
+Outputs under benchmarks/results/ (suffix _quick with --quick):
+- paper_sphere.json: every run's summary fields (stuck fractions, sticks, rebound velocity, maxima of
+  plastic strain and temperature, energy parts, runtime), the paper's Table 3 and the agreement;
+- paper_sphere_table3.png: Table 3 as a heatmap beside the paper's;
+- paper_sphere_fig8.png: rebound velocity / impact velocity against sigma_c (elastic, 20 m/s,
+  yield x1000 as in the paper), built-in base and absorbing boundaries;
+- paper_sphere_shapes.png: deformed shapes (slice |y| < spacing) at 300, 600, 700 m/s, G_c = 0.02,
+  coloured by accumulated plastic strain, von Mises stress and temperature (Figs. 9–11).
+
+Table 3 protocol (§4.4): Johnson–Cook with adiabatic heating, no sigma_c cap, run to 0.35 µs; the
+percentage is the share of the impactor's nodes still in an active link at the end; "sticks" when
+it exceeds 1 %. Sequential runs use the host driver (with the reference-configuration update);
+`--sweep` vmaps each G_c row over the velocities (one compile), which cannot re-reference
+(the model is shared by the batch), so it runs with numerics.rereference = false.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from _common import RESULTS, write
+
+VELOCITIES = [100, 200, 300, 400, 500, 600, 700, 800, 900, 1000]
+GC = [0.002, 0.01, 0.015, 0.017, 0.018, 0.019, 0.020, 0.05]
+# Table 3 of the paper: % of stuck SPH nodes, rows = velocity, columns = G_c (above).
+PAPER_TABLE3 = np.array([
+    [0, 0, 0, 0, 0, 0, 0, 5], [0, 0, 0, 0, 0, 0, 0, 19], [0, 0, 0, 0, 0, 0, 0, 19],
+    [0, 0, 0, 4, 1, 7, 12, 47], [0, 0, 1, 1, 3, 3, 6, 37], [0, 1, 6, 14, 19, 20, 24, 51],
+    [0, 0, 0, 0, 0, 0, 0, 48], [0, 0, 0, 0, 0, 9, 9, 40], [0, 11, 21, 21, 21, 22, 22, 36],
+    [18, 23, 31, 31, 31, 31, 31, 38]], float)
+SIGMA_C = [100e6, 200e6, 300e6, 400e6, 500e6, 600e6, 700e6, 800e6, 900e6, 1000e6, 1100e6, 1200e6,
+           1300e6, 1400e6, 1500e6, 1600e6]
+QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
+KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stuck_nodes_max",
+        "rebound_velocity", "max_plastic_strain", "max_temperature", "max_von_mises",
+        "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
+        "adhesion_energy_consumed")
+
+
+def _row(s):
+    out = {k: s.get(k) for k in KEEP}
+    out["energy"] = s.get("energy")
+    return out
+
+
+def run_one(sets):
+    import jsph
+    from jsph import driver
+    sim = jsph.build(jsph.load_scene("sphere", sets))
+    r = driver.run(sim, progress="log", throw=False)
+    return r
+
+
+def table3(base, velocities, gcs, use_sweep, t_end, keep_states):
+    rows, states = [], {}
+    if use_sweep:
+        import jsph
+        from jsph import sweep as sw
+        for gc in gcs:
+            flat = jsph.load_scene("sphere", base + [f"adhesion.G_c={gc}", f"run.t_end={t_end}",
+                                                     "numerics.rereference=false"])
+            res = sw.sweep(flat, {"impact.velocity": [float(v) for v in velocities]})
+            for run in res.runs:
+                rows.append({"velocity": run["impact.velocity"], "G_c": gc, **_row(run)})
+        return rows, states
+    for v in velocities:
+        for gc in gcs:
+            t0 = time.perf_counter()
+            r = run_one(base + [f"impact.velocity={v}", f"adhesion.G_c={gc}", f"run.t_end={t_end}"])
+            row = {"velocity": v, "G_c": gc, **_row(r.summary), "runtime_seconds": time.perf_counter() - t0}
+            rows.append(row)
+            print(f"v={v} G_c={gc}: stuck {100 * (row['stuck_fraction'] or 0):.1f}% sticks={row['sticks']} "
+                  f"p_max={row['max_plastic_strain']} T_max={row['max_temperature']} "
+                  f"balance={(row['energy'] or {}).get('balance_error')} error={row['error']}", flush=True)
+            if v in keep_states and gc == 0.02:
+                states[v] = r
+    return rows, states
+
+
+def fig8(base, sigmas, t_end):
+    rows = []
+    for absorbing in (False, True):
+        for sc in sigmas:
+            sets = base + ["impact.velocity=20", "material.A=148.4e9", "material.B=345.5e9",
+                           f"adhesion.sigma_c={sc}", f"run.t_end={t_end}",
+                           f"boundary.absorbing={'true' if absorbing else 'false'}",
+                           f'boundary.base="{"free" if absorbing else "fixed"}"']
+            r = run_one(sets)
+            rows.append({"sigma_c": sc, "absorbing": absorbing, **_row(r.summary),
+                         "rebound_over_impact": r.summary["rebound_velocity"] / 20.0})
+            print(f"sigma_c={sc / 1e6:.0f} MPa absorbing={absorbing}: rebound/impact "
+                  f"{rows[-1]['rebound_over_impact']:.3f} error={r.summary['error']}", flush=True)
+    return rows
+
+
+def plots(rows3, velocities, gcs, rows8, states, suffix):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    paths = []
+    if rows3:
+        ours = np.full((len(velocities), len(gcs)), np.nan)
+        for r in rows3:
+            i, j = velocities.index(int(r["velocity"])), gcs.index(r["G_c"])
+            ours[i, j] = 100.0 * (r["stuck_fraction"] or 0.0)
+        paper = PAPER_TABLE3[[VELOCITIES.index(v) for v in velocities]][:, [GC.index(g) for g in gcs]]
+        fig, ax = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+        for a, data, title in ((ax[0], ours, "jsph"), (ax[1], paper, "Profizi et al. 2016, Table 3")):
+            im = a.imshow(data, origin="lower", cmap="viridis", vmin=0, vmax=60, aspect="auto")
+            a.set_xticks(range(len(gcs)), [f"{g:g}" for g in gcs], rotation=45)
+            a.set_yticks(range(len(velocities)), [str(v) for v in velocities])
+            a.set_xlabel("G_c [J/m²]"); a.set_ylabel("impact velocity [m/s]"); a.set_title(title)
+            for i in range(data.shape[0]):
+                for j in range(data.shape[1]):
+                    if np.isfinite(data[i, j]):
+                        a.text(j, i, f"{data[i, j]:.0f}", ha="center", va="center",
+                               color="w" if data[i, j] < 30 else "k", fontsize=8)
+        fig.colorbar(im, ax=ax, label="% impactor nodes stuck at the end")
+        p = RESULTS / f"paper_sphere_table3{suffix}.png"
+        fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
+    if rows8:
+        fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+        for absorbing, lab in ((False, "built-in base"), (True, "absorbing boundaries")):
+            rr = [r for r in rows8 if r["absorbing"] == absorbing]
+            ax.plot([r["sigma_c"] / 1e6 for r in rr], [r["rebound_over_impact"] for r in rr], "o-", label=lab)
+        ax.axhline(0.3, color="k", ls=":", label="paper plateau (≈30 %)")
+        ax.set_xlabel("σ_c [MPa]"); ax.set_ylabel("rebound / impact velocity"); ax.legend()
+        ax.set_title("Fig. 8: elastic 20 m/s, G_c = 0.02 J/m²")
+        p = RESULTS / f"paper_sphere_fig8{suffix}.png"
+        fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
+    if states:
+        from jsph import plasticity
+        vs = sorted(states)
+        fig, ax = plt.subplots(3, len(vs), figsize=(4 * len(vs), 9), constrained_layout=True, squeeze=False)
+        for j, v in enumerate(vs):
+            r = states[v]
+            x = np.asarray(r.state.x) * 1e6
+            sub = r.state.terms["sph"]
+            fields = {"plastic strain p": np.asarray(sub["p"]),
+                      "von Mises [MPa]": np.asarray(plasticity.von_mises(plasticity._dev(sub["sigma"]))) / 1e6,
+                      "temperature [K]": np.asarray(sub["T"])}
+            sl = np.abs(x[:, 1]) < r.sim.model.spacing * 1e6
+            for i, (name, f) in enumerate(fields.items()):
+                sc = ax[i, j].scatter(x[sl, 0], x[sl, 2], c=f[sl], s=6, cmap="jet")
+                ax[i, j].set_aspect("equal"); ax[i, j].set_title(f"{v} m/s: {name}, max {f.max():.3g}")
+                fig.colorbar(sc, ax=ax[i, j], shrink=0.8)
+        p = RESULTS / f"paper_sphere_shapes{suffix}.png"
+        fig.savefig(p, dpi=110); plt.close(fig); paths.append(str(p))
+    return paths
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="5 µm spacing, 40x40x20 µm block")
+    ap.add_argument("--only", choices=("table3", "fig8", "shapes"), nargs="*", default=None)
+    ap.add_argument("--velocities", type=int, nargs="*", default=VELOCITIES)
+    ap.add_argument("--gc", type=float, nargs="*", default=GC)
+    ap.add_argument("--sigma-c", type=float, nargs="*", default=SIGMA_C)
+    ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (no re-reference)")
+    ap.add_argument("--t-end", type=float, default=3.5e-7)
+    ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
+    a = ap.parse_args(argv)
+    only = set(a.only or ("table3", "fig8", "shapes"))
+    base = QUICK if a.quick else []
+    suffix = "_quick" if a.quick else ""
+    t0 = time.perf_counter()
+    rows3, states, rows8 = [], {}, []
+    if "table3" in only or "shapes" in only:
+        vel = a.velocities if "table3" in only else [300, 600, 700]
+        gcs = a.gc if "table3" in only else [0.02]
+        rows3, states = table3(base, vel, gcs, a.sweep, a.t_end,
+                               keep_states=(300, 600, 700) if "shapes" in only else ())
+    t3 = time.perf_counter() - t0
+    if "fig8" in only:
+        rows8 = fig8(base, a.sigma_c, a.fig8_t_end)
+    wall = time.perf_counter() - t0
+    agree = None
+    if "table3" in only and rows3:
+        pairs = [(r["sticks"], PAPER_TABLE3[VELOCITIES.index(int(r["velocity"])), GC.index(r["G_c"])] > 1)
+                 for r in rows3 if r["G_c"] in GC and int(r["velocity"]) in VELOCITIES]
+        agree = {"cells": len(pairs), "same_stick_or_bounce": int(sum(bool(a_) == b for a_, b in pairs))}
+    paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
+    out = write(f"paper_sphere{suffix}.json", {
+        "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
+        "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
+        "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
+        "agreement_with_paper": agree, "figures": paths})
+    print(out, paths)
+
+
+if __name__ == "__main__":
+    main()

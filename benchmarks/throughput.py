@@ -1,0 +1,213 @@
+"""Throughput of the elastic TLSPH step (issue 2 benchmark, issue 7 item 3) and the measured
+stability limit of the scheme.
+
+    python benchmarks/throughput.py [--quick] [--out benchmarks/results/throughput.json]
+
+Particle sets: the sphere-on-block scene (jsph.load_scene('sphere', elastic, no contact, adhesion or
+absorbing boundary): Al sphere R 12.5 um on a 75 x 75 x 33.4 um block, HCP, h = 1.2 spacing) at
+the paper's spacing 2.5 um (~17k particles) and at two coarser spacings. For each size and
+precision: particle-steps per second and microseconds per step of `jsph.make_step` (SPH internal
+force + hourglass + viscosity, as the scene has them; `sph_only` without the last two), timed as the
+median of repeats of a compiled `fori_loop` of `steps` steps (compile time apart, from
+`.lower().compile()`), plus the host driver's guarded chunk (`driver.make_advance`, with its
+`lax.cond` and per-step observation) for the main size.
+
+Stability: the central-difference limit dt_crit = 2/omega_max of an HCP block, omega_max from a
+power iteration on the linearised force operator (forward-mode AD), for several h/spacing, against
+the limit `build.choose_dt` enforces, and a check that a run at 1.05 dt_crit blows up while one at
+0.95 dt_crit does not.
+
+Timings on a shared machine are unreliable: the JSON records the load average before and after.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import _common  # noqa: E402
+
+import jsph  # noqa: E402
+from jsph import geometry  # noqa: E402
+from jsph.build import choose_dt  # noqa: E402
+from jsph.driver import make_advance  # noqa: E402
+from jsph.model import build_model  # noqa: E402
+from jsph.scene import validate  # noqa: E402
+from jsph.step import force_terms, initial_state, make_step, masses, rollout  # noqa: E402
+
+OFF = ["material.plastic=false", "contact.enabled=false", "adhesion.enabled=false",
+       "boundary.absorbing=false"]
+
+# Measured by hand in the same process (old kernels monkeypatched back in), float32, the 17,007-
+# particle set, shared machine (load average ~7-9 on 2 cores), 2026-12-13: the numbers give the
+# ratio, not the absolute speed of an idle machine.
+HISTORY = [
+    {"change": "baseline a7a884a: (n, K, d, d) gathers + einsum", "ms_per_step": 360.5,
+     "particle_steps_per_second": 4.72e4},
+    {"change": "slot loops (lax.fori_loop over K), precomputed slot-major pair arrays, self-index "
+               "padding, component-wise arithmetic", "ms_per_step": 213.3,
+     "particle_steps_per_second": 7.97e4},
+]
+
+
+def _time(fn, args, repeats):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    out = compiled(*args)
+    jax.block_until_ready(out)
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = compiled(*args)
+        jax.block_until_ready(out)
+        ts.append(time.perf_counter() - t)
+    return compile_s, float(np.median(ts)), ts
+
+
+def bench_step(spacing, precision, steps, repeats, extra=()):
+    flat = jsph.load_scene("sphere", OFF + [f"discretization.spacing={spacing!r}",
+                                            f'numerics.precision="{precision}"', *extra])
+    t0 = time.perf_counter()
+    sim = jsph.build(flat)
+    build_s = time.perf_counter() - t0
+    model = sim.model
+    step = make_step(model)
+
+    def many(p, s):
+        return jax.lax.fori_loop(0, steps, lambda i, s: step(p, s), s)
+    state = sim.init(sim.params)
+    compile_s, med, ts = _time(many, (sim.params, state), repeats)
+    per = med / steps
+    return sim, {"spacing": spacing, "precision": precision, "particles": model.n,
+                 "neighbor_capacity": model.capacity, "terms": list(model.terms),
+                 "build_seconds": build_s, "compile_seconds": compile_s, "steps_per_repeat": steps,
+                 "repeats": repeats, "us_per_step": per * 1e6,
+                 "particle_steps_per_second": model.n / per,
+                 "repeat_seconds": ts}
+
+
+def bench_driver(sim, chunk, repeats):
+    """The host driver's compiled chunk: guarded steps (lax.cond) + per-step observation."""
+    advance = make_advance(sim, chunk, 1)
+    state = sim.init(sim.params)
+    n_end = jnp.asarray(10**9, jnp.int32)
+    compile_s, med, _ = _time(advance, (sim.model, sim.params, state, n_end), repeats)
+    return {"chunk": chunk, "compile_seconds": compile_s, "us_per_step": med / chunk * 1e6,
+            "particle_steps_per_second": sim.model.n * chunk / med}
+
+
+def omega_max(model, params, iters=200):
+    st = initial_state(model, params, jnp.zeros_like(model.X))
+    m = masses(model, params)[:, None]
+    terms = [(k, f) for k, f in force_terms(model) if k != "viscosity"]
+
+    def force(u):
+        s = st.replace(x=model.X + u)
+        total = 0.0
+        for _, term in terms:
+            f, s = term(model, params, s, jnp.zeros_like(u), m[:, 0])
+            total = total + f
+        return total
+    op = jax.jit(lambda v: -jax.jvp(force, (jnp.zeros_like(v),), (v,))[1] / m)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=model.X.shape))
+    lam = 0.0
+    for _ in range(iters):
+        w = op(v)
+        lam = float(jnp.vdot(v, w) / jnp.vdot(v, v))
+        v = w / jnp.linalg.norm(w)
+    return math.sqrt(lam)
+
+
+def stability(h_factors, quick):
+    E, nu, rho, s = 70e9, 0.3, 2700.0, 1e-3
+    c_l = math.sqrt(E * (1 - nu) / ((1 + nu) * (1 - 2 * nu)) / rho)
+    out = []
+    for lattice, dim in [("hcp", 3), ("sc", 3), ("hcp", 2)]:
+        for hf in h_factors:
+            if quick and (lattice, dim) != ("hcp", 3):
+                continue
+            size = (10e-3, 9e-3, 8e-3)[:dim]
+            ps = geometry.box(size, s, lattice)
+            terms = ("sph", "hourglass")
+            model = build_model(ps, hf * s, terms, dtype=jnp.float64)
+            params = {k: jnp.asarray(v, jnp.float64) for k, v in {
+                "material.E": E, "material.nu": nu, "material.rho": rho, "run.dt": 1.0,
+                "numerics.hourglass": 0.1}.items()}
+            dt_crit = 2.0 / omega_max(model, params)
+            _, limit = choose_dt(validate({"discretization.h_factor": hf}), s, c_l)
+            row = {"lattice": lattice, "dim": dim, "h_factor": hf, "particles": ps.n,
+                   "neighbor_capacity": model.capacity,
+                   "dt_crit_over_spacing_by_cL": dt_crit * c_l / s,
+                   "choose_dt_limit_over_spacing_by_cL": limit * c_l / s,
+                   "old_limit_over_spacing_by_cL": 1.0}
+            if lattice == "hcp" and dim == 3:
+                v0 = jnp.asarray(np.random.default_rng(1).normal(size=ps.x.shape) * 1e-3)
+                step = make_step(model)
+                ke0 = float(jnp.sum(masses(model, params)[:, None] * v0**2))
+                for k in (0.95, 1.05):
+                    p = {**params, "run.dt": jnp.asarray(k * dt_crit)}
+                    end, _ = jax.jit(lambda p, st: rollout(step, p, st, 400))(
+                        p, initial_state(model, p, v0))
+                    ke = float(jnp.sum(masses(model, p)[:, None] * end.v**2))
+                    row[f"kinetic_ratio_after_400_steps_at_{k}_dt_crit"] = ke / ke0
+            out.append(row)
+            print(f"stability {lattice} {dim}D h={hf}: dt_crit = {row['dt_crit_over_spacing_by_cL']:.3f}"
+                  f" s/c_L, choose_dt limit {row['choose_dt_limit_over_spacing_by_cL']:.3f}", flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer sizes and repeats (smoke test)")
+    ap.add_argument("--out", default=str(_common.RESULTS / "throughput.json"))
+    ap.add_argument("--no-stability", action="store_true")
+    a = ap.parse_args(argv)
+    load0 = os.getloadavg()
+    spacings = [5e-6, 2.5e-6] if a.quick else [5e-6, 3.5e-6, 2.5e-6]
+    steps, repeats = (2, 2) if a.quick else (5, 5)
+    results = []
+    main_sim = None
+    for precision in ("float32", "float64"):
+        for sp in spacings:
+            sim, r = bench_step(sp, precision, steps, repeats)
+            results.append(r)
+            print(f"{precision} {r['particles']:6d} particles (K {r['neighbor_capacity']}): "
+                  f"{r['us_per_step']:10.0f} us/step  {r['particle_steps_per_second']:.3g} "
+                  f"particle-steps/s  (compile {r['compile_seconds']:.1f} s)", flush=True)
+            if sp == 2.5e-6 and precision == "float32":
+                main_sim = sim
+    extra = {}
+    _, r = bench_step(2.5e-6, "float32", steps, repeats,
+                      ["numerics.hourglass=0.0", "numerics.visc_alpha=0.0", "numerics.visc_beta=0.0"])
+    extra["sph_only_float32"] = r
+    print(f"sph only float32: {r['us_per_step']:.0f} us/step {r['particle_steps_per_second']:.3g}")
+    extra["driver_float32"] = bench_driver(main_sim, 5 if a.quick else 20, repeats)
+    print(f"driver chunk float32: {extra['driver_float32']['us_per_step']:.0f} us/step")
+    stab = [] if a.no_stability else stability([0.8, 1.0, 1.2] if a.quick else
+                                                 [0.7, 0.8, 0.9, 1.0, 1.2, 1.5, 2.0], a.quick)
+    payload = {"benchmark": "elastic TLSPH step, sphere-on-block particle set", "results": results,
+               **extra, "stability": stab, "history": HISTORY,
+               "bar_particle_steps_per_second": 2e7,
+               "load_average_before": load0, "load_average_after": os.getloadavg(),
+               "note": "shared 2-core machine: other jobs were running (see load averages)"}
+    out = pathlib.Path(a.out)
+    if out.resolve().parent == _common.RESULTS.resolve():
+        path = _common.write(out.name, payload)
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(__import__("json").dumps({"machine": _common.machine(), **payload}, indent=2))
+        path = out
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""CLI commands for many runs at once: `jsph sweep`, `jsph grad`, `jsph calibrate`.
+
+    jsph sweep SCENE --vary impact.velocity=100:1000:100 [--vary adhesion.G_c=0.002,0.01]
+               [--set K=V ...] [--batch B] [--devices N] [--summary sweep.json]
+    jsph grad SCENE --wrt adhesion.G_c --of rebound_velocity [--mode forward|reverse] [--set ...]
+    jsph calibrate SCENE --window 400:700 --velocities 200:900:100 --param adhesion.G_c
+               [--param adhesion.sigma_c] [--iterations N] [--lr 0.1] [--summary calib.json]
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from . import scene as scene_mod
+
+
+def add_parsers(sub):
+    s = sub.add_parser("sweep", help="run a Cartesian product of parameter values as one vmapped program")
+    s.add_argument("scene")
+    s.add_argument("--vary", action="append", default=[], metavar="KEY=START:STOP:STEP|A,B,C",
+                   required=True)
+    s.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--batch", type=int, default=None, help="members per compiled batch (memory)")
+    s.add_argument("--devices", type=int, default=None, help="shard members over N devices (default: all)")
+    s.add_argument("--summary", metavar="PATH.json")
+    s.add_argument("--quiet", action="store_true")
+
+    g = sub.add_parser("grad", help="derivative of a run outcome: AD against central finite differences")
+    g.add_argument("scene")
+    g.add_argument("--wrt", required=True, help="a differentiable parameter, e.g. adhesion.G_c")
+    g.add_argument("--of", required=True, help="a scalar outcome, e.g. rebound_velocity")
+    g.add_argument("--mode", choices=("forward", "reverse"), default="forward")
+    g.add_argument("--fd-step", type=float, default=1e-4, help="relative finite-difference step")
+    g.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    g.add_argument("--summary", metavar="PATH.json")
+
+    c = sub.add_parser("calibrate", help="fit adhesion parameters to a sticking window by gradients")
+    c.add_argument("scene")
+    c.add_argument("--window", required=True, metavar="LO:HI", help="velocities [m/s] that stick")
+    c.add_argument("--velocities", required=True, metavar="START:STOP:STEP|A,B,C")
+    c.add_argument("--param", action="append", default=[], metavar="KEY")
+    c.add_argument("--iterations", type=int, default=20)
+    c.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on log-parameters")
+    c.add_argument("--width", type=float, default=0.005, help="softness of the 1 %% sticking rule")
+    c.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    c.add_argument("--summary", metavar="PATH.json")
+    c.add_argument("--quiet", action="store_true")
+
+
+def _write(path, obj):
+    from .cli import write_atomic
+    text = json.dumps(obj, indent=2, default=float)
+    if path:
+        write_atomic(path, text)
+    return text
+
+
+def cmd_sweep(args):
+    from .sweep import parse_vary, sweep
+    flat = scene_mod.load(args.scene, args.sets)
+    vary = dict(parse_vary(v) for v in args.vary)
+    res = sweep(flat, vary, batch=args.batch, devices=args.devices,
+                progress=not args.quiet and sys.stderr.isatty())
+    print(_write(args.summary, res.to_json()))
+    return 0
+
+
+def cmd_grad(args):
+    from .build import build
+    from .gradients import check
+    flat = scene_mod.load(args.scene, args.sets)
+    out = check(build(flat), args.of, args.wrt, mode=args.mode, rel_step=args.fd_step)
+    print(_write(args.summary, out))
+    return 0
+
+
+def cmd_calibrate(args):
+    from .calibrate import calibrate
+    from .sweep import parse_vary
+    flat = scene_mod.load(args.scene, args.sets)
+    try:
+        lo, hi = (float(x) for x in args.window.split(":"))
+    except ValueError:
+        raise scene_mod.SceneError(f"--window {args.window!r}: expected LO:HI in m/s") from None
+    _, vels = parse_vary(f"impact.velocity={args.velocities}")
+    out = calibrate(flat, vels, window=(lo, hi), fit=args.param or ["adhesion.G_c"],
+                    iterations=args.iterations, learning_rate=args.lr, width=args.width,
+                    log=None if args.quiet else (lambda m: print(m, file=sys.stderr)))
+    print(_write(args.summary, out))
+    return 0
+
+
+COMMANDS = {"sweep": cmd_sweep, "grad": cmd_grad, "calibrate": cmd_calibrate}

@@ -1,0 +1,606 @@
+"""Contact and adhesion between bodies: pinballs, a Verlet candidate list, Lagrange-multiplier
+impulses and cohesive links (Profizi, Combescure & Ogawa 2016, §2.3–2.5, Eqs. (10)–(13);
+pinballs after Belytschko & Neal 1991, doi:10.1002/nme.1620310305).
+
+Pinballs (§2.4)
+    Every surface particle i carries a sphere of radius R_i. Automatic rule (contact.pinball_factor
+    = 0): R_i = half the distance from i to its nearest particle of the same body, which is s/2 on
+    a lattice of nearest-neighbour spacing s, so the pinballs of neighbouring surface particles
+    touch. Covering argument: a pinball of radius r can slip between surface pinballs of radius R
+    only through an opening whose circumradius c exceeds R + r. The widest openings of an SC or HCP
+    surface are square facets, c = s/sqrt(2) = 0.71 s, and triangular facets have c = s/sqrt(3);
+    with R = r = s/2, R + r = s > 0.71 s, so no pinball of another body (with the same or a coarser
+    spacing) can pass through the surface: it has no holes. `contact.pinball_factor` = f > 0
+    overrides the rule with R = f * s.
+
+Candidates (§2.4)
+    Pairs (i, j) of surface particles of different bodies, stored once, in the row of the lower
+    surface index: a fixed-capacity (n_s, Kc) list (sentinel n_s) of all pairs closer than the
+    cutoff r_c = 2 R_max + skin. It is rebuilt inside the jitted step when any surface particle
+    has moved, at the start or at the predicted end of the step, more than skin/2 since the last
+    build (so no pair that is not listed can reach contact: its distance stays above r_c - skin),
+    and at least every `contact.rebuild_every` steps. The build bins the particles into cells of
+    side r_c keyed by their integer cell coordinates, sorts the keys (O(n_s log n_s)) and scans the
+    3^d neighbouring cells with `searchsorted` (O(n_s 3^d C) distance tests, C = cell capacity):
+    never O(n_s^2). Cell coordinates are clipped to a grid of G cells per axis; clipping keeps
+    neighbouring particles in neighbouring cells, so it can only crowd a cell (overflow, reported),
+    never lose a pair. A row or a cell over capacity sets ERR_CONTACT_OVERFLOW and records the
+    capacity needed (`describe_error` names it).
+
+Contact (§2.3, Eq. (10))
+    On the mid-step velocity v^{n+1/2}, before the drift, each pair gets a normal impulse P along
+    n = (x_i - x_j)/|x_i - x_j| (equal and opposite on i and j, so momentum is exact) such that the
+    predicted end-of-step gap g0 + dt * u >= 0, g0 = |x_i - x_j| - R_i - R_j, u = n.(v_i - v_j)
+    (the relative normal velocity, opening positive). Since |a + b| >= n.(a + b), the true
+    end-of-step gap is at least this linear prediction. The impulses are found by a projected
+    Jacobi iteration with mass splitting (each particle's inverse mass multiplied by its number
+    of engaged constraints, Tonge, Benevolenski & Voroshilov 2012, doi:10.1145/2185520.2185601,
+    which makes Jacobi converge), each sweep re-solving every pair exactly with its own impulse
+    removed, until the relative residual max|dP| w / v_ref (v_ref = max |v|) falls below
+    `contact.tolerance` or after `contact.iterations` sweeps. The default `lax.while_loop` stops
+    at the tolerance (forward-mode AD works through it); `contact.fixed_iterations = true` runs
+    a static trip count with the converged sweeps frozen, which reverse-mode AD needs. The
+    residual and sweep count are in the diagnostics; a residual above 1e-2, or a pair left out
+    of the solve that would interpenetrate, sets ERR_CONTACT_SOLVE. Only the engaged pairs
+    (closer than R_i + R_j + 0.25 (R_i + R_j), or linked) enter the iterations, compacted into a
+    fixed-capacity list (`contact.active_capacity`, overflow -> ERR_CONTACT_OVERFLOW), so a sweep
+    costs O(engaged pairs). Holding the gap at zero is perfectly inelastic for point masses: the
+    elastic rebound of SPH bodies comes from their elasticity.
+
+Cohesive links (§2.5, Eqs. (11)–(13))
+    A pair whose contact impulse is active forms a link of surface S = pi/2 (R_i^2 + R_j^2),
+    Eq. (11), and energy G_c S. While active the link bounds the pair's opening velocity from
+    above: u <= 0 (no opening over the step), with a pulling multiplier q in [0, sigma_c S dt]
+    (Griffith / JKR-like for sigma_c = inf, Dugdale plateau otherwise, Eq. (12): gap_c =
+    G_c/sigma_c). One multiplier per pair carries both constraints: P in [-cap, inf) with the
+    band -g0/dt <= u <= 0. The link's energy consumption, Eq. (13), is evaluated as the exact work
+    of its impulse, dW = q (u_a + u_post)/2 = q (u_post + q w/2), with u_a = u_post + q w the
+    opening velocity the link cancels (w = 1/m_i + 1/m_j): the trapezoidal rule of Eq. (13) taken
+    in the velocity across the impulse instead of across the time step (the same as Eq. (13) to
+    O(dt), equal to it on the first step of a link, and exactly the kinetic energy the link
+    removes, so the energy balance closes to round-off). The link breaks when W >= G_c S; at the
+    breaking step only the part q' of the multiplier that consumes exactly what is left is
+    applied, q' = (u_a - sqrt(u_a^2 - 2 w (G_c S - W)))/w, so energy is conserved to the step and
+    the outcome is continuous in G_c. (`adhesion.relaxation`, issue 5, will smooth exactly this
+    switch and the link creation test; its zero limit must be this hard model.)
+
+    Links are keyed by the particle pair, not by a candidate slot: a table (n_s, Kl) per surface
+    particle (the lower index of the pair) of partner, active/broken flags, consumed work W and
+    last multiplier Lambda [N], which no rebuild of the candidate list touches. A full table sets
+    ERR_LINK_OVERFLOW.
+
+    Re-contact of a broken pair (the paper is silent): the pair keeps full frictionless contact
+    but never links again. Its cohesive energy G_c S was spent creating the two free surfaces;
+    healing would let every rebound of a vibrating interface draw a fresh G_c S, so the energy an
+    interface can absorb would grow with the number of touches (dt- and resolution-dependent)
+    instead of being the material's G_c per unit area. Tested in tests/test_contact.py.
+
+Energy bookkeeping: state.work["contact"] accumulates the work of all impulses J in the
+leapfrog energy identity, J.(v^{n+1/2} + v^{n-1/2})/2 (exact kinetic-energy change for free
+particles; zero for a particle held at rest against a steady force), so
+`diagnostics.total_energy` closes. The adhesion energy consumed (sum of W, the paper's measure)
+is reported separately: for a link held shut under a steady load, Eq. (13) consumes energy at a
+rate O(dt) (the multiplier cancels the opening the kicks predict every step) that the leapfrog
+identity does not see as lost; this is the paper's model and vanishes as dt -> 0.
+
+Complexity per step: O(n_s) for the skin test, O(n_s (Kc + Kl)) for the pair geometry, O(engaged)
+per solver sweep, and at a rebuild O(n_s log n_s + n_s 3^d C).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .model import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, Model, State
+
+# A cell grid of at most GRID cells per axis keeps the flat cell key below 2^30 (int32).
+GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
+# A constraint counts in the mass splitting when its pair is this close to touching (in units of
+# R_i + R_j) or is linked: the pairs that can take an impulse during the step.
+ENGAGE = 0.25
+# A final relative residual above this means the iterations failed, not merely stopped early.
+SOLVE_FAIL = 1e-2
+
+
+# ---------------------------------------------------------------------------------------------
+# Host side: pinballs, capacities, static options
+# ---------------------------------------------------------------------------------------------
+def touching_distance(flat: dict, spacing: float) -> float:
+    """Centre distance at which two lattice pinballs touch (used by builders to place bodies)."""
+    f = flat.get("contact.pinball_factor", 0.0)
+    return 2.0 * f * spacing if f > 0 else spacing
+
+
+def pinball_radii(ps, flat: dict) -> np.ndarray:
+    """(n,) pinball radius [m] of every particle by the rule in the module docstring."""
+    s = ps.spacing
+    f = flat.get("contact.pinball_factor", 0.0)
+    if f > 0:
+        return np.full(ps.n, f * s)
+    from .neighbors import pairs_within
+    i, j = pairs_within(ps.x, 1.5 * s)
+    same = ps.body[i] == ps.body[j]
+    i, j = i[same], j[same]
+    d = np.linalg.norm(ps.x[i] - ps.x[j], axis=1)
+    nearest = np.full(ps.n, s)             # isolated particles fall back to the lattice spacing
+    np.minimum.at(nearest, i, d)
+    return 0.5 * nearest
+
+
+def _ceil4(k: float) -> int:
+    return max(4, int(math.ceil(k / 4.0)) * 4)
+
+
+def _setup(ps, flat: dict, radius=None):
+    surf = np.nonzero(ps.surface)[0].astype(np.int32)
+    R = pinball_radii(ps, flat)[surf] if radius is None else np.broadcast_to(
+        np.asarray(radius, np.float64), surf.shape).copy()
+    skin = flat.get("contact.skin", 0.5) * ps.spacing
+    rc = 2.0 * float(R.max()) + skin
+    return surf, R, skin, rc
+
+
+def static_arrays(ps, flat: dict, radius=None, initial_links=()) -> dict:
+    """Per-surface-particle static arrays for model.extra.
+
+    contact_surf (n_s,) int32 particle index of each surface particle (ascending);
+    contact_radius (n_s,) pinball radius [m]; contact_body (n_s,) int32;
+    contact_links0 (k, 2) int32 pairs of *particle* indices linked at t = 0 (point-mass scenes)."""
+    surf, R, _, _ = _setup(ps, flat, radius)
+    dtype = jnp.result_type(float)
+    links0 = np.asarray(initial_links, np.int32).reshape(-1, 2)
+    return {"contact_surf": jnp.asarray(surf), "contact_radius": jnp.asarray(R, dtype),
+            "contact_body": jnp.asarray(ps.body[surf], jnp.int32),
+            "contact_links0": links0}
+
+
+def static_options(ps, flat: dict, radius=None) -> dict:
+    """Static settings (hashed into the compiled step): cutoff, skin, capacities, solver."""
+    from .neighbors import pairs_within
+    surf, R, skin, rc = _setup(ps, flat, radius)
+    xs, bs = ps.x[surf], ps.body[surf]
+    dim = ps.dim
+    # Candidate capacity: a surface pressed against another of the same spacing shows about as
+    # many of its particles within r_c as a particle sees of its own surface; margin 1.5.
+    i, j = pairs_within(xs, rc)
+    same = bs[i] == bs[j]
+    own = np.bincount(i[same], minlength=len(xs)) if len(xs) else np.zeros(0, int)
+    need = int(own.max()) if len(own) else 0
+    kc = flat.get("contact.capacity", 0) or _ceil4(1.5 * need + 4)
+    # Cell capacity: two bodies can share a cell; the busiest cell of one body over two grid
+    # offsets, doubled, with margin.
+    occ = 1
+    for shift in (0.0, 0.5):
+        for b in np.unique(bs):
+            c = np.floor((xs[bs == b] - xs.min(0)) / rc + shift).astype(np.int64)
+            _, cnt = np.unique(c, axis=0, return_counts=True)
+            occ = max(occ, int(cnt.max()))
+    cc = flat.get("contact.cell_capacity", 0) or _ceil4(2.5 * occ)
+    kl = flat.get("adhesion.capacity", 0) or kc
+    return {"contact.cutoff": float(rc), "contact.skin": float(skin),
+            "contact.capacity": int(kc), "contact.cell_capacity": int(cc),
+            "adhesion.capacity": int(kl),
+            "contact.rebuild_every": int(flat.get("contact.rebuild_every", 100)),
+            "contact.iterations": int(flat.get("contact.iterations", 100)),
+            "contact.fixed_iterations": bool(flat.get("contact.fixed_iterations", False)),
+            "contact.active_capacity": int(flat.get("contact.active_capacity", 0)
+                                           or min(len(surf) * (kc + kl), _ceil4(2 * len(surf) + 16))),
+            "contact.tolerance": float(flat.get("contact.tolerance", 1e-6)),
+            "contact.n_surface": int(len(surf))}
+
+
+# ---------------------------------------------------------------------------------------------
+# Candidate list (traced)
+# ---------------------------------------------------------------------------------------------
+def build_candidates(model: Model, xs):
+    """Candidate pairs of surface particles of different bodies closer than r_c.
+
+    xs: (n_s, d) surface positions [m]. Returns (cand (n_s, Kc) int32 partner surface index with
+    sentinel n_s, in the row of the lower index; need_rows () int32 longest row; need_cells ()
+    int32 busiest cell). Integer work only: no gradient flows through it."""
+    xs = jax.lax.stop_gradient(xs)
+    ns, d = xs.shape
+    rc = model.option("contact.cutoff")
+    cc = model.option("contact.cell_capacity")
+    kc = model.option("contact.capacity")
+    G = GRID[d]
+    body = model.extra["contact_body"]
+    lo = jnp.min(xs, axis=0) - rc
+    c = jnp.clip(jnp.floor((xs - lo) / rc), 0, G - 1).astype(jnp.int32)
+    strides = jnp.asarray([G**k for k in range(d)], jnp.int32)
+    key = c @ strides
+    order = jnp.argsort(key)
+    skey = key[order]
+    offs = jnp.asarray(list(itertools.product((-1, 0, 1), repeat=d)), jnp.int32)   # (3^d, d)
+    nc = c[:, None, :] + offs[None]                                                  # (ns, 3^d, d)
+    inside = jnp.all((nc >= 0) & (nc < G), axis=-1)
+    nkey = jnp.where(inside, nc @ strides, -1)
+    start = jnp.searchsorted(skey, nkey, side="left")
+    stop = jnp.searchsorted(skey, nkey, side="right")
+    cnt = jnp.where(inside, stop - start, 0)
+    t = jnp.arange(cc)
+    ok = t[None, None, :] < cnt[..., None]                                          # (ns, 3^d, C)
+    j = order[jnp.clip(start[..., None] + t, 0, ns - 1)]
+    j = jnp.where(ok, j, ns).reshape(ns, -1)
+    ok = ok.reshape(ns, -1)
+    i = jnp.arange(ns)[:, None]
+    xp = jnp.concatenate([xs, jnp.zeros((1, d), xs.dtype)])
+    bp = jnp.concatenate([body, jnp.full((1,), -1, body.dtype)])
+    r2 = jnp.sum((xs[:, None, :] - xp[j]) ** 2, axis=-1)
+    valid = ok & (j > i) & (bp[j] != body[:, None]) & (r2 < rc * rc)
+    rank = jnp.cumsum(valid, axis=1) - 1
+    slot = jnp.where(valid & (rank < kc), rank, kc)
+    cand = jnp.full((ns, kc + 1), ns, jnp.int32).at[i, slot].set(j.astype(jnp.int32))[:, :kc]
+    return cand, jnp.max(jnp.sum(valid, axis=1)).astype(jnp.int32), jnp.max(cnt).astype(jnp.int32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sub-state
+# ---------------------------------------------------------------------------------------------
+def initial_substate(model: Model, params) -> dict:
+    """Candidate list at the reference positions, empty link table (or the scene's t = 0 links).
+
+    Shapes: cand (n_s, Kc) int32; x_build (n_s, d) [m]; link_j (n_s, Kl) int32 (sentinel n_s);
+    link_active, link_broken (n_s, Kl) bool; link_W [J], link_lam [N], link_E [J] (n_s, Kl)."""
+    surf = model.extra["contact_surf"]
+    ns = int(surf.shape[0])
+    kl = model.option("adhesion.capacity")
+    dtype = model.X.dtype
+    xs = model.X[surf]
+    cand, need_rows, need_cells = build_candidates(model, xs)
+    link_j = np.full((ns, kl), ns, np.int32)
+    links0 = np.asarray(model.extra.get("contact_links0", np.zeros((0, 2), np.int32)))
+    if len(links0):
+        pos = {int(p): k for k, p in enumerate(np.asarray(surf))}
+        fill = np.zeros(ns, int)
+        for a, b in links0:
+            ra, rb = sorted((pos[int(a)], pos[int(b)]))
+            link_j[ra, fill[ra]] = rb
+            fill[ra] += 1
+    link_j = jnp.asarray(link_j)
+    used = link_j < ns
+    R = model.extra["contact_radius"]
+    Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
+    S = 0.5 * jnp.pi * (R[:, None] ** 2 + Rp[link_j] ** 2)                          # Eq. (11)
+    E = jnp.where(used, params.get("adhesion.G_c", 0.0) * S, 0.0).astype(dtype)
+    z = jnp.zeros((ns, kl), dtype)
+    return {"cand": cand, "x_build": xs, "build_step": jnp.zeros((), jnp.int32),
+            "rebuilds": jnp.zeros((), jnp.int32), "need_rows": need_rows, "need_cells": need_cells,
+            "need_links": jnp.sum(used, axis=1).max().astype(jnp.int32),
+            "need_active": jnp.zeros((), jnp.int32),
+            "link_j": link_j, "link_active": used, "link_broken": jnp.zeros((ns, kl), bool),
+            "link_W": z, "link_lam": z, "link_E": E,
+            "residual": jnp.zeros((), dtype), "iterations": jnp.zeros((), jnp.int32),
+            "n_contacts": jnp.zeros((), jnp.int32),
+            "min_gap": jnp.full((), jnp.inf, dtype), "mean_gap": jnp.zeros((), dtype)}
+
+
+def initial_work(model: Model) -> dict:
+    return {"contact": jnp.zeros((), model.X.dtype)}
+
+
+# ---------------------------------------------------------------------------------------------
+# The contact stage
+# ---------------------------------------------------------------------------------------------
+def _maybe_rebuild(model: Model, sub: dict, xs, xs_pred, step):
+    skin = model.option("contact.skin")
+    every = model.option("contact.rebuild_every")
+    disp2 = jnp.maximum(jnp.sum((xs - sub["x_build"]) ** 2, axis=1),
+                        jnp.sum((xs_pred - sub["x_build"]) ** 2, axis=1))
+    need = (jnp.max(disp2) > (0.5 * skin) ** 2) | (step - sub["build_step"] >= every)
+
+    def rebuild(s):
+        cand, nr, ncell = build_candidates(model, xs)
+        return {**s, "cand": cand, "x_build": jax.lax.stop_gradient(xs), "build_step": step,
+                "rebuilds": s["rebuilds"] + 1, "need_rows": nr, "need_cells": ncell}
+    return jax.lax.cond(need, rebuild, lambda s: s, sub)
+
+
+def _safe_norm(d, valid):
+    r2 = jnp.sum(d * d, axis=-1)
+    r2s = jnp.where(valid, r2, 1.0)        # double where: no NaN gradient for empty slots
+    r = jnp.sqrt(r2s)
+    return jnp.where(valid, r, 1.0)
+
+
+def contact_stage(model: Model, params, state: State, v_half, m):
+    """Correct v_half (n, d) [m/s] by the contact and link impulses of this step; update the
+    candidate list, the link table, the diagnostics and state.work["contact"]."""
+    from .step import flag_error
+    dt = params["run.dt"]
+    sub = dict(state.terms["contact"])
+    surf = model.extra["contact_surf"]
+    R = model.extra["contact_radius"]
+    ns = int(surf.shape[0])
+    n, d = model.n, model.dim
+    kc = model.option("contact.capacity")
+    kl = model.option("adhesion.capacity")
+    adhesion = model.has("adhesion")
+    dtype = v_half.dtype
+
+    xs = state.x[surf]
+    sub = _maybe_rebuild(model, sub, xs, xs + dt * v_half[surf], state.step)
+    cand, link_j = sub["cand"], sub["link_j"]
+    active, broken = sub["link_active"], sub["link_broken"]
+    used = link_j < ns
+    # A listed pair with a link entry is handled by its link slot (one multiplier per pair).
+    has_link = jnp.any((cand[:, :, None] == link_j[:, None, :]) & used[:, None, :], axis=2)
+    c_valid = (cand < ns) & ~has_link
+
+    # One constraint per slot: candidate slots first, then link slots.
+    row = jnp.broadcast_to(jnp.arange(ns)[:, None], (ns, kc + kl)).ravel()
+    part = jnp.concatenate([cand, link_j], axis=1).ravel()
+    valid = jnp.concatenate([c_valid, used], axis=1).ravel()
+    linked = jnp.concatenate([jnp.zeros_like(c_valid), active], axis=1).ravel()
+    surf_p = jnp.concatenate([surf, jnp.full((1,), n, surf.dtype)])
+    Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
+    A, B = surf[row], surf_p[part]
+    Ra, Rb = R[row], Rp[part]
+    xpad = jnp.concatenate([state.x, jnp.zeros((1, d), dtype)])
+    dvec = xpad[A] - xpad[B]
+    r = _safe_norm(dvec, valid)
+    nrm = jnp.where(valid[:, None], dvec / r[:, None], 0.0)
+    g0 = jnp.where(valid, r - (Ra + Rb), 0.0)
+    im = jnp.where(model.fixed, 0.0, 1.0 / m)
+    imp = jnp.concatenate([im, jnp.zeros(1, dtype)])
+    w_true = imp[A] + imp[B]
+    valid = valid & (w_true > 0)
+    wt_safe = jnp.where(valid, w_true, 1.0)
+
+    # Band on the relative normal velocity u (opening positive): contact u >= -g0/dt; an active
+    # link also u <= 0 (no opening), with a pull of at most cap = sigma_c S dt (Eqs. (11), (12)).
+    u_lo = -g0 / dt
+    u_hi = jnp.where(linked, jnp.maximum(u_lo, 0.0), jnp.inf)
+    S = 0.5 * jnp.pi * (Ra**2 + Rb**2)                                               # Eq. (11)
+    sigma_c = params.get("adhesion.sigma_c", jnp.inf)
+    cap = jnp.where(linked, sigma_c * S * dt, 0.0)
+
+    # Only the engaged constraints (near touching, or linked) can take an impulse this step: a
+    # pair a quarter pinball apart cannot close in one step at CFL <= 1 and impact speeds << c_L
+    # (checked below). They are compacted into a fixed-capacity list, so the iterations cost
+    # O(engaged), not O(n_s Kc).
+    engaged = valid & ((g0 < ENGAGE * (Ra + Rb)) | linked)
+    nc_all = engaged.shape[0]
+    ka = model.option("contact.active_capacity")
+    n_eng = jnp.sum(engaged).astype(jnp.int32)
+    sel = jnp.nonzero(engaged, size=ka, fill_value=nc_all)[0]
+    ok = sel < nc_all
+    selc = jnp.minimum(sel, nc_all - 1)
+    a = jnp.where(ok, A[selc], n)
+    b = jnp.where(ok, B[selc], n)
+    nrm_k = jnp.where(ok[:, None], nrm[selc], 0.0)
+    ulo_k, uhi_k, cap_k = u_lo[selc], u_hi[selc], cap[selc]
+    wt_k = jnp.where(ok, w_true[selc], 0.0)
+    cnt = (jax.ops.segment_sum(ok.astype(dtype), a, num_segments=n + 1)
+           + jax.ops.segment_sum(ok.astype(dtype), b, num_segments=n + 1))
+    cnt = jnp.maximum(cnt, 1.0)
+    w_split = cnt[a] * imp[a] + cnt[b] * imp[b]
+    ws_safe = jnp.where(ok, w_split, 1.0)
+
+    def rel_u_full(v):
+        vp = jnp.concatenate([v, jnp.zeros((1, d), dtype)])
+        return jnp.sum(nrm * (vp[A] - vp[B]), axis=-1)
+
+    def rel_u(v):
+        vp = jnp.concatenate([v, jnp.zeros((1, d), dtype)])
+        return jnp.sum(nrm_k * (vp[a] - vp[b]), axis=-1)
+
+    def apply_to(v, dP, nr, i, j):
+        f = dP[:, None] * nr
+        dv = (jax.ops.segment_sum(f, i, num_segments=n + 1)
+              - jax.ops.segment_sum(f, j, num_segments=n + 1))[:n]
+        return v + im[:, None] * dv
+
+    vref = jnp.maximum(jnp.max(jnp.abs(v_half)), jnp.finfo(dtype).tiny)
+    tol = model.option("contact.tolerance")
+    iters = model.option("contact.iterations")
+
+    def sweep(carry):
+        v, P, res, it, done = carry
+        u_base = rel_u(v) - P * w_split        # this constraint's own impulse removed
+        push = jnp.maximum(ulo_k - u_base, 0.0) / ws_safe
+        pull = jnp.minimum(jnp.maximum(u_base - uhi_k, 0.0) / ws_safe, cap_k)
+        P_new = jnp.where(ok & ~done, push - pull, P)
+        dP = P_new - P
+        r_now = jnp.max(jnp.abs(dP) * wt_k) / vref
+        v = apply_to(v, dP, nrm_k, a, b)
+        res = jnp.where(done, res, r_now)
+        it = jnp.where(done, it, it + 1)
+        return v, P_new, res, it, done | (r_now < tol)
+
+    carry = (v_half, jnp.zeros(ka, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+             jnp.zeros((), bool))
+    if model.option("contact.fixed_iterations"):
+        # A static trip count: reverse-mode differentiable; sweeps after convergence are no-ops.
+        v, Pk, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
+    else:
+        # Stop at the tolerance (forward-mode differentiable, the cheap default).
+        v, Pk, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
+    P = jnp.zeros(nc_all + 1, dtype).at[sel].set(Pk)[:nc_all]
+    # A pair left out of the solve that would still interpenetrate is a solver failure.
+    missed = valid & ~engaged & (g0 + dt * rel_u_full(v) < 0.0)
+
+    # ---- links: work of Eq. (13), breaking, creation ----
+    P2 = P.reshape(ns, kc + kl)
+    P_link = P2[:, kc:]
+    q = jnp.maximum(-P_link, 0.0) * active
+    u_post = rel_u_full(v).reshape(ns, kc + kl)[:, kc:]
+    wl = w_true.reshape(ns, kc + kl)[:, kc:]
+    wl_safe = wt_safe.reshape(ns, kc + kl)[:, kc:]
+    u_a = u_post + q * wl                    # opening velocity the link's impulse cancels
+    # Eq. (13) evaluated across the impulse: the link's impulse q = Lambda dt takes the pair's
+    # opening velocity from u_a to u_post, so its work is q (u_a + u_post)/2 = q (u_post + q w/2)
+    # (the kinetic energy it removes from the pair within the step; on a link's first step this
+    # is exactly 1/2 (Lambda^n + Lambda^{n+1}) dgap with Lambda^n = 0 and dgap = dt u_a).
+    dW = jnp.where(active, q * (u_post + 0.5 * q * wl), 0.0)
+    E_tot = sub["link_E"]
+    W_old = sub["link_W"]
+    brk = active & (W_old + dW >= E_tot)
+    left = jnp.maximum(E_tot - W_old, 0.0)
+    # Breaking step: the pull q' in [0, q] that consumes exactly what is left,
+    # q' (u_a - q' w/2) = G_c S - W, smallest root (continuous in G_c, energy exact to the step).
+    disc = u_a**2 - 2.0 * wl * left
+    disc_s = jnp.where(brk & (disc > 0), disc, 1.0)
+    q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
+    q_brk = jnp.clip(q_brk, 0.0, q)          # round-off guard: never pull more than solved
+    lam_brk = q_brk / dt
+    corr = jnp.concatenate([jnp.zeros((ns, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
+    v = apply_to(v, corr.ravel(), nrm, A, B)  # give back the part of the pull that is not paid
+    W_new = jnp.where(brk, E_tot, W_old + dW)
+    lam = jnp.where(active, q_brk / dt, sub["link_lam"])
+    active_new = active & ~brk
+    broken_new = broken | brk
+
+    n_contacts = jnp.sum((P > 0) & valid).astype(jnp.int32)
+    if adhesion:
+        # New links: candidate pairs (never linked before) whose contact impulse is active.
+        new = (P2[:, :kc] > 0) & c_valid
+        free = ~used
+        r_new = jnp.cumsum(new, axis=1) - 1
+        r_free = jnp.cumsum(free, axis=1) - 1
+        match = new[:, :, None] & free[:, None, :] & (r_new[:, :, None] == r_free[:, None, :])
+        n_new = jnp.sum(new, axis=1)
+        overflow = n_new > jnp.sum(free, axis=1)
+        put = jnp.any(match, axis=1)
+        partner = jnp.sum(jnp.where(match, cand[:, :, None], 0), axis=1)
+        link_j = jnp.where(put, partner, link_j).astype(jnp.int32)
+        S_new = 0.5 * jnp.pi * (R[:, None] ** 2 + Rp[link_j] ** 2)                   # Eq. (11)
+        E_tot = jnp.where(put, params.get("adhesion.G_c", 0.0) * S_new, E_tot)
+        W_new = jnp.where(put, 0.0, W_new)
+        lam = jnp.where(put, 0.0, lam)
+        active_new = active_new | put
+        sub["need_links"] = jnp.maximum(sub["need_links"],
+                                        jnp.max(jnp.sum(used, axis=1) + n_new).astype(jnp.int32))
+        bad_link = jnp.zeros(n, bool).at[surf].set(overflow)
+        state = flag_error(state, ERR_LINK_OVERFLOW, bad_link)
+
+    # ---- end-of-step gaps (x^{n+1} = x^n + dt v exactly), overflow and solver flags ----
+    x_end = xpad.at[:n].add(dt * v)
+    r_end = _safe_norm(x_end[A] - x_end[B], valid)
+    g_end = jnp.where(valid, r_end - (Ra + Rb), jnp.inf)
+    g_link = g_end.reshape(ns, kc + kl)[:, kc:]
+    n_act = jnp.sum(active_new)
+    mean_gap = jnp.sum(jnp.where(active_new, g_link, 0.0)) / jnp.maximum(n_act, 1)
+
+    over_rows = sub["need_rows"] > kc
+    over_cells = sub["need_cells"] > model.option("contact.cell_capacity")
+    state = flag_error(state, ERR_CONTACT_OVERFLOW,
+                       jnp.zeros(n, bool).at[surf[0]].set(over_rows | over_cells))
+    over_active = n_eng > ka
+    sub["need_active"] = jnp.maximum(sub["need_active"], n_eng)
+    state = flag_error(state, ERR_CONTACT_OVERFLOW, jnp.zeros(n, bool).at[surf[0]].set(over_active))
+    state = flag_error(state, ERR_CONTACT_SOLVE, jnp.zeros(n, bool).at[surf[0]].set(
+        (res > SOLVE_FAIL) | jnp.any(missed)))
+
+    sub.update(link_j=link_j, link_active=active_new, link_broken=broken_new, link_W=W_new,
+               link_lam=lam, link_E=E_tot, residual=res, iterations=it, n_contacts=n_contacts,
+               min_gap=jnp.min(g_end), mean_gap=mean_gap)
+    # Work of all impulses of the stage (contact + adhesion) in the leapfrog energy identity:
+    # K^{n+1/2} - K^{n-1/2} = (dt f^n + J) . (v^{n+1/2} + v^{n-1/2})/2, so an impulse J does the
+    # work J . (v^{n+1/2} + v^{n-1/2})/2 = J . (x^{n+1} - x^{n-1}) / (2 dt). With no other force
+    # this is the exact kinetic-energy change; a particle held at rest against a steady force
+    # gets zero (the impulse then only cancels what the kicks added), so total_energy closes.
+    v_prev = state.v - 0.5 * dt * state.a                                       # v^{n-1/2}
+    J = m[:, None] * (v - v_half)
+    dK = 0.5 * jnp.sum(J * (v + v_prev))
+    work = {**state.work, "contact": state.work["contact"] + dK}
+    state = state.replace(terms={**state.terms, "contact": sub}, work=work)
+    return v, state
+
+
+# ---------------------------------------------------------------------------------------------
+# Diagnostics and summary
+# ---------------------------------------------------------------------------------------------
+def stuck_mask(model: Model, sub: dict):
+    """(n_s,) bool: surface particle in at least one active link (either end of the pair)."""
+    ns = int(model.extra["contact_surf"].shape[0])
+    act = sub["link_active"]
+    as_row = jnp.any(act, axis=1)
+    as_partner = jnp.zeros(ns + 1, jnp.int32).at[sub["link_j"]].max(act.astype(jnp.int32))[:ns]
+    return as_row | (as_partner > 0)
+
+
+def observe(model: Model, params, state: State) -> dict:
+    """Per-step contact and adhesion diagnostics (scalars):
+
+    contact_residual (relative), contact_iterations, contacts (active contact impulses), links
+    (active), stuck_nodes (impactor particles in an active link), adhesion_consumed [J] (sum of W
+    over all links ever formed), adhesion_available [J] (sum of G_c S - W over active links),
+    adhesion_formed [J] (sum of G_c S over all links ever formed), mean_gap [m] (active links, at
+    the end of the step), min_gap [m] (all listed pairs; negative = interpenetration),
+    contact_rebuilds."""
+    sub = state.terms["contact"]
+    body = model.extra["contact_body"]
+    stuck = stuck_mask(model, sub) & (body == model.impactor)
+    act = sub["link_active"]
+    return {"contact_residual": sub["residual"], "contact_iterations": sub["iterations"],
+            "contacts": sub["n_contacts"], "links": jnp.sum(act).astype(jnp.int32),
+            "stuck_nodes": jnp.sum(stuck).astype(jnp.int32),
+            "adhesion_consumed": jnp.sum(sub["link_W"]),
+            "adhesion_available": jnp.sum(jnp.where(act, sub["link_E"] - sub["link_W"], 0.0)),
+            "adhesion_formed": jnp.sum(sub["link_E"]),
+            "mean_gap": sub["mean_gap"], "min_gap": sub["min_gap"],
+            "contact_rebuilds": sub["rebuilds"]}
+
+
+def summarize(sim, params, state: State, series: dict) -> dict:
+    """Sticking and energy fields (§3.3, §4.4): stuck_fraction (impactor nodes still linked at the
+    end / impactor nodes), stuck_fraction_of_max (/ the largest stuck count of the run), sticks
+    (stuck_fraction > 1 %, the paper's rule), adhesion energies [J] and the consumed fraction of
+    the energy of every link that formed, plus solver and capacity figures."""
+    model = sim.model
+    n_imp = int(np.sum(np.asarray(model.body) == model.impactor)) if model.impactor >= 0 else 0
+    stuck = np.asarray(series["stuck_nodes"])
+    s_end = float(stuck[-1]) if len(stuck) else 0.0
+    s_max = float(stuck.max()) if len(stuck) else 0.0
+    consumed = float(np.asarray(series["adhesion_consumed"])[-1])
+    formed = float(np.asarray(series["adhesion_formed"])[-1])
+    frac = s_end / n_imp if n_imp else 0.0
+    sub = state.terms["contact"]
+    return {"stuck_nodes": int(s_end), "stuck_nodes_max": int(s_max),
+            "stuck_fraction": frac, "stuck_fraction_of_max": s_end / s_max if s_max > 0 else 0.0,
+            "sticks": bool(frac > 0.01),
+            "adhesion_energy_consumed": consumed,
+            "adhesion_energy_available": float(np.asarray(series["adhesion_available"])[-1]),
+            "adhesion_energy_formed": formed,
+            "adhesion_energy_consumed_fraction": consumed / formed if formed > 0 else 0.0,
+            "links_active": int(np.asarray(series["links"])[-1]),
+            "mean_gap": float(np.asarray(series["mean_gap"])[-1]),
+            "min_gap_over_spacing": float(np.min(np.asarray(series["min_gap"]))) / model.spacing,
+            "contact_residual_max": float(np.max(np.asarray(series["contact_residual"]))),
+            "contact_iterations_max": int(np.max(np.asarray(series["contact_iterations"]))),
+            "contact_rebuilds": int(sub["rebuilds"]),
+            "contact_capacity": model.option("contact.capacity"),
+            "contact_capacity_needed": int(sub["need_rows"]),
+            "contact_active_capacity": model.option("contact.active_capacity"),
+            "contact_active_needed": int(sub["need_active"]),
+            "link_capacity": model.option("adhesion.capacity"),
+            "link_capacity_needed": int(sub["need_links"])}
+
+
+def describe_overflow(model: Model, state: State) -> str:
+    """Host message naming the capacities a contact overflow needs."""
+    sub = state.terms["contact"]
+    out = []
+    if int(state.error) & ERR_CONTACT_OVERFLOW:
+        nr, nc = int(sub["need_rows"]), int(sub["need_cells"])
+        if nr > model.option("contact.capacity"):
+            out.append(f"contact candidate list needs {nr} slots per surface particle, has "
+                       f"{model.option('contact.capacity')}: set contact.capacity >= {_ceil4(1.25 * nr)}")
+        if nc > model.option("contact.cell_capacity"):
+            out.append(f"contact cell grid needs {nc} particles per cell, has "
+                       f"{model.option('contact.cell_capacity')}: set contact.cell_capacity >= {_ceil4(1.25 * nc)}")
+        na = int(sub["need_active"])
+        if na > model.option("contact.active_capacity"):
+            out.append(f"{na} engaged contact constraints in one step, capacity "
+                       f"{model.option('contact.active_capacity')}: set contact.active_capacity >= "
+                       f"{_ceil4(1.25 * na)}")
+    if int(state.error) & ERR_LINK_OVERFLOW:
+        nl = int(sub["need_links"])
+        out.append(f"adhesion link table needs {nl} links per surface particle, has "
+                   f"{model.option('adhesion.capacity')}: set adhesion.capacity >= {_ceil4(1.25 * nl)}")
+    return "; ".join(out)

@@ -1,0 +1,183 @@
+"""Parameter sweeps as one compiled, vmapped program (optionally sharded over devices).
+
+`sweep(flat, vary)` runs the Cartesian product of the varied keys (each a differentiable Params
+leaf: impact.velocity, adhesion.G_c, adhesion.sigma_c, material constants ...). All members share
+one Model (same particles, same capacities), so the batch is a `jax.vmap` of the host driver's
+compiled chunk over (params, state, n_end):
+
+- the time step of each member is the one a single run of that member would use (run.dt = 0:
+  run.cfl * spacing / (c_L + v)), and each member stops at its own step count: the guarded step of
+  `driver.make_advance` makes members that are done (or failed) idle while the others finish;
+- capacities (contact candidates, links) are sized once, by the builder, for the member with the
+  largest impact velocity: fixed-capacity lists cannot be reallocated under vmap (jax-md issues
+  101/192). A member that still overflows reports it in its own summary (`error`), the others go on;
+- `batch` members run at a time (memory), `devices` shards each batch's member axis over a 1-D
+  `jax.sharding.Mesh` (padding the batch to a multiple of the device count by repeating its last
+  member, whose copy is dropped from the results).
+
+Results equal one-at-a-time `driver.run` calls within floating-point tolerance (tests).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .build import build, choose_dt, elastic_speeds
+from .driver import describe_error, make_advance, make_summary
+from .keys import KEYS
+from .scene import SceneError, validate
+
+
+@dataclasses.dataclass
+class SweepResult:
+    runs: list            # one dict per member: varied keys by dotted name + the run summary
+    wall_seconds: float
+    compile_seconds: float
+    batch: int
+    devices: int
+
+    def to_json(self) -> dict:
+        return {"wall_seconds": self.wall_seconds, "compile_seconds": self.compile_seconds,
+                "batch": self.batch, "devices": self.devices, "runs": self.runs}
+
+
+def parse_vary(text: str):
+    """'key=start:stop:step' (inclusive) or 'key=a,b,c' -> (key, [floats])."""
+    if "=" not in text:
+        raise SceneError(f"--vary expects KEY=START:STOP:STEP or KEY=A,B,C, got {text!r}")
+    key, spec = (s.strip() for s in text.split("=", 1))
+    try:
+        if ":" in spec:
+            a, b, c = (float(x) for x in spec.split(":"))
+            if c <= 0 or b < a:
+                raise ValueError
+            n = int(math.floor((b - a) / c + 1e-9)) + 1
+            values = [a + k * c for k in range(n)]
+        else:
+            values = [float(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise SceneError(f"--vary {text!r}: expected START:STOP:STEP with STEP > 0 and STOP >= START, "
+                         f"or a comma-separated list of numbers") from None
+    if not values:
+        raise SceneError(f"--vary {text!r}: no values")
+    return key, values
+
+
+def members(vary: dict) -> list[dict]:
+    keys = list(vary)
+    return [dict(zip(keys, combo)) for combo in itertools.product(*(vary[k] for k in keys))]
+
+
+def _check_varied(flat, vary):
+    for key, values in vary.items():
+        spec = KEYS.get(key)
+        if spec is None or not spec.param:
+            raise SceneError(f"--vary {key}: only differentiable parameters can be swept in one "
+                             f"compiled program ({', '.join(k for k, s in KEYS.items() if s.param)}); "
+                             f"run separate sweeps for static keys")
+        for v in values:
+            validate({**flat, key: v})   # range check per value
+
+
+def member_params(sim, flat, member: dict):
+    """Params of one member: the varied leaves set, and run.dt re-derived as a single run would."""
+    mflat = validate({**flat, **member})
+    p = dict(sim.params)
+    for k, v in member.items():
+        p[k] = jnp.asarray(v, sim.dtype)
+    c_l, _ = elastic_speeds(mflat)
+    if "run.dt" not in member:
+        dt, _ = choose_dt(mflat, sim.info.get("spacing", sim.model.spacing), c_l,
+                                    mflat.get("impact.velocity", 0.0)
+                                    if sim.scene.get("scene.kind", "impact") == "impact" else 0.0)
+        if sim.scene.get("run.dt", 0.0) == 0.0 or "impact.velocity" in member:
+            p["run.dt"] = jnp.asarray(dt if mflat.get("run.dt", 0.0) == 0.0 else mflat["run.dt"], sim.dtype)
+    n_steps = int(math.ceil(mflat["run.t_end"] / float(p["run.dt"]) - 1e-9)) if "run.t_end" in mflat else sim.n_steps
+    return p, n_steps
+
+
+def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | None = None,
+          progress: bool = False, chunk: int | None = None) -> SweepResult:
+    """Run every member of the Cartesian product `vary` {key: [values]} of the scene `flat`."""
+    _check_varied(flat, vary)
+    # Size the static model (capacities) for the worst member: the largest impact velocity.
+    worst = dict(flat)
+    for k, vals in vary.items():
+        worst[k] = max(vals) if k == "impact.velocity" else worst.get(k, vals[0])
+    sim = build(validate(worst))
+    mem = members(vary)
+    pars, nsteps = zip(*(member_params(sim, flat, m) for m in mem))
+    ndev = len(jax.devices()) if devices is None else int(devices)
+    if ndev < 1 or ndev > len(jax.devices()):
+        raise SceneError(f"--devices {devices}: allowed 1..{len(jax.devices())} (visible devices)")
+    batch = batch or len(mem)
+    batch = max(ndev, int(math.ceil(batch / ndev)) * ndev)
+    chunk = chunk or sim.scene.get("run.chunk", 500)
+    adv = make_advance(sim, chunk)
+    vadv = jax.jit(jax.vmap(adv, in_axes=(None, 0, 0, 0)))
+    mesh = None
+    if ndev > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        mesh = Mesh(np.array(jax.devices()[:ndev]), ("batch",))
+        shard = NamedSharding(mesh, PartitionSpec("batch"))
+    t0 = time.perf_counter()
+    runs = []
+    compile_seconds = 0.0
+    compiled = None
+    for start in range(0, len(mem), batch):
+        idx = list(range(start, min(start + batch, len(mem))))
+        pad = idx + [idx[-1]] * (batch - len(idx))
+        P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[pars[i] for i in pad])
+        n_end = jnp.asarray([nsteps[i] for i in pad], jnp.int32)
+        S = jax.vmap(sim.init)(P)
+        if mesh is not None:
+            P, S, n_end = jax.device_put((P, S, n_end), shard)
+        if compiled is None:
+            tc = time.perf_counter()
+            compiled = vadv.lower(sim.model, P, S, n_end).compile()
+            compile_seconds = time.perf_counter() - tc
+        from .diagnostics import make_observe
+        obs0 = jax.vmap(lambda p, s: make_observe(sim.model)(p, s))(P, S)
+        obs0["step"] = S.step
+        recs = [jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None], jax.device_get(obs0))]
+        tb = time.perf_counter()
+        total = int(np.sum(np.asarray(n_end)))
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=total, unit="step", desc=f"sweep {start // batch + 1}")
+        done_prev = 0
+        while True:
+            steps, err = np.asarray(S.step), np.asarray(S.error)
+            if np.all((steps >= np.asarray(n_end)) | (err != 0)):
+                break
+            S, rec = compiled(sim.model, P, S, n_end)
+            recs.append(jax.device_get(rec))
+            if bar is not None:
+                done = int(np.sum(np.asarray(S.step)))
+                bar.update(done - done_prev)
+                done_prev = done
+        if bar is not None:
+            bar.close()
+        wall_batch = time.perf_counter() - tb
+        allrec = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *recs)
+        for j, i in enumerate(idx):
+            st = jax.tree_util.tree_map(lambda a: a[j], S)
+            ser = jax.tree_util.tree_map(lambda a: np.asarray(a)[j], allrec)
+            s = np.asarray(ser["step"])
+            keep = np.concatenate([[True], s[1:] > s[:-1]])
+            ser = jax.tree_util.tree_map(lambda a: a[keep], ser)
+            p_i = jax.tree_util.tree_map(lambda a: a[j], P)
+            summ = make_summary(sim, p_i, st, ser, wall_batch / len(idx), compile_seconds,
+                                int(st.step))
+            if int(st.error) != 0:
+                summ["error"] = describe_error(sim, st)
+            runs.append({**mem[i], **summ})
+    return SweepResult(runs=runs, wall_seconds=time.perf_counter() - t0,
+                       compile_seconds=compile_seconds, batch=batch, devices=ndev)

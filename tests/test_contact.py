@@ -1,0 +1,145 @@
+"""Contact machinery: candidate list vs brute force, momentum of the impulses, symmetry of the
+contact of two identical free bodies, loud overflow, and re-contact of a broken pair."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jsph
+from jsph import contact, driver
+from jsph.diagnostics import make_observe
+from jsph.step import make_step, masses, rollout
+
+# Two identical simple-cubic cylinders, free (no built-in base), head-on: mirror images of each
+# other about the mid-plane, so every quantity of one body must equal that of the other.
+FREE = [("discretization.spacing", 5e-6), ("discretization.lattice", "sc"),
+        ("numerics.precision", "float64"), ("geometry.gap", 0.01),
+        ("geometry.target", "cylinder"), ("geometry.target_radius", 12.5e-6),
+        ("geometry.target_height", 16.67e-6), ("geometry.target_inset", 0.1),
+        ("boundary.base", "free"), ("adhesion.enabled", False), ("run.t_end", 1.6e-8)]
+
+
+def brute_pairs(xs, body, rc):
+    d = np.linalg.norm(xs[:, None] - xs[None], axis=-1)
+    i, j = np.nonzero((d < rc) & (body[:, None] != body[None]))
+    return {(a, b) for a, b in zip(i.tolist(), j.tolist()) if a < b}
+
+
+def test_candidates_match_brute_force():
+    flat = jsph.load_scene("cylinder", [("discretization.spacing", 5e-6),
+                                        ("numerics.precision", "float64")])
+    model = jsph.build(flat).model
+    surf = np.asarray(model.extra["contact_surf"])
+    body = np.asarray(model.extra["contact_body"])
+    rc = model.option("contact.cutoff")
+    rng = np.random.default_rng(0)
+    xs = np.asarray(model.X)[surf].copy()
+    xs[body == 0, 2] -= 0.8 * model.spacing          # press the impactor into the target's range
+    xs += rng.normal(scale=0.1 * model.spacing, size=xs.shape)
+    cand, need_rows, need_cells = jax.jit(lambda x: contact.build_candidates(model, x))(xs)
+    cand = np.asarray(cand)
+    ns = len(surf)
+    got = {(r, int(c)) for r in range(ns) for c in cand[r] if c < ns}
+    ref = brute_pairs(xs, body, rc)
+    assert len(ref) > 50
+    assert int(need_rows) <= model.option("contact.capacity")
+    assert got == ref
+
+
+@pytest.fixture(scope="module")
+def free_run():
+    sim = jsph.build(jsph.load_scene("cylinder", FREE))
+    step = jax.jit(make_step(sim.model))
+    observe = jax.jit(make_observe(sim.model))
+    state = sim.init(sim.params)
+    states, hit, obs = [], None, []
+    for n in range(sim.n_steps):
+        state = step(sim.params, state)
+        obs.append(jax.device_get(observe(sim.params, state)))
+        if hit is None and int(state.terms["contact"]["n_contacts"]) > 0:
+            hit = n
+        if hit is not None and n == hit + 5:
+            states.append(state)
+    obs = jax.tree_util.tree_map(lambda *a: np.stack(a), *obs)
+    return sim, state, states, obs
+
+
+def test_contact_impulses_conserve_momentum(free_run):
+    """Impulses are equal and opposite: the stage changes no momentum beyond round-off."""
+    sim, _, states, _ = free_run
+    s = states[0]
+    m = masses(sim.model, sim.params)
+    v_half = s.v + 0.5 * sim.params["run.dt"] * s.a
+    v_new, s2 = jax.jit(lambda p, st, vh: contact.contact_stage(sim.model, p, st, vh, m))(
+        sim.params, s, v_half)
+    assert int(s2.terms["contact"]["n_contacts"]) > 0
+    dp = np.asarray(jnp.sum(m[:, None] * (v_new - v_half), axis=0))
+    scale = float(jnp.sum(m * jnp.linalg.norm(v_new - v_half, axis=1)))
+    assert scale > 0
+    assert np.max(np.abs(dp)) < 1e-13 * scale
+
+
+def test_identical_free_bodies_symmetric(free_run):
+    sim, state, _, obs = free_run
+    mom = obs["momentum"]                            # (t, body, d)
+    mb = np.asarray(jax.ops.segment_sum(masses(sim.model, sim.params), sim.model.body,
+                                        num_segments=2))
+    assert mb[0] == pytest.approx(mb[1], rel=1e-12)
+    p0 = mom[0].sum(0)
+    # total momentum conserved; the two bodies' momenta mirror each other in the centre-of-mass frame
+    assert np.max(np.abs(mom.sum(1) - p0)) < 1e-10 * np.abs(p0).max()
+    vc = p0 / mb.sum()
+    rel = mom - mb[None, :, None] * vc
+    assert np.max(np.abs(rel[:, 0] + rel[:, 1])) < 1e-9 * np.abs(p0).max()
+    ie = obs["internal"]
+    assert ie.max() > 0
+    assert np.max(np.abs(ie[:, 0] - ie[:, 1])) < 1e-6 * ie.max()
+    # they bounced apart, and the contact never let them interpenetrate
+    assert obs["com_velocity"][-1, 0, -1] > obs["com_velocity"][-1, 1, -1]
+    assert obs["min_gap"].min() > -0.01 * sim.model.spacing
+
+
+def test_forced_candidate_overflow_is_reported():
+    sim = jsph.build(jsph.load_scene("cylinder", FREE + [("contact.capacity", 1)]))
+    with pytest.raises(driver.SimulationError) as e:
+        driver.run(sim, progress=False)
+    msg = str(e.value)
+    assert "contact candidate list overflow" in msg
+    assert "contact.capacity >=" in msg
+    need = int(e.value.result.state.terms["contact"]["need_rows"])
+    assert need > 1 and f"needs {need} slots" in msg
+
+
+def test_broken_pair_does_not_relink():
+    """Griffith two-mass: the link breaks at once; M is then thrown back onto m. The pair touches
+    again without linking (re-contact rule), the contact is perfectly inelastic (common velocity
+    from momentum) and the consumed energy stays G_C."""
+    sim = jsph.build(jsph.load_scene("two-mass", [("run.t_end", 1.0)]))
+    step, observe = make_step(sim.model), make_observe(sim.model)
+    advance = jax.jit(lambda p, s: rollout(step, p, s, 20, observe=observe))
+    s, _ = advance(sim.params, sim.init(sim.params))
+    sub = s.terms["contact"]
+    assert not bool(sub["link_active"].any()) and bool(sub["link_broken"].any())
+    W0 = float(sub["link_W"].sum())
+    assert W0 == pytest.approx(0.2, rel=1e-12)
+    v = np.asarray(s.v).copy()
+    v[0, 2] = -1.0                                   # M back toward m (m moves at about -0.21)
+    s = s.replace(v=jnp.asarray(v))
+    M, m = 1.0, 2.0
+    v_common = (M * v[0, 2] + m * v[1, 2]) / (M + m)
+    obs = []
+    for _ in range(30):                              # 600 steps: M reaches m after about 0.4
+        s, o = advance(sim.params, s)
+        obs.append(jax.device_get(o))
+    obs = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *obs)
+    assert obs["links"].max() == 0
+    assert obs["contacts"].max() > 0                 # they did touch again
+    R = 1.0 / math.sqrt(math.pi)
+    gap = float(s.x[0, 2] - s.x[1, 2]) - 2 * R
+    assert gap == pytest.approx(0.0, abs=1e-9)       # touching, not linked, not interpenetrating
+    assert obs["min_gap"].min() > -1e-12
+    assert float(s.v[0, 2]) == pytest.approx(v_common, rel=1e-12)
+    assert float(s.v[1, 2]) == pytest.approx(v_common, rel=1e-12)
+    assert float(s.terms["contact"]["link_W"].sum()) == pytest.approx(W0, rel=1e-12)

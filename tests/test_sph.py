@@ -1,0 +1,159 @@
+"""Total-Lagrangian SPH core: patch test, rigid rotation, momentum conservation, agreement of the
+pair-loop kernels with a direct (n, K) evaluation of the formulas."""
+import math
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from jsph import elastic, geometry, sph
+from jsph.model import build_model, gather
+from jsph.step import initial_state, make_step, rollout
+
+
+def _block(dim, lattice="hcp", dtype=jnp.float64, terms=("sph",), size=None):
+    s = 1e-3
+    size = size or ((10e-3, 9e-3, 8e-3)[:dim])
+    ps = geometry.box(size, s, lattice)
+    return ps, build_model(ps, 1.2 * s, terms, dtype=dtype)
+
+
+def _interior(ps, depth):
+    lo, hi = ps.x.min(axis=0), ps.x.max(axis=0)
+    return np.all((ps.x > lo + depth) & (ps.x < hi - depth), axis=1)
+
+
+CASES = [(3, "hcp"), (3, "sc"), (2, "hcp"), (2, "sc")]
+
+
+@pytest.mark.parametrize("dim,lattice", CASES)
+@pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-6), (jnp.float32, 2e-4)])
+def test_patch_affine_deformation(dim, lattice, dtype, tol):
+    """x = A X + b gives F = A on every particle (the corrected gradient is exact for linear
+    fields), to 1e-6 in float64; the internal force of the homogeneous stress vanishes on interior
+    particles (support of their neighbours inside the body) and sums to zero over the body."""
+    ps, model = _block(dim, lattice, dtype, size=(13e-3, 12.5e-3, 12e-3)[:dim])
+    rng = np.random.default_rng(0)
+    A = np.eye(dim) + 0.05 * rng.normal(size=(dim, dim))
+    b = rng.normal(size=dim) * 1e-3
+    x = jnp.asarray(ps.x @ A.T + b, dtype)
+    F = np.asarray(sph.deformation_gradient(model, x))
+    assert np.max(np.abs(F - A)) < tol
+    P, _ = elastic.svk_stress(jnp.asarray(np.broadcast_to(A, F.shape), dtype), 26.9e9, 40.4e9)
+    f = np.asarray(sph.internal_force(model, P))
+    scale = float(np.max(np.abs(P))) * ps.volume[0] / ps.spacing        # force of |P| on one face
+    inner = _interior(ps, 2 * 2 * model.h + 1e-9)                     # two supports deep
+    assert inner.sum() > 0
+    ftol = 1e-9 if dtype == jnp.float64 else 1e-4
+    assert np.max(np.abs(f[inner])) < ftol * scale
+    assert np.max(np.abs(f.sum(axis=0))) < ftol * scale * math.sqrt(ps.n)
+    assert np.max(np.abs(f)) > 1e-2 * scale            # the surface does carry the traction
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rigid_rotation_zero_stress_and_energy(dim):
+    """A 90 degree rigid rotation (about a skew axis in 3D) plus a translation: F is the rotation,
+    Green strain, stress, strain energy, internal and hourglass forces all vanish (float64)."""
+    ps, model = _block(dim, terms=("sph", "hourglass"))
+    if dim == 3:
+        k = np.array([1.0, 2.0, 2.0]) / 3.0
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + Kx + Kx @ Kx                                   # Rodrigues, angle 90 deg
+    else:
+        R = np.array([[0.0, -1.0], [1.0, 0.0]])
+    x = jnp.asarray(ps.x @ R.T + 3e-3)
+    F = sph.deformation_gradient(model, x)
+    np.testing.assert_allclose(F, np.broadcast_to(R, F.shape), atol=1e-9)
+    lam, mu = elastic.lame(70e9, 0.3)
+    P, psi = elastic.svk_stress(F, lam, mu)
+    E = 70e9
+    assert float(jnp.max(jnp.abs(P))) < 1e-8 * E
+    assert float(jnp.sum(psi * model.volume)) < 1e-16 * E * float(model.volume.sum())
+    f = sph.internal_force(model, P)
+    fh = sph.hourglass_force(model, x, F, E, 0.1)
+    fscale = E * ps.volume[0] / ps.spacing
+    assert float(jnp.max(jnp.abs(f))) < 1e-8 * fscale
+    assert float(jnp.max(jnp.abs(fh))) < 1e-8 * fscale
+    # a 1 % stretch on top of the rotation is not rigid: the same checks see it
+    P2, psi2 = elastic.svk_stress(F @ jnp.diag(jnp.asarray([1.01] + [1.0] * (dim - 1))), lam, mu)
+    assert float(jnp.max(jnp.abs(P2))) > 1e-3 * E
+
+
+def test_momentum_conserved_1000_steps():
+    """Isolated free body, random velocities (net linear and angular momentum non-zero), SPH +
+    hourglass + viscosity, float64: linear and angular momentum constant to round-off over 1000
+    velocity-Verlet steps (all pair forces are equal, opposite and central, or derived from a
+    frame-invariant energy)."""
+    s = 1e-3
+    ps = geometry.box((6e-3, 5e-3, 4e-3), s, "hcp")
+    model = build_model(ps, 1.2 * s, ("sph", "hourglass", "viscosity"), dtype=jnp.float64)
+    c = math.sqrt(70e9 / 2700.0)
+    params = {k: jnp.asarray(v, jnp.float64) for k, v in {
+        "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0, "numerics.hourglass": 0.1,
+        "numerics.visc_alpha": 0.5, "numerics.visc_beta": 1.0, "run.dt": 0.2 * s / c}.items()}
+    rng = np.random.default_rng(0)
+    v0 = jnp.asarray(rng.normal(size=ps.x.shape) * 2.0 + np.array([1.0, -2.0, 0.5]))
+    st = initial_state(model, params, v0)
+    m = params["material.rho"] * model.volume
+
+    def mom(st):
+        p = jnp.sum(m[:, None] * st.v, axis=0)
+        L = jnp.sum(m[:, None] * jnp.cross(st.x, st.v), axis=0)
+        return p, L
+    step = make_step(model)
+    end, (p_t, L_t) = jax.jit(lambda pr, st: rollout(step, pr, st, 1000,
+                                                       observe=lambda pr, s: mom(s)))(params, st)
+    p0, L0 = mom(st)
+    pscale = float(jnp.sum(m * jnp.linalg.norm(st.v, axis=1)))
+    Lscale = pscale * float(jnp.max(jnp.linalg.norm(st.x, axis=1)))
+    assert float(jnp.max(jnp.abs(p_t - p0))) < 1e-12 * pscale
+    assert float(jnp.max(jnp.abs(L_t - L0))) < 1e-12 * Lscale
+    # the body did deform (the test is not trivially at rest)
+    assert float(jnp.max(jnp.abs(end.terms["sph"]["F"] - jnp.eye(3)))) > 1e-7
+    assert int(end.error) == 0
+
+
+def _reference_forces(model, x, v, P, F, E, alpha, mass, rho, c0, a, b):
+    """The formulas of jsph.sph written directly over (n, K) arrays with the model's reference
+    arrays (model.gw, model.L, model.nbr): the pair loops must give the same numbers."""
+    dx = gather(x, model.nbr) - x[:, None, :]
+    Fr = jnp.einsum("ika,ikb->iab", dx, model.gw) @ jnp.swapaxes(model.L, 1, 2)
+    A = P @ model.L
+    fs = model.volume[:, None] * (jnp.einsum("iab,ib->ia", A, model.gw_sum)
+                                  + jnp.einsum("ikab,ikb->ia", gather(A, model.nbr), model.gw))
+    Xij = gather(model.X, model.nbr) - model.X[:, None, :]
+    pred = jnp.einsum("ikab,ikb->ika", F[:, None] + gather(F, model.nbr), Xij)
+    r = jnp.linalg.norm(dx, axis=-1, keepdims=True)
+    e = jnp.where(model.nbr_mask[..., None], dx / jnp.where(r > 0, r, 1.0), 0.0)
+    delta = jnp.sum((pred - 2 * dx) * e, axis=-1)
+    R2 = jnp.where(model.nbr_mask, jnp.sum(Xij**2, -1), 1.0)
+    cc = 0.5 * alpha * E * model.volume[:, None] * gather(model.volume, model.nbr) * model.w_ref / R2
+    fh = -jnp.sum((jnp.where(model.nbr_mask, cc, 0.0) * delta)[..., None] * e, axis=1)
+    xij, vij = -dx, v[:, None, :] - gather(v, model.nbr)
+    vr = jnp.sum(vij * xij, -1)
+    mu = model.h * vr / (r[..., 0] ** 2 + 0.01 * model.h**2)
+    pi = jnp.where((vr < 0) & model.nbr_mask, (-a * c0 * mu + b * mu * mu) / rho, 0.0)
+    fv = -jnp.sum((mass[:, None] * gather(mass, model.nbr) * pi * model.dwdr_ref)[..., None] * (-e),
+                  axis=1)
+    return Fr, fs, fh, fv
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_pair_loops_match_direct_formulas(dim):
+    """The slot-loop kernels (model.pairs layout) equal a direct (n, K) evaluation of the same
+    formulas in float64 on a randomly deformed, moving body."""
+    ps, model = _block(dim, terms=("sph", "hourglass", "viscosity"), size=(6e-3, 5e-3, 4e-3)[:dim])
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(ps.x + 3e-5 * rng.normal(size=ps.x.shape))
+    v = jnp.asarray(rng.normal(size=ps.x.shape))
+    F = sph.deformation_gradient(model, x)
+    P, _ = elastic.svk_stress(F, 40e9, 27e9)
+    mass = 2700.0 * model.volume
+    got = (F, sph.internal_force(model, P), sph.hourglass_force(model, x, F, 70e9, 0.1),
+           sph.viscosity_force(model, x, v, mass, 2700.0, 5900.0, 0.5, 1.0))
+    ref = _reference_forces(model, x, v, P, F, 70e9, 0.1, mass, 2700.0, 5900.0, 0.5, 1.0)
+    for g, r in zip(got, ref):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=0,
+                                   atol=1e-10 * float(jnp.max(jnp.abs(r))))

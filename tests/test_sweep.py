@@ -1,0 +1,81 @@
+"""Velocity sweeps: one vmapped program equals one-at-a-time runs; one trace for all members;
+sharding over two host devices gives the same results as one device."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jsph
+from jsph import driver, sweep
+
+COARSE = ["discretization.spacing=5e-6", "run.t_end=4e-9", "numerics.precision=float64",
+          "adhesion.enabled=false"]
+
+
+def coarse_scene(extra=()):
+    return jsph.load_scene("cylinder", COARSE + list(extra))
+
+
+def test_parse_vary():
+    assert sweep.parse_vary("impact.velocity=100:400:100") == ("impact.velocity", [100.0, 200.0, 300.0, 400.0])
+    assert sweep.parse_vary("adhesion.G_c=0.002,0.01") == ("adhesion.G_c", [0.002, 0.01])
+    with pytest.raises(jsph.SceneError, match="STEP > 0"):
+        sweep.parse_vary("impact.velocity=100:50:10")
+
+
+def test_static_key_refused():
+    with pytest.raises(jsph.SceneError, match="only differentiable parameters"):
+        sweep.sweep(coarse_scene(), {"discretization.spacing": [5e-6, 6e-6]})
+
+
+def test_sweep_equals_single_runs_and_traces_once(monkeypatch):
+    flat = coarse_scene()
+    calls = []
+    real = driver.make_step
+    monkeypatch.setattr(driver, "make_step", lambda m: calls.append(1) or real(m))
+    velocities = [20.0, 80.0, 160.0]
+    res = sweep.sweep(flat, {"impact.velocity": velocities})
+    assert len(calls) == 1, "the sweep must trace the step once for all members"
+    monkeypatch.setattr(driver, "make_step", real)
+    assert [r["impact.velocity"] for r in res.runs] == velocities
+    for r in res.runs:
+        single = jsph.run(jsph.build(jsph.load_scene("cylinder", COARSE + [f"impact.velocity={r['impact.velocity']}"])))
+        s = single.summary
+        assert r["steps"] == s["steps"] and r["dt"] == pytest.approx(s["dt"], rel=1e-12)
+        for key in ("rebound_velocity",):
+            assert r[key] == pytest.approx(s[key], rel=1e-9, abs=1e-12)
+        assert r["energy"]["kinetic"] == pytest.approx(s["energy"]["kinetic"], rel=1e-9)
+        assert r["energy"]["internal"] == pytest.approx(s["energy"]["internal"], rel=1e-7, abs=1e-20)
+
+
+SHARDED = textwrap.dedent("""
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jsph
+    from jsph import sweep
+    flat = jsph.load_scene("cylinder", json.loads(sys.argv[1]))
+    out = {}
+    for d in (1, 2):
+        res = sweep.sweep(flat, {"impact.velocity": [20.0, 80.0, 160.0]}, devices=d)
+        out[d] = [[r["rebound_velocity"], r["energy"]["kinetic"], r["energy"]["internal"]] for r in res.runs]
+        out[f"batch{d}"] = res.batch
+    print("RESULT" + json.dumps(out))
+""")
+
+
+def test_sharded_sweep_matches_single_device(tmp_path):
+    """Three members (not a multiple of two devices) on two forced host devices."""
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED)
+    p = subprocess.run([sys.executable, str(script), json.dumps(COARSE)], capture_output=True,
+                       text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.split("RESULT", 1)[1])
+    assert out["batch2"] == 4          # padded to a multiple of the device count
+    np.testing.assert_allclose(np.array(out["1"]), np.array(out["2"]), rtol=1e-10, atol=1e-20)
