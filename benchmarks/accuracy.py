@@ -8,8 +8,9 @@ reference from outside the engine where one exists:
   (k = 0, Griffith: V = M V0/(M+m) + m/(M+m) |V0| sqrt(1 - 2 G_c (1/M + 1/m) / V0^2)) and against
   an independent scipy solve_ivp of the Dugdale link (k = 0.5, F_c = 0.5), over the time step.
 - ``bar``: a free-free elastic bar (L = 400 um, 40 x 40 um section, simple cubic) started in its
-  first longitudinal mode; the measured frequency and the wave speed c = 2 L f against the
-  slender-bar values f = sqrt(E/rho) / (2 L) and sqrt(E/rho) (the Rayleigh lateral-inertia
+  first longitudinal mode (peak velocity 2 m/s, strain 4e-4); the measured frequency and the
+  wave speed c = 2 L f against the slender-bar values f = sqrt(E/rho) / (2 L) and sqrt(E/rho),
+  L the discrete bar's length (particles along x times the spacing) (the Rayleigh lateral-inertia
   correction is below 0.1 % at this slenderness), over the spacing. Built directly from jsph's
   library (geometry.box, model.build_model, step.make_step), so it needs no scene of its own.
 - ``sphere_elastic``: the 20 m/s elastic sphere-on-block rebound velocity against the finest run,
@@ -131,7 +132,7 @@ def case_two_mass(args, precisions):
 
 
 # --------------------------------------------------------------------------- bar
-def bar_run(spacing, prec, L=400e-6, W=40e-6, periods=2.0, cfl=0.2, hourglass=0.1, amp=0.1):
+def bar_run(spacing, prec, L=400e-6, W=40e-6, periods=2.0, cfl=0.2, hourglass=0.1, amp=2.0):
     """Free-free bar in its first longitudinal mode; returns measured f and c = 2 L f."""
     import jax
     import jax.numpy as jnp
@@ -155,10 +156,13 @@ def bar_run(spacing, prec, L=400e-6, W=40e-6, periods=2.0, cfl=0.2, hourglass=0.
     terms = ["sph"] + (["hourglass"] if hourglass > 0 else [])
     model = build_model(ps, h, terms, impactor=-1, options={"material": "elastic"}, dtype=dtype)
     dt = cfl * spacing / c_l
-    f_ref = c_bar / (2 * L)
+    # The discrete bar's length is its particle count along x times the spacing (each particle
+    # carries a slab of thickness s); the box builder can drop a row when L/s rounds down.
+    X = np.asarray(ps.x, np.float64)
+    L_eff = float(X[:, 0].max() - X[:, 0].min()) + spacing
+    f_ref = c_bar / (2 * L_eff)
     n = int(math.ceil(periods / f_ref / dt))
     params = make_params({**flat, "run.dt": dt}, dtype)
-    X = np.asarray(ps.x, np.float64)
     xi = (X[:, 0] - X[:, 0].min()) / (X[:, 0].max() - X[:, 0].min())
     shape = np.cos(np.pi * xi)                                     # first free-free mode
     v0 = np.zeros_like(X)
@@ -193,7 +197,8 @@ def bar_run(spacing, prec, L=400e-6, W=40e-6, periods=2.0, cfl=0.2, hourglass=0.
     if len(tz) < 2:
         raise RuntimeError("fewer than two zero crossings: run longer")
     f = (len(tz) - 1) / (2.0 * (tz[-1] - tz[0]))
-    return {"frequency": f, "frequency_ref": f_ref, "wave_speed": 2 * L * f, "wave_speed_ref": c_bar,
+    return {"frequency": f, "frequency_ref": f_ref, "wave_speed": 2 * L_eff * f, "wave_speed_ref": c_bar,
+            "length_effective": L_eff, "amplitude": amp,
             "particles": ps.n, "steps": n, "dt": dt, "wall_seconds": wall, "compile_seconds": t_compile,
             "amplitude_ratio_end": float(np.max(np.abs(q[-max(1, n // 4):])) / amp)}
 
@@ -209,7 +214,7 @@ def case_bar(args, precisions):
             for cfl in cfls:
                 pt = {"precision": prec, "spacing": sp, "cfl": cfl}
                 try:
-                    r = bar_run(sp, prec, cfl=cfl)
+                    r = bar_run(sp, prec, cfl=cfl, amp=args.bar_amplitude)
                     pt.update(r)
                     pt.update({"ok": True, "error": rel(r["frequency"], r["frequency_ref"]),
                                "error_wave_speed": rel(r["wave_speed"], r["wave_speed_ref"])})
@@ -389,6 +394,8 @@ def main(argv=None):
                    help="LAMMPS SMD spacings [m] of the elastic sphere case")
     p.add_argument("--bar-spacings", default="13.333e-6,10e-6,8e-6,6.667e-6,5e-6")
     p.add_argument("--bar-cfls", default="0.4,0.2")
+    p.add_argument("--bar-amplitude", type=float, default=2.0,
+                   help="peak modal velocity [m/s] of the bar (strain = amplitude / c)")
     p.add_argument("--two-mass-dts", default="0.1,0.03,0.01,0.003,0.001")
     p.add_argument("--shared", default=None, metavar="NOTE")
     p.add_argument("--out", default=str(RESULTS / "accuracy.json"))

@@ -1,5 +1,6 @@
 """The six cylinder cases of Profizi et al. 2016 §3.3 (Figs. 4–6): x1, x10, x100 with and without
-adhesion, at the paper's resolution (HCP 1.25 um, 618 + 2526 particles) and time step
+adhesion, at the paper's resolution (HCP, spacing 2.5 um = two SPH radii of 1.25 um: 591 + 2499
+particles vs the paper's 618 + 2526) and time step
 (7e-12 s x scale, 20 000 steps), elastic aluminium, G_c = 0.02 J/m^2, no sigma_c cap.
 
 Writes benchmarks/results/paper_cylinder.json (per case: rebound velocity, stuck fractions,
@@ -8,6 +9,7 @@ fig4 (adhesion energy available), fig5 (mean gap over linked pairs), fig6 (energ
 
     python benchmarks/paper_cylinder.py            # paper resolution (long on a CPU)
     python benchmarks/paper_cylinder.py --quick    # 5 um, auto dt, 4e-8 s x scale: a smoke run
+    python benchmarks/paper_cylinder.py --auto-dt  # paper resolution and duration, dt = 0.2 CFL
 
 What the paper reports: no adhesion, all sizes rebound at 12 m/s; with adhesion x1 and x10 stay
 stuck having consumed 5.5 % and 55 % of the available adhesion energy after 20 000 steps, x100
@@ -28,24 +30,27 @@ PAPER = {"rebound_no_adhesion": 12.0, "consumed_fraction": {"1": 0.055, "10": 0.
          "rebound_x100_adhesion": 1.64, "sticks": {"1": True, "10": True, "100": False}}
 
 
-def case_overrides(scale, adhesion, quick, precision):
+def case_overrides(scale, adhesion, quick, precision, auto_dt=False, steps=20000):
     sets = [("geometry.scale", scale), ("adhesion.enabled", adhesion),
             ("numerics.precision", precision)]
-    if quick:
+    if auto_dt:      # paper resolution and simulated time, dt = 0.2 x CFL (12x the paper's)
+        sets += [("discretization.spacing", 2.5e-6), ("run.dt", 0.0),
+                 ("run.t_end", 20000 * 7e-12 * scale), ("geometry.gap", 0.02)]
+    elif quick:
         sets += [("discretization.spacing", 5e-6), ("geometry.gap", 0.01),
                  ("run.t_end", 4e-8 * scale)]
     else:
-        sets += [("discretization.spacing", 1.25e-6), ("run.dt", 7e-12 * scale),
-                 ("run.force_dt", True), ("run.t_end", 20000 * 7e-12 * scale),
+        sets += [("discretization.spacing", 2.5e-6), ("run.dt", 7e-12 * scale),
+                 ("run.force_dt", True), ("run.t_end", steps * 7e-12 * scale),
                  ("geometry.gap", 0.02)]
     return sets
 
 
-def run_case(scale, adhesion, quick, precision, every):
+def run_case(scale, adhesion, quick, precision, every, auto_dt=False, steps=20000):
     import jax
     import jsph
     from jsph import driver
-    flat = jsph.load_scene("cylinder", case_overrides(scale, adhesion, quick, precision)
+    flat = jsph.load_scene("cylinder", case_overrides(scale, adhesion, quick, precision, auto_dt, steps)
                            + [("run.record_every", every), ("run.chunk", 50 * every)])
     sim = jsph.build(flat)
     t0 = time.perf_counter()
@@ -119,6 +124,10 @@ def plots(results, outdir, tag):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="5 um, auto dt, short runs (smoke test)")
+    ap.add_argument("--auto-dt", action="store_true",
+                    help="paper resolution and duration with dt = 0.2 x CFL instead of 7e-12 s")
+    ap.add_argument("--steps", type=int, default=20000,
+                    help="paper mode: number of 7e-12 x scale steps (the paper ran 20000)")
     ap.add_argument("--precision", default="float64", choices=("float32", "float64"))
     ap.add_argument("--scales", default="1,10,100")
     ap.add_argument("--adhesion", default="0,1", help="which of without (0) / with (1) adhesion")
@@ -127,15 +136,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     outdir = pathlib.Path(__file__).parent / "results"
     outdir.mkdir(parents=True, exist_ok=True)
-    tag = "_quick" if args.quick else ""
+    tag = "_quick" if args.quick else ("_autodt" if args.auto_dt else
+                                       ("" if args.steps == 20000 else f"_{args.steps}steps"))
     out = pathlib.Path(args.out) if args.out else outdir / f"paper_cylinder{tag}.json"
-    every = args.every or (1 if args.quick else 20)
+    every = args.every or (1 if args.quick else (2 if args.auto_dt else 20))
     results = {}
     for scale in [float(s) for s in args.scales.split(",")]:
         for adhesion in [a == "1" for a in args.adhesion.split(",")]:
-            r = run_case(scale, adhesion, args.quick, args.precision, every)
+            r = run_case(scale, adhesion, args.quick, args.precision, every, args.auto_dt, args.steps)
             r.update(scale=scale, adhesion=adhesion,
-                     spacing=5e-6 if args.quick else 1.25e-6)
+                     spacing=5e-6 if args.quick and not args.auto_dt else 2.5e-6)
             results[f"x{scale:g}_{'adhesion' if adhesion else 'free'}"] = r
             tmp = f"{out}.tmp"
             with open(tmp, "w") as f:

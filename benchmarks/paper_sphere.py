@@ -168,10 +168,11 @@ def main(argv=None):
     ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (no re-reference)")
     ap.add_argument("--t-end", type=float, default=3.5e-7)
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
+    ap.add_argument("--tag", default="", help="appended to the output file names")
     a = ap.parse_args(argv)
     only = set(a.only or ("table3", "fig8", "shapes"))
     base = QUICK if a.quick else []
-    suffix = "_quick" if a.quick else ""
+    suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
     t0 = time.perf_counter()
     rows3, states, rows8 = [], {}, []
     if "table3" in only or "shapes" in only:

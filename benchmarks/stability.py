@@ -8,6 +8,8 @@ reference update on, 600 m/s unless stated):
     G_c_0.05                     G_c = 0.05 J/m^2, 600 m/s
     yield_x1000_20               yield stress x1000 (A and B): the elastic limit of Fig. 8, 20 m/s
     E_x10                        E x 10 (stiffer: the time step shrinks by sqrt(10)), 600 m/s
+    mie_gruneisen_1000           1000 m/s with the Mie–Grüneisen pressure (Steinberg's Al)
+    no_rereference_1000          1000 m/s, total-Lagrangian without the reference update
 
 For each: finished or stopped with which error, energy balance error, largest interpenetration
 (most negative pinball gap over the spacing), plastic strain / temperature maxima, reference
@@ -33,6 +35,8 @@ CASES = {
     "G_c_0.05": ["adhesion.G_c=0.05"],
     "yield_x1000_20": ["material.A=148.4e9", "material.B=345.5e9", "impact.velocity=20"],
     "E_x10": ["material.E=700e9"],
+    "mie_gruneisen_1000": ["impact.velocity=1000", 'material.eos="mie-gruneisen"'],
+    "no_rereference_1000": ["impact.velocity=1000", "numerics.rereference=false"],
 }
 QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
 

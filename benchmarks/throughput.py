@@ -64,12 +64,16 @@ def _time(fn, args, repeats):
     compile_s = time.perf_counter() - t0
     out = compiled(*args)
     jax.block_until_ready(out)
-    ts = []
+    ts, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = compiled(*args)
         jax.block_until_ready(out)
         ts.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    # CPU seconds of this process (all its threads) per repeat: less sensitive than wall time to
+    # other jobs on a shared machine (but it counts the thread pool's spinning too)
+    _time.cpu = float(np.min(cpu))
     return compile_s, float(np.median(ts)), ts
 
 
@@ -92,6 +96,7 @@ def bench_step(spacing, precision, steps, repeats, extra=()):
                  "build_seconds": build_s, "compile_seconds": compile_s, "steps_per_repeat": steps,
                  "repeats": repeats, "us_per_step": per * 1e6,
                  "particle_steps_per_second": model.n / per,
+                 "cpu_ms_per_step_min": _time.cpu / steps * 1e3,
                  "repeat_seconds": ts}
 
 
@@ -133,7 +138,7 @@ def stability(h_factors, quick):
     out = []
     for lattice, dim in [("hcp", 3), ("sc", 3), ("hcp", 2)]:
         for hf in h_factors:
-            if quick and (lattice, dim) != ("hcp", 3):
+            if (lattice, dim) != ("hcp", 3) and (quick or hf not in (0.8, 1.2)):
                 continue
             size = (10e-3, 9e-3, 8e-3)[:dim]
             ps = geometry.box(size, s, lattice)
@@ -182,7 +187,8 @@ def main(argv=None):
             results.append(r)
             print(f"{precision} {r['particles']:6d} particles (K {r['neighbor_capacity']}): "
                   f"{r['us_per_step']:10.0f} us/step  {r['particle_steps_per_second']:.3g} "
-                  f"particle-steps/s  (compile {r['compile_seconds']:.1f} s)", flush=True)
+                  f"particle-steps/s  (compile {r['compile_seconds']:.1f} s, "
+                  f"{r['cpu_ms_per_step_min']:.1f} CPU ms/step)", flush=True)
             if sp == 2.5e-6 and precision == "float32":
                 main_sim = sim
     extra = {}
@@ -193,7 +199,7 @@ def main(argv=None):
     extra["driver_float32"] = bench_driver(main_sim, 5 if a.quick else 20, repeats)
     print(f"driver chunk float32: {extra['driver_float32']['us_per_step']:.0f} us/step")
     stab = [] if a.no_stability else stability([0.8, 1.0, 1.2] if a.quick else
-                                                 [0.7, 0.8, 0.9, 1.0, 1.2, 1.5, 2.0], a.quick)
+                                                 [0.7, 0.8, 0.9, 1.0, 1.2, 1.5], a.quick)
     payload = {"benchmark": "elastic TLSPH step, sphere-on-block particle set", "results": results,
                **extra, "stability": stab, "history": HISTORY,
                "bar_particle_steps_per_second": 2e7,

@@ -22,10 +22,8 @@ import importlib
 import importlib.util
 import json
 import math
-import os
 import pathlib
 import sys
-import time
 
 from . import scene as scene_mod
 
@@ -98,7 +96,8 @@ def _build(flat):
 def plan_output(n_steps: int, every: int | None, chunk: int, record_every: int):
     """(snapshot interval, driver chunk): snapshots are taken at chunk ends, so the chunk must
     divide the snapshot interval; it is the largest divisor of it that is a multiple of
-    run.record_every and not longer than run.chunk."""
+    run.record_every and not longer than run.chunk (the interval itself when that divisor is
+    under a quarter of run.chunk)."""
     if every is None:      # about 100 snapshots, on the record_every grid
         every = max(1, math.ceil(n_steps / 100))
         every = math.ceil(every / record_every) * record_every
@@ -109,7 +108,9 @@ def plan_output(n_steps: int, every: int | None, chunk: int, record_every: int):
         return every, every
     for d in range(chunk - chunk % record_every, 0, -record_every):
         if every % d == 0:
-            return every, d
+            # a tiny divisor (every = 503 -> 1) would make the host loop the bottleneck: then
+            # one chunk per snapshot interval, longer than run.chunk
+            return (every, d) if 4 * d >= chunk else (every, every)
     return every, every
 
 

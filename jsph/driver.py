@@ -140,7 +140,8 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     chunk = max(every, (chunk // every) * every)
     advance = jax.jit(make_advance(sim, chunk, every))
     t0 = time.perf_counter()
-    state = sim.init(params) if state is None else state
+    # Compiled: the first force evaluation of a plastic model is slow op by op.
+    state = jax.jit(sim.init)(params) if state is None else state
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
     compiled = advance.lower(sim.model, params, state, n_end).compile()
     compile_seconds = time.perf_counter() - t0

@@ -342,8 +342,9 @@ class RunWriter:
     """Writes one run into an HDF5 file through the driver's on_chunk hook.
 
     Use `RunWriter.create(path, sim, ...)` for a new file or `RunWriter.reopen(path, sim)` to
-    append to a file being resumed from its checkpoint; then pass `writer.on_chunk` to
-    `driver.run`, and call `writer.finish(result | state, status, ...)` at the end."""
+    append to a file being resumed from its checkpoint; then pass `on_chunk=writer.on_chunk`
+    and `on_model=writer.set_sim` to `driver.run`, and call `writer.finish(state, status, ...)`
+    at the end. The driver's chunk must divide `every` (see `cli.plan_output`)."""
 
     def __init__(self, f: h5py.File, path, sim, params):
         self.f, self.path, self.sim, self.params = f, pathlib.Path(path), sim, params

@@ -115,8 +115,8 @@ def plot_run(path, out_dir=None) -> list[str]:
             ax.set_ylabel("stuck particles")
         if gap:
             ax2 = ax.twinx() if stuck else ax
-            ax2.plot(t_us, np.asarray(s[gap]) * 1e6, color="C0", label=gap.replace("_", " "))
-            ax2.set_ylabel("mean gap [µm]")
+            ax2.plot(t_us, np.asarray(s[gap]), color="C0", label=gap.replace("_", " "))
+            ax2.set_ylabel(f"{gap.replace('_', ' ')} [m]")
         ax.set(xlabel="time [µs]", title=f"contact: {title}")
         handles = ax.get_legend_handles_labels()
         if gap and stuck:

@@ -100,7 +100,7 @@ def deformation_gradient(model: Model, x):
     def slot(k):
         dx = x[j[k]] - x                                          # x_j - x_i, (n, d)
         return dx[:, :, None] * g[k][:, None, :]                  # (x_j - x_i) (x) L_i gw_ij
-    return _slot_sum(slot, j.shape[0], jnp.zeros((model.n, d, d), x.dtype))
+    return _slot_sum(slot, j.shape[0], jnp.zeros((model.n, model.dim, model.dim), x.dtype))
 
 
 def velocity_gradient_rate(model: Model, v):

@@ -135,7 +135,7 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
         pad = idx + [idx[-1]] * (batch - len(idx))
         P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[pars[i] for i in pad])
         n_end = jnp.asarray([nsteps[i] for i in pad], jnp.int32)
-        S = jax.vmap(sim.init)(P)
+        S = jax.jit(jax.vmap(sim.init))(P)
         if mesh is not None:
             P, S, n_end = jax.device_put((P, S, n_end), shard)
         if compiled is None:

@@ -29,13 +29,15 @@ def _run(argv, capsys):
 
 def test_toml_round_trip_gives_the_same_summary(tmp_path, capsys):
     """`jsph show cylinder --set ... > my.toml; jsph run my.toml` == `jsph run cylinder --set ...`."""
-    code, toml_text, _ = _run(["show", "cylinder", *TINY], capsys)
+    # numerics off only to keep the two compiles cheap; the keys still travel through the file
+    light = TINY + ["--set", "numerics.hourglass=0", "--set", "numerics.visc_alpha=0"]
+    code, toml_text, _ = _run(["show", "cylinder", *light], capsys)
     assert code == 0
     path = tmp_path / "my.toml"
     path.write_text(toml_text)
     code, out_file, _ = _run(["run", str(path), "--quiet", "--summary", str(tmp_path / "a.json")], capsys)
     assert code == 0
-    code, out_builtin, _ = _run(["run", "cylinder", *TINY, "--quiet"], capsys)
+    code, out_builtin, _ = _run(["run", "cylinder", *light, "--quiet"], capsys)
     assert code == 0
     a = json.loads((tmp_path / "a.json").read_text())
     assert a == json.loads(out_file)            # the file and stdout carry the same summary
@@ -155,6 +157,7 @@ def test_plan_output_chunk_divides_the_snapshot_interval():
     assert cli.plan_output(100000, 1200, 500, 1) == (1200, 400)     # largest divisor <= run.chunk
     assert cli.plan_output(100000, 1200, 500, 8) == (1200, 400)     # ... and a multiple of 8
     assert cli.plan_output(1660, None, 500, 1) == (17, 17)          # ~100 snapshots by default
+    assert cli.plan_output(10**6, 503, 500, 1) == (503, 503)        # a prime: one chunk each
     with pytest.raises(scene.SceneError, match="--every 5 must be a multiple of run.record_every = 2"):
         cli.plan_output(1000, 5, 500, 2)
 

@@ -95,17 +95,23 @@ def test_bar_wave_speed_plane_strain_pulse():
     sel = (xc > 25e-3) & (xc < 70e-3)          # separated from the left-going pulse, not at the end
     assert sel.sum() > 50
     c = np.polyfit(t[sel], xc[sel], 1)[0]
+    print(f"pulse speed {c:.1f} m/s, plane-strain long-wave speed {C_PLANE:.1f} m/s: {c / C_PLANE - 1:+.4f}")
     assert abs(c / C_PLANE - 1) < 0.03, c
 
 
-@pytest.mark.parametrize("dim,lattice", [(3, "sc"), (2, "hcp")])
-def test_bar_first_mode_frequency_and_energy_drift(dim, lattice):
+@pytest.mark.parametrize("dim,lattice,precision", [(3, "sc", "float64"), (2, "hcp", "float64"),
+                                                   (2, "hcp", "float32")])
+def test_bar_first_mode_frequency_and_energy_drift(dim, lattice, precision):
     """Free-free bar 40 spacings long started in its first longitudinal mode: the period from the
     zero crossings of the modal velocity is 2 L / c within 3 % (c = sqrt(E/rho) for the slender 3D
-    bar of 3 x 3 particles, sqrt(E/((1-nu^2) rho)) for the plane-strain strip), and the total energy
-    drifts by less than 1 % over 10 periods."""
+    bar of 4 x 4 particles, sqrt(E/((1-nu^2) rho)) for the plane-strain strip), and in float64 the
+    total energy drifts by less than 1 % over 10 periods. float32 gets the frequency right too, but
+    not the energy: at this strain (2e-5) the Green strain computed from float32 absolute positions
+    is dominated by round-off (the measured energy wanders by ~40 %), so the energy is checked in
+    float64 only."""
     s = 1e-3
-    sim = _scene("bar", dim, lattice, s, 40e-3, 4e-3, **{"excitation.shape": "mode", "run.cfl": 0.5})
+    sim = _scene("bar", dim, lattice, s, 40e-3, 4e-3, **{"excitation.shape": "mode", "run.cfl": 0.5,
+                                                         "numerics.precision": precision})
     m = sim.model
     L = sim.info["length"]
     c = C_BAR if dim == 3 else C_PLANE
@@ -117,7 +123,11 @@ def test_bar_first_mode_frequency_and_energy_drift(dim, lattice):
     assert len(tz) >= 18
     T = 2 * np.mean(np.diff(tz))
     assert abs(T / T_ref - 1) < 0.03, (T, T_ref)
+    print(f"bar {dim}D {lattice} {precision}: period / (2L/c) - 1 = {T / T_ref - 1:+.4f}")
+    if precision == "float32":
+        return
     e = total_energy(ser)
+    print(f"  energy drift over 10 periods: {(e.max() - e.min()) / e[0]:.2e}")
     assert (e.max() - e.min()) / e[0] < 0.01
     # the energy really oscillates between kinetic and strain energy
     assert ser["internal"].sum(-1).max() > 0.9 * e[0]
@@ -144,4 +154,5 @@ def test_cantilever_first_bending_frequency():
     tz = tz[tz > 0.1 * T_ref]
     assert len(tz) >= 1
     T = 2 * tz[0]
+    print(f"cantilever: period / Euler-Bernoulli - 1 = {T / T_ref - 1:+.4f}")
     assert abs(T / T_ref - 1) < 0.05, (T, T_ref)

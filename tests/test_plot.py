@@ -1,7 +1,6 @@
 """`jsph plot` on a run file and on a sweep JSON writes non-empty PNGs."""
 import json
 
-import numpy as np
 import pytest
 
 from jsph import cli

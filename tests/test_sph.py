@@ -148,12 +148,16 @@ def test_pair_loops_match_direct_formulas(dim):
     rng = np.random.default_rng(2)
     x = jnp.asarray(ps.x + 3e-5 * rng.normal(size=ps.x.shape))
     v = jnp.asarray(rng.normal(size=ps.x.shape))
-    F = sph.deformation_gradient(model, x)
-    P, _ = elastic.svk_stress(F, 40e9, 27e9)
     mass = 2700.0 * model.volume
-    got = (F, sph.internal_force(model, P), sph.hourglass_force(model, x, F, 70e9, 0.1),
-           sph.viscosity_force(model, x, v, mass, 2700.0, 5900.0, 0.5, 1.0))
-    ref = _reference_forces(model, x, v, P, F, 70e9, 0.1, mass, 2700.0, 5900.0, 0.5, 1.0)
+
+    @jax.jit
+    def both(model, x, v):
+        F = sph.deformation_gradient(model, x)
+        P, _ = elastic.svk_stress(F, 40e9, 27e9)
+        got = (F, sph.internal_force(model, P), sph.hourglass_force(model, x, F, 70e9, 0.1),
+               sph.viscosity_force(model, x, v, mass, 2700.0, 5900.0, 0.5, 1.0))
+        return got, _reference_forces(model, x, v, P, F, 70e9, 0.1, mass, 2700.0, 5900.0, 0.5, 1.0)
+    got, ref = both(model, x, v)
     for g, r in zip(got, ref):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=0,
                                    atol=1e-10 * float(jnp.max(jnp.abs(r))))

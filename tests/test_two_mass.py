@@ -162,7 +162,7 @@ def test_energy_closes(runs):
 
 @pytest.mark.parametrize("mode", ["jvp", "grad"])
 def test_rebound_gradient_in_G_c(mode):
-    """k = 0: dV/dG_C = -(1/M + 1/m) (2/3) / (2 sqrt(1 - 2 G_C (1/M + 1/m))) = -1/sqrt(0.4),
+    """k = 0: dV/dG_C = -(2/3) c / sqrt(1 - 2 G_C c), c = 1/M + 1/m (= -1/sqrt(0.4) here),
     through the breaking step (the partial multiplier makes V continuous and smooth in G_C).
     Reverse mode needs the fixed-trip-count solver (contact.fixed_iterations)."""
     from jsph.step import make_step, rollout
@@ -181,6 +181,7 @@ def test_rebound_gradient_in_G_c(mode):
         val, d = jax.jit(lambda g: jax.jvp(V, (g,), (jnp.ones_like(g),)))(G0)
     else:
         val, d = jax.jit(jax.value_and_grad(V))(G0)
-    exact = -(1 / M + 1 / m) * (2 / 3) / (2 * math.sqrt(1 - 2 * G * (1 / M + 1 / m)))
+    c = 1 / M + 1 / m
+    exact = -(2 / 3) * c / math.sqrt(1 - 2 * G * c)
     assert float(val) == pytest.approx(closed_form_k0(), rel=1e-9)
     assert float(d) == pytest.approx(exact, rel=1e-6)
