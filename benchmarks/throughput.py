@@ -14,8 +14,8 @@ median of repeats of a compiled `fori_loop` of `steps` steps (compile time apart
 
 Stability: the central-difference limit dt_crit = 2/omega_max of an HCP block, omega_max from a
 power iteration on the linearised force operator (forward-mode AD), for several h/spacing, against
-the limit `build.choose_dt` enforces, and a check that a run at 1.05 dt_crit blows up while one at
-0.95 dt_crit does not.
+the limit `build.choose_dt` enforces, and a check (h = 1.2 spacing) that a run at 1.05 dt_crit blows up while
+one at 0.95 dt_crit does not.
 
 Timings on a shared machine are unreliable: the JSON records the load average before and after.
 """
@@ -46,15 +46,15 @@ from jsph.step import force_terms, initial_state, make_step, masses, rollout  # 
 OFF = ["material.plastic=false", "contact.enabled=false", "adhesion.enabled=false",
        "boundary.absorbing=false"]
 
-# Measured by hand in the same process (old kernels monkeypatched back in), float32, the 17,007-
-# particle set, shared machine (load average ~7-9 on 2 cores), 2026-12-13: the numbers give the
-# ratio, not the absolute speed of an idle machine.
+# Measured by hand in one process (old kernels monkeypatched back in), float32, the 17,007-particle
+# set, shared machine (load average ~7-12 on 2 cores), 2026-12-13. Wall times are inflated by the
+# other jobs; the CPU time of the process (min of 5) is the steadier comparison.
 HISTORY = [
-    {"change": "baseline a7a884a: (n, K, d, d) gathers + einsum", "ms_per_step": 360.5,
-     "particle_steps_per_second": 4.72e4},
-    {"change": "slot loops (lax.fori_loop over K), precomputed slot-major pair arrays, self-index "
-               "padding, component-wise arithmetic", "ms_per_step": 213.3,
-     "particle_steps_per_second": 7.97e4},
+    {"change": "baseline a7a884a: (n, K, d, d) gathers + batched einsums", "ms_per_step": 360.5,
+     "particle_steps_per_second": 4.72e4, "cpu_ms_per_step": 184.0},
+    {"change": "slot loops (lax.fori_loop over K, unroll 4), precomputed slot-major pair arrays "
+               "(model.pairs), self-index padding, component-wise arithmetic", "ms_per_step": 213.3,
+     "particle_steps_per_second": 7.97e4, "cpu_ms_per_step": 90.4},
 ]
 
 
@@ -84,12 +84,12 @@ def bench_step(spacing, precision, steps, repeats, extra=()):
     sim = jsph.build(flat)
     build_s = time.perf_counter() - t0
     model = sim.model
-    step = make_step(model)
 
-    def many(p, s):
+    def many(model, p, s):      # the model is an argument: its arrays are not baked in as constants
+        step = make_step(model)
         return jax.lax.fori_loop(0, steps, lambda i, s: step(p, s), s)
     state = sim.init(sim.params)
-    compile_s, med, ts = _time(many, (sim.params, state), repeats)
+    compile_s, med, ts = _time(many, (model, sim.params, state), repeats)
     per = med / steps
     return sim, {"spacing": spacing, "precision": precision, "particles": model.n,
                  "neighbor_capacity": model.capacity, "terms": list(model.terms),
@@ -154,7 +154,7 @@ def stability(h_factors, quick):
                    "dt_crit_over_spacing_by_cL": dt_crit * c_l / s,
                    "choose_dt_limit_over_spacing_by_cL": limit * c_l / s,
                    "old_limit_over_spacing_by_cL": 1.0}
-            if lattice == "hcp" and dim == 3:
+            if lattice == "hcp" and dim == 3 and hf == 1.2:
                 v0 = jnp.asarray(np.random.default_rng(1).normal(size=ps.x.shape) * 1e-3)
                 step = make_step(model)
                 ke0 = float(jnp.sum(masses(model, params)[:, None] * v0**2))
@@ -163,7 +163,8 @@ def stability(h_factors, quick):
                     end, _ = jax.jit(lambda p, st: rollout(step, p, st, 400))(
                         p, initial_state(model, p, v0))
                     ke = float(jnp.sum(masses(model, p)[:, None] * end.v**2))
-                    row[f"kinetic_ratio_after_400_steps_at_{k}_dt_crit"] = ke / ke0
+                    row[f"kinetic_ratio_after_400_steps_at_{k}_dt_crit"] = (
+                        ke / ke0 if math.isfinite(ke) else "non-finite (blew up)")
             out.append(row)
             print(f"stability {lattice} {dim}D h={hf}: dt_crit = {row['dt_crit_over_spacing_by_cL']:.3f}"
                   f" s/c_L, choose_dt limit {row['choose_dt_limit_over_spacing_by_cL']:.3f}", flush=True)

@@ -68,7 +68,11 @@ def cmd_sweep(args):
 def cmd_grad(args):
     from .build import build
     from .gradients import check
-    flat = scene_mod.load(args.scene, args.sets)
+    sets = list(args.sets)
+    if args.mode == "reverse":
+        # The contact solve's early exit (a while_loop) has no reverse-mode derivative.
+        sets.append("contact.fixed_iterations=true")
+    flat = scene_mod.load(args.scene, sets)
     out = check(build(flat), args.of, args.wrt, mode=args.mode, rel_step=args.fd_step)
     print(_write(args.summary, out))
     return 0

@@ -265,7 +265,7 @@ def initial_substate(model: Model, params) -> dict:
     used = link_j < ns
     R = model.extra["contact_radius"]
     Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
-    S = 0.5 * jnp.pi * (R[:, None] ** 2 + Rp[link_j] ** 2)                          # Eq. (11)
+    S = adhesion_surface(R[:, None], Rp[link_j], model.dim)                          # Eq. (11)
     E = jnp.where(used, params.get("adhesion.G_c", 0.0) * S, 0.0).astype(dtype)
     z = jnp.zeros((ns, kl), dtype)
     return {"cand": cand, "x_build": xs, "build_step": jnp.zeros((), jnp.int32),
@@ -298,6 +298,16 @@ def _maybe_rebuild(model: Model, sub: dict, xs, xs_pred, step):
         return {**s, "cand": cand, "x_build": jax.lax.stop_gradient(xs), "build_step": step,
                 "rebuilds": s["rebuilds"] + 1, "need_rows": nr, "need_cells": ncell}
     return jax.lax.cond(need, rebuild, lambda s: s, sub)
+
+
+def adhesion_surface(Ra, Rb, dim: int):
+    """Adhesion surface of a linked pair, Eq. (11): S = pi/2 (R_a^2 + R_b^2) [m^2] in 3D, i.e. half
+    the summed cross-sections of the two pinballs. In 2D plane strain every extensive quantity is
+    per unit thickness, so the analogue is half the summed cross-section lengths per unit
+    thickness, S = R_a + R_b [m^2/m]; G_c S is then in J/m like the kinetic energy."""
+    if dim == 2:
+        return Ra + Rb
+    return 0.5 * jnp.pi * (Ra**2 + Rb**2)
 
 
 def _safe_norm(d, valid):
@@ -355,9 +365,12 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     # link also u <= 0 (no opening), with a pull of at most cap = sigma_c S dt (Eqs. (11), (12)).
     u_lo = -g0 / dt
     u_hi = jnp.where(linked, jnp.maximum(u_lo, 0.0), jnp.inf)
-    S = 0.5 * jnp.pi * (Ra**2 + Rb**2)                                               # Eq. (11)
-    sigma_c = params.get("adhesion.sigma_c", jnp.inf)
-    cap = jnp.where(linked, sigma_c * S * dt, 0.0)
+    S = adhesion_surface(Ra, Rb, model.dim)                                          # Eq. (11)
+    sigma_c = jnp.asarray(params.get("adhesion.sigma_c", jnp.inf), dtype)
+    # sigma_c = inf (Griffith) must not meet a zero tangent in a product (inf * 0 = NaN in jvp).
+    griffith = jnp.isinf(sigma_c)
+    cap = jnp.where(linked, jnp.where(griffith, jnp.inf,
+                                      jnp.where(griffith, 1.0, sigma_c) * S * dt), 0.0)
 
     # Only the engaged constraints (near touching, or linked) can take an impulse this step: a
     # pair a quarter pinball apart cannot close in one step at CFL <= 1 and impact speeds << c_L
@@ -468,7 +481,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         put = jnp.any(match, axis=1)
         partner = jnp.sum(jnp.where(match, cand[:, :, None], 0), axis=1)
         link_j = jnp.where(put, partner, link_j).astype(jnp.int32)
-        S_new = 0.5 * jnp.pi * (R[:, None] ** 2 + Rp[link_j] ** 2)                   # Eq. (11)
+        S_new = adhesion_surface(R[:, None], Rp[link_j], model.dim)                  # Eq. (11)
         E_tot = jnp.where(put, params.get("adhesion.G_c", 0.0) * S_new, E_tot)
         W_new = jnp.where(put, 0.0, W_new)
         lam = jnp.where(put, 0.0, lam)

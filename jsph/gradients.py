@@ -76,8 +76,8 @@ def outcomes_from(sim, params, state, series) -> dict:
 def _term_modules(model):
     mods = []
     if model.has("contact"):
-        from . import contact
-        mods.append(contact)
+        from . import contact, softstick
+        mods += [contact, softstick]
     if model.has("spring"):
         from . import pointmass
         mods.append(pointmass)

@@ -121,7 +121,7 @@ KEYS: dict[str, Key] = {
     "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),
     "adhesion.sigma_c": Key(float, "Pa", "maximum cohesive stress (inf: no cap, Griffith)", **POS, param=True),
     "adhesion.capacity": Key(int, "", "links per surface particle (0: automatic)", lo=0),
-    "adhesion.relaxation": Key(float, "", "smoothing of link breaking for gradients (0: the hard model)", lo=0.0, param=True),
+    "adhesion.relaxation": Key(float, "", "width (fraction of G_c S) of the link-integrity smoothing of soft_stuck_fraction (0: the hard count)", lo=0.0, param=True),
     # boundaries
     "boundary.base": Key(str, "", "bottom of the target", choices=("fixed", "free")),
     "boundary.absorbing": Key(bool, "", "impedance boundary on the target's bottom and sides, Eq. (22)"),

@@ -282,6 +282,14 @@ def observe(model: Model, params, state: State) -> dict:
             "max_von_mises": jnp.max(von_mises(_dev(sub["sigma"])))}
 
 
+def outcomes(sim, params, state: State, series: dict) -> dict:
+    """Differentiable plastic outcomes (jnp scalars) for `jsph grad` / calibration:
+    max_plastic_strain, max_temperature [K], plastic_work [J]."""
+    sub = state.terms["sph"]
+    return {"max_plastic_strain": jnp.max(sub["p"]), "max_temperature": jnp.max(sub["T"]),
+            "plastic_work": jnp.sum(sub["w_p"])}
+
+
 def summarize(sim, params, state: State, series: dict) -> dict:
     """Summary fields of a Johnson–Cook run (p and T never decrease, so the final maxima are the
     run's maxima)."""

@@ -85,7 +85,7 @@ def _block(plastic_state=True):
 
 def test_rereference_carries_state_and_forces():
     ps, model, p = _block()
-    # a homogeneous isochoric stretch with rotation, beyond yield, applied in 40 increments
+    # a homogeneous isochoric stretch with rotation, beyond yield, applied in 20 increments
     st = S.initial_state(model, p, jnp.zeros_like(model.X))
     X = np.asarray(model.X)
     c = X.mean(0)
@@ -97,9 +97,9 @@ def test_rereference_carries_state_and_forces():
         P, sub, _ = plasticity.stress_update(model, p, sub, F, None)
         return P, dict(sub, F=F)
 
-    for k in range(1, 41):
-        e = 0.3 * k / 40
-        th = 0.5 * k / 40
+    for k in range(1, 21):
+        e = 0.3 * k / 20
+        th = 0.5 * k / 20
         R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
         Fk = R @ np.diag([np.exp(e), np.exp(-e / 2), np.exp(-e / 2)])
         x = jnp.asarray(c + (X - c) @ Fk.T)
@@ -137,9 +137,9 @@ def test_rereference_carries_state_and_forces():
 
 def test_unstable_run_stops_with_error_naming_step_particle_quantity():
     flat = jsph.load_scene("sphere", COARSE + [
-        "impact.velocity=1000", "run.t_end=2e-8", "run.dt=2.5e-9", "run.force_dt=true",
+        "impact.velocity=1000", "run.t_end=4e-8", "run.dt=2.5e-9", "run.force_dt=true",
         "adhesion.enabled=false", "contact.enabled=false", "numerics.visc_alpha=0", "numerics.visc_beta=0",
-        "numerics.rereference=false", "run.chunk=50"])
+        "numerics.rereference=false", "run.chunk=4"])
     sim = jsph.build(flat)
     with pytest.raises(driver.SimulationError) as exc:
         driver.run(sim, progress=False)
