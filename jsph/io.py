@@ -55,6 +55,8 @@ import xml.etree.ElementTree as ET
 import h5py
 import numpy as np
 
+from .scene import flatten
+
 FORMAT = "jsph-run"
 FORMAT_VERSION = 1
 UNIT_SYSTEM = "SI: m, kg, s, Pa, J, K"
@@ -113,17 +115,6 @@ def _unit_of(path: str) -> tuple[str, str]:
     if "count" in name or name.startswith("n_"):
         return "", name.replace("_", " ")
     return "", name.replace("_", " ")
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, name + "/"))
-        else:
-            out[name] = v
-    return out
 
 
 def _nest(flat: dict) -> dict:
@@ -443,7 +434,7 @@ class RunWriter:
         """The driver hook: append the chunk's records, take the snapshots and checkpoint that
         fall due, flush."""
         self._units_dirty = False
-        rec_nested, rec = rec, _flatten(rec)
+        rec_nested, rec = rec, flatten(rec, sep="/")
         steps = np.asarray(rec["step"])
         new = steps > self.last_step
         if new.any():

@@ -25,12 +25,13 @@ def builtin_names() -> list[str]:
     return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
 
 
-def flatten(doc: dict, prefix: str = "") -> dict:
+def flatten(doc: dict, prefix: str = "", sep: str = ".") -> dict:
+    """Nested dicts to one level, keys joined by `sep` ("material.E"; HDF5 paths use "/")."""
     out = {}
     for k, v in doc.items():
         name = f"{prefix}{k}"
         if isinstance(v, dict):
-            out.update(flatten(v, name + "."))
+            out.update(flatten(v, name + sep, sep))
         else:
             out[name] = v
     return out
