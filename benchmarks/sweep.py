@@ -36,6 +36,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="cylinder")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--devices-only", action="store_true",
+                    help="only the 10-velocity sweep on 1 and 2 host devices")
     ap.add_argument("--devices-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     import jsph
@@ -46,7 +48,7 @@ def main():
         print("RESULT" + json.dumps(timed_sweep(flat, vel10, 2)))
         return
     out = {"scene": args.scene, "overrides": sets, "batches": []}
-    for b in (1, 2, 4, 8):
+    for b in (() if args.devices_only else (1, 2, 4, 8)):
         vels = vel10[:b]
         batched = timed_sweep(flat, vels, 1)
         t = time.perf_counter()
