@@ -2,6 +2,15 @@
 stability limit of the scheme.
 
     python benchmarks/throughput.py [--quick] [--out benchmarks/results/throughput.json]
+    python benchmarks/throughput.py --impact [--change "what changed"]   # JC + contact case only
+
+Johnson-Cook + contact case (`--impact`, issue 7 item 3): the full sphere scene (Johnson-Cook,
+contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rollout brings it to
+`--impact-warm` steps (the sphere touches after ~15 steps at 2.5 um, so the timed steps are all
+during contact, with the candidate rebuilds and solver sweeps of a real impact), then a compiled
+`fori_loop` of `--impact-steps` steps is timed (best of repeats, with the CPU time of the
+process and the load average). The figure is appended to benchmarks/results/throughput_history.json
+as {date, change, case, particle_steps_per_second, ..., load_average}.
 
 Particle sets: the sphere-on-block scene (jsph.load_scene('sphere', elastic, no contact, adhesion or
 absorbing boundary): Al sphere R 12.5 um on a 75 x 75 x 33.4 um block, HCP, h = 1.2 spacing) at
@@ -100,6 +109,57 @@ def bench_step(spacing, precision, steps, repeats, extra=()):
                  "repeat_seconds": ts}
 
 
+IMPACT = ["impact.velocity=500.0"]      # the sphere scene's own JC, contact, adhesion, absorbing
+
+
+def bench_impact(spacing, precision, warm, steps, repeats):
+    """Particle-steps/s of the Johnson-Cook + contact + adhesion step during the impact."""
+    flat = jsph.load_scene("sphere", IMPACT + [f"discretization.spacing={spacing!r}",
+                                               f'numerics.precision="{precision}"'])
+    sim = jsph.build(flat)
+    model = sim.model
+
+    def many(model, p, s, n):
+        step = make_step(model)
+        return jax.lax.fori_loop(0, n, lambda i, s: step(p, s), s)
+    t0 = time.perf_counter()
+    compiled = jax.jit(many).lower(model, sim.params, sim.init(sim.params),
+                                   jnp.int32(steps)).compile()
+    compile_s = time.perf_counter() - t0
+    state = compiled(model, sim.params, sim.init(sim.params), jnp.int32(warm))
+    jax.block_until_ready(state)
+    ts, cpu, loads = [], [], []
+    for _ in range(repeats):
+        loads.append(os.getloadavg()[0])
+        t, c = time.perf_counter(), time.process_time()
+        end = compiled(model, sim.params, state, jnp.int32(steps))
+        jax.block_until_ready(end)
+        ts.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    sub = end.terms["contact"]
+    best = float(np.min(ts))
+    return {"case": f"sphere JC+contact+adhesion 500 m/s, {precision}, spacing {spacing:g} m",
+            "particles": model.n, "surface_particles": int(model.extra["contact_surf"].shape[0]),
+            "warm_steps": warm, "timed_steps": steps, "repeats": repeats,
+            "compile_seconds": compile_s, "ms_per_step": best / steps * 1e3,
+            "particle_steps_per_second": model.n * steps / best,
+            "cpu_ms_per_step_min": float(np.min(cpu)) / steps * 1e3,
+            "repeat_seconds": ts, "load_average": loads,
+            "contacts_at_end": int(sub["n_contacts"]), "rebuilds_at_end": int(sub["rebuilds"]),
+            "solver_sweeps_last_step": int(sub["iterations"])}
+
+
+def record_history(entry: dict, change: str):
+    """Append one figure to benchmarks/results/throughput_history.json (a list)."""
+    import json
+    path = _common.RESULTS / "throughput_history.json"
+    hist = json.loads(path.read_text()) if path.exists() else []
+    hist.append({"date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "change": change,
+                 **entry, "machine": _common.machine()["cpu"]})
+    path.write_text(json.dumps(hist, indent=2, default=float))
+    return path
+
+
 def bench_driver(sim, chunk, repeats):
     """The host driver's compiled chunk: guarded steps (lax.cond) + per-step observation."""
     advance = make_advance(sim, chunk, 1)
@@ -176,7 +236,24 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer sizes and repeats (smoke test)")
     ap.add_argument("--out", default=str(_common.RESULTS / "throughput.json"))
     ap.add_argument("--no-stability", action="store_true")
+    ap.add_argument("--impact", action="store_true",
+                    help="only the Johnson-Cook + contact impact case, appended to the history")
+    ap.add_argument("--impact-spacing", type=float, default=2.5e-6)
+    ap.add_argument("--impact-precision", default="float32")
+    ap.add_argument("--impact-warm", type=int, default=100)
+    ap.add_argument("--impact-steps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--change", default="current tree", help="history label of this figure")
     a = ap.parse_args(argv)
+    if a.impact:
+        r = bench_impact(a.impact_spacing, a.impact_precision, a.impact_warm, a.impact_steps,
+                         a.repeats)
+        print(f"{r['case']}: {r['particles']} particles, {r['ms_per_step']:.1f} ms/step, "
+              f"{r['particle_steps_per_second']:.3g} particle-steps/s (CPU "
+              f"{r['cpu_ms_per_step_min']:.1f} ms/step, compile {r['compile_seconds']:.1f} s, "
+              f"load {r['load_average']})", flush=True)
+        print(f"appended to {record_history(r, a.change)}")
+        return
     load0 = os.getloadavg()
     spacings = [5e-6, 2.5e-6] if a.quick else [5e-6, 3.5e-6, 2.5e-6]
     steps, repeats = (2, 2) if a.quick else (5, 5)

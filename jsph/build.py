@@ -34,6 +34,10 @@ class Simulation:
     # Host hook (sim, params, state) -> (sim, state) called by the driver when a chunk stops on
     # ERR_DISTORTION alone: the reference-configuration update of plasticity.rereference_simulation.
     rereference: Callable | None = None
+    # flat -> dt [s] that a single run of the scene `flat` (same particles, other Params values,
+    # e.g. another impact velocity or E) would use; a sweep gives each member this dt. None: the
+    # builder's dt does not depend on Params (run.dt fixed).
+    time_step: Callable | None = None
 
     @property
     def dtype(self):
@@ -105,6 +109,13 @@ def choose_dt(flat: dict, spacing: float, c_l: float, v_max: float = 0.0):
                          f"(min(spacing, 0.85 h) / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
                          f"for {flat.get('run.cfl', 0.2):g} x the limit, or set run.force_dt = true")
     return dt, limit
+
+
+def impact_dt(flat: dict, spacing: float):
+    """(dt, dt_limit) [s] of an impact run: `choose_dt` with the material's c_L and the impact
+    velocity (the builder's rule, shared with sweep members)."""
+    c_l, _ = elastic_speeds(flat)
+    return choose_dt(flat, spacing, c_l, flat["impact.velocity"])
 
 
 def elastic_speeds(flat):
@@ -219,8 +230,7 @@ def build_impact(flat: dict) -> Simulation:
                         capacity=flat.get("discretization.neighbor_capacity", 0) or None,
                         extra=extra, dtype=dtype)
     c_l, c_bar = elastic_speeds(flat)
-    v_imp = flat["impact.velocity"]
-    dt, limit = choose_dt(flat, spacing, c_l, v_imp)
+    dt, limit = impact_dt(flat, spacing)
     params = make_params({**param_defaults, **flat, "run.dt": dt}, dtype)
     n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
     axis = np.eye(dim)[-1]
@@ -236,7 +246,8 @@ def build_impact(flat: dict) -> Simulation:
     rr = None
     if rereference:
         from .plasticity import rereference_simulation as rr
-    return Simulation(flat, model, params, n_steps, init, summarize_impact, info, rr)
+    return Simulation(flat, model, params, n_steps, init, summarize_impact, info, rr,
+                      time_step=lambda f: impact_dt(f, spacing)[0])
 
 
 JC_KEYS = ("A", "B", "N", "C", "pdot0", "M", "T0", "T_melt", "cp", "taylor_quinney")

@@ -318,42 +318,30 @@ def main(argv=None) -> int:
         commands.update(getattr(batch, "COMMANDS", {}))
     try:
         return commands[args.cmd](args)
-    except (scene_mod.SceneError, NeighborOverflowError, ValueError) as e:
+    except Exception as e:  # noqa: BLE001 - one line for the user, the traceback with --debug
         if debug:
             raise
-        print(f"jsph: error: {e}", file=sys.stderr)
-        return 2
-    except SimulationError as e:
-        if debug:
-            raise
-        print(f"jsph: run failed: {e}", file=sys.stderr)
-        return 3
-    except KeyError as e:
-        msg = _missing_key(e)
-        if debug or msg is None:
-            if debug:
-                raise
-            print(f"jsph: internal error: KeyError {e} (rerun with --debug for the traceback)",
-                  file=sys.stderr)
-            return 1
-        print(f"jsph: error: {msg}", file=sys.stderr)
-        return 2
+        message, code = _explain(e, SimulationError, NeighborOverflowError)
+        print(f"jsph: {message}", file=sys.stderr)
+        return code
     except KeyboardInterrupt:
         if debug:
             raise
         print("jsph: interrupted", file=sys.stderr)
         return 130
-    except OSError as e:
-        if debug:
-            raise
-        print(f"jsph: error: {e}", file=sys.stderr)
-        return 2
-    except Exception as e:  # noqa: BLE001 - one line for the user, the traceback with --debug
-        if debug:
-            raise
-        print(f"jsph: internal error: {type(e).__name__}: {e} (rerun with --debug for the "
-              f"traceback)", file=sys.stderr)
-        return 1
+
+
+def _explain(e: Exception, SimulationError, NeighborOverflowError):
+    """(one-line message, exit code) for an exception reaching the command line: 2 bad input,
+    3 a run that failed, 1 a bug (with a pointer to --debug)."""
+    if isinstance(e, (scene_mod.SceneError, NeighborOverflowError, ValueError, OSError)):
+        return f"error: {e}", 2
+    if isinstance(e, SimulationError):
+        return f"run failed: {e}", 3
+    if isinstance(e, KeyError) and _missing_key(e) is not None:
+        return f"error: {_missing_key(e)}", 2
+    what = f"KeyError {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+    return f"internal error: {what} (rerun with --debug for the traceback)", 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,7 +4,14 @@
                [--set K=V ...] [--batch B] [--devices N] [--summary sweep.json]
     jsph grad SCENE --wrt adhesion.G_c --of rebound_velocity [--mode forward|reverse] [--set ...]
     jsph calibrate SCENE --window 400:700 --velocities 200:900:100 --param adhesion.G_c
-               [--param adhesion.sigma_c] [--iterations N] [--lr 0.1] [--summary calib.json]
+               [--param adhesion.sigma_c] [--iterations N] [--lr 0.1] [--devices N]
+               [--summary calib.json]
+
+Several processes or hosts (sweep, calibrate): start the same command in every process with
+`--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed` alone where JAX
+detects the cluster: SLURM, Open MPI, cloud TPU); the batch is sharded over the devices of all
+processes, results are gathered into every process, and process 0 alone prints the JSON and
+writes `--summary` (see jsph.sharding).
 """
 from __future__ import annotations
 
@@ -24,6 +31,7 @@ def add_parsers(sub):
     s.add_argument("--devices", type=int, default=None, help="shard members over N devices (default: all)")
     s.add_argument("--summary", metavar="PATH.json")
     s.add_argument("--quiet", action="store_true")
+    _distributed_args(s)
 
     g = sub.add_parser("grad", help="derivative of a run outcome: AD against central finite differences")
     g.add_argument("scene")
@@ -43,8 +51,28 @@ def add_parsers(sub):
     c.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on log-parameters")
     c.add_argument("--width", type=float, default=0.005, help="softness of the 1 %% sticking rule")
     c.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    c.add_argument("--devices", type=int, default=None,
+                   help="shard the velocities over N devices (default: all)")
     c.add_argument("--summary", metavar="PATH.json")
     c.add_argument("--quiet", action="store_true")
+    _distributed_args(c)
+
+
+def _distributed_args(p):
+    p.add_argument("--distributed", action="store_true",
+                   help="jax.distributed.initialize() with cluster auto-detection")
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address (implies --distributed)")
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
+
+
+def _maybe_initialize(args):
+    """Join the jax.distributed job before any JAX computation; returns whether this process
+    writes the results (process 0, or the only process)."""
+    from . import sharding
+    if args.distributed or args.coordinator or args.num_processes:
+        sharding.initialize(args.coordinator, args.num_processes, args.process_id)
+    return sharding.is_main_process()
 
 
 def _write(path, obj):
@@ -56,12 +84,14 @@ def _write(path, obj):
 
 
 def cmd_sweep(args):
+    main = _maybe_initialize(args)
     from .sweep import parse_vary, sweep
     flat = scene_mod.load(args.scene, args.sets)
     vary = dict(parse_vary(v) for v in args.vary)
     res = sweep(flat, vary, batch=args.batch, devices=args.devices,
-                progress=not args.quiet and sys.stderr.isatty())
-    print(_write(args.summary, res.to_json()))
+                progress=main and not args.quiet and sys.stderr.isatty())
+    if main:
+        print(_write(args.summary, res.to_json()))
     return 0
 
 
@@ -79,6 +109,7 @@ def cmd_grad(args):
 
 
 def cmd_calibrate(args):
+    main = _maybe_initialize(args)
     from .calibrate import calibrate
     from .sweep import parse_vary
     flat = scene_mod.load(args.scene, args.sets)
@@ -89,8 +120,10 @@ def cmd_calibrate(args):
     _, vels = parse_vary(f"impact.velocity={args.velocities}")
     out = calibrate(flat, vels, window=(lo, hi), fit=args.param or ["adhesion.G_c"],
                     iterations=args.iterations, learning_rate=args.lr, width=args.width,
+                    devices=args.devices,
                     log=None if args.quiet else (lambda m: print(m, file=sys.stderr)))
-    print(_write(args.summary, out))
+    if main:
+        print(_write(args.summary, out))
     return 0
 
 

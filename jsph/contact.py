@@ -84,7 +84,9 @@ rate O(dt) (the multiplier cancels the opening the kicks predict every step) tha
 identity does not see as lost; this is the paper's model and vanishes as dt -> 0.
 
 Complexity per step: O(n_s) for the skin test, O(n_s (Kc + Kl)) for the pair geometry, O(engaged)
-per solver sweep, and at a rebuild O(n_s log n_s + n_s 3^d C).
+per solver sweep, and at a rebuild O(n_s log n_s + n_s 3^d C). Only the two O(n) copies in and out
+(x, v at the surface particles) touch the whole model: the pair geometry gathers from (n_s + 1)-row
+tables and the sweeps update an (n_s, d) velocity.
 """
 from __future__ import annotations
 
@@ -219,8 +221,8 @@ def build_candidates(model: Model, xs):
     nc = c[:, None, :] + offs[None]                                                  # (ns, 3^d, d)
     inside = jnp.all((nc >= 0) & (nc < G), axis=-1)
     nkey = jnp.where(inside, nc @ strides, -1)
-    start = jnp.searchsorted(skey, nkey, side="left")
-    stop = jnp.searchsorted(skey, nkey, side="right")
+    start = jnp.searchsorted(skey, nkey, side="left", method="scan_unrolled")
+    stop = jnp.searchsorted(skey, nkey, side="right", method="scan_unrolled")
     cnt = jnp.where(inside, stop - start, 0)
     t = jnp.arange(cc)
     ok = t[None, None, :] < cnt[..., None]                                          # (ns, 3^d, C)
@@ -230,7 +232,7 @@ def build_candidates(model: Model, xs):
     i = jnp.arange(ns)[:, None]
     xp = jnp.concatenate([xs, jnp.zeros((1, d), xs.dtype)])
     bp = jnp.concatenate([body, jnp.full((1,), -1, body.dtype)])
-    r2 = jnp.sum((xs[:, None, :] - xp[j]) ** 2, axis=-1)
+    r2 = sum((xs[:, None, a] - xp[:, a][j]) ** 2 for a in range(d))          # column-wise
     valid = ok & (j > i) & (bp[j] != body[:, None]) & (r2 < rc * rc)
     rank = jnp.cumsum(valid, axis=1) - 1
     slot = jnp.where(valid & (rank < kc), rank, kc)
@@ -311,10 +313,23 @@ def adhesion_surface(Ra, Rb, dim: int):
 
 
 def _safe_norm(d, valid):
-    r2 = jnp.sum(d * d, axis=-1)
+    """|d| of a list of d (N,) component columns, 1 where not `valid`."""
+    r2 = sum(c * c for c in d)
     r2s = jnp.where(valid, r2, 1.0)        # double where: no NaN gradient for empty slots
     r = jnp.sqrt(r2s)
     return jnp.where(valid, r, 1.0)
+
+
+# Per-pair vectors are handled as lists of (N,) component columns: XLA's CPU code for an
+# elementwise op followed by a reduction over a trailing axis of size 3 runs about 10x slower than
+# the same arithmetic on columns (measured here, as in jsph.sph).
+def _cols(a):
+    return [a[..., c] for c in range(a.shape[-1])]
+
+
+def _pad(a, value=0):
+    """a with one extra row of `value` appended, so the sentinel index reads it."""
+    return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], value, a.dtype)])
 
 
 def contact_stage(model: Model, params, state: State, v_half, m):
@@ -332,8 +347,12 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     adhesion = model.has("adhesion")
     dtype = v_half.dtype
 
+    # Everything below works on the n_s surface particles (a pair's ends are surface indices,
+    # sentinel n_s): gathers read (n_s + 1)-row tables that stay in cache and the solver sweeps
+    # update an (n_s, d) velocity, instead of (n + 1)-row arrays of the whole model.
     xs = state.x[surf]
-    sub = _maybe_rebuild(model, sub, xs, xs + dt * v_half[surf], state.step)
+    vs = v_half[surf]
+    sub = _maybe_rebuild(model, sub, xs, xs + dt * vs, state.step)
     cand, link_j = sub["cand"], sub["link_j"]
     active, broken = sub["link_active"], sub["link_broken"]
     used = link_j < ns
@@ -341,23 +360,25 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     has_link = jnp.any((cand[:, :, None] == link_j[:, None, :]) & used[:, None, :], axis=2)
     c_valid = (cand < ns) & ~has_link
 
-    # One constraint per slot: candidate slots first, then link slots.
-    row = jnp.broadcast_to(jnp.arange(ns)[:, None], (ns, kc + kl)).ravel()
+    # One constraint per slot: candidate slots first, then link slots. Row end A = the row's
+    # surface particle (a broadcast, no gather), partner end B = part (surface index).
+    K = kc + kl
+    row = jnp.broadcast_to(jnp.arange(ns)[:, None], (ns, K)).ravel()
     part = jnp.concatenate([cand, link_j], axis=1).ravel()
     valid = jnp.concatenate([c_valid, used], axis=1).ravel()
     linked = jnp.concatenate([jnp.zeros_like(c_valid), active], axis=1).ravel()
-    surf_p = jnp.concatenate([surf, jnp.full((1,), n, surf.dtype)])
-    Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
-    A, B = surf[row], surf_p[part]
-    Ra, Rb = R[row], Rp[part]
-    xpad = jnp.concatenate([state.x, jnp.zeros((1, d), dtype)])
-    dvec = xpad[A] - xpad[B]
+    Rp = _pad(R)
+    Ra, Rb = jnp.broadcast_to(R[:, None], (ns, K)).ravel(), Rp[part]
+    at_rows = lambda col: jnp.broadcast_to(col[:, None], (ns, K)).ravel()   # value at end A
+    xsp = _pad(xs)
+    dvec = [at_rows(xs[:, c]) - xsp[:, c][part] for c in range(d)]            # x_A - x_B
     r = _safe_norm(dvec, valid)
-    nrm = jnp.where(valid[:, None], dvec / r[:, None], 0.0)
+    nrm = [jnp.where(valid, dc / r, 0.0) for dc in dvec]
     g0 = jnp.where(valid, r - (Ra + Rb), 0.0)
     im = jnp.where(model.fixed, 0.0, 1.0 / m)
-    imp = jnp.concatenate([im, jnp.zeros(1, dtype)])
-    w_true = imp[A] + imp[B]
+    ims = im[surf]
+    imsp = _pad(ims)
+    w_true = at_rows(ims) + imsp[part]
     valid = valid & (w_true > 0)
     wt_safe = jnp.where(valid, w_true, 1.0)
 
@@ -383,67 +404,69 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     sel = jnp.nonzero(engaged, size=ka, fill_value=nc_all)[0]
     ok = sel < nc_all
     selc = jnp.minimum(sel, nc_all - 1)
-    a = jnp.where(ok, A[selc], n)
-    b = jnp.where(ok, B[selc], n)
-    nrm_k = jnp.where(ok[:, None], nrm[selc], 0.0)
+    a = jnp.where(ok, row[selc], ns)
+    b = jnp.where(ok, part[selc], ns)
+    nrm_k = jnp.where(ok[:, None], jnp.stack([c[selc] for c in nrm], axis=-1), 0.0)   # (ka, d)
     ulo_k, uhi_k, cap_k = u_lo[selc], u_hi[selc], cap[selc]
     wt_k = jnp.where(ok, w_true[selc], 0.0)
-    cnt = (jax.ops.segment_sum(ok.astype(dtype), a, num_segments=n + 1)
-           + jax.ops.segment_sum(ok.astype(dtype), b, num_segments=n + 1))
+    cnt = (jax.ops.segment_sum(ok.astype(dtype), a, num_segments=ns + 1)
+           + jax.ops.segment_sum(ok.astype(dtype), b, num_segments=ns + 1))
     cnt = jnp.maximum(cnt, 1.0)
-    w_split = cnt[a] * imp[a] + cnt[b] * imp[b]
+    w_split = cnt[a] * imsp[a] + cnt[b] * imsp[b]
     ws_safe = jnp.where(ok, w_split, 1.0)
 
-    def rel_u_full(v):
-        vp = jnp.concatenate([v, jnp.zeros((1, d), dtype)])
-        return jnp.sum(nrm * (vp[A] - vp[B]), axis=-1)
+    def rel_u_full(vs):
+        vsp = _pad(vs)
+        return sum(nc * (at_rows(vs[:, c]) - vsp[:, c][part]) for c, nc in enumerate(nrm))
 
-    def rel_u(v):
-        vp = jnp.concatenate([v, jnp.zeros((1, d), dtype)])
-        return jnp.sum(nrm_k * (vp[a] - vp[b]), axis=-1)
+    nk = _cols(nrm_k)
 
-    def apply_to(v, dP, nr, i, j):
+    def rel_u(vs):
+        vsp = _pad(vs)
+        return sum(nc * (vsp[:, c][a] - vsp[:, c][b]) for c, nc in enumerate(nk))
+
+    def apply_to(vs, dP, nr, i, j):
         f = dP[:, None] * nr
-        dv = (jax.ops.segment_sum(f, i, num_segments=n + 1)
-              - jax.ops.segment_sum(f, j, num_segments=n + 1))[:n]
-        return v + im[:, None] * dv
+        dv = (jax.ops.segment_sum(f, i, num_segments=ns + 1)
+              - jax.ops.segment_sum(f, j, num_segments=ns + 1))[:ns]
+        return vs + ims[:, None] * dv
 
     vref = jnp.maximum(jnp.max(jnp.abs(v_half)), jnp.finfo(dtype).tiny)
     tol = model.option("contact.tolerance")
     iters = model.option("contact.iterations")
 
     def sweep(carry):
-        v, P, res, it, done = carry
-        u_base = rel_u(v) - P * w_split        # this constraint's own impulse removed
+        vs, P, res, it, done = carry
+        u_base = rel_u(vs) - P * w_split       # this constraint's own impulse removed
         push = jnp.maximum(ulo_k - u_base, 0.0) / ws_safe
         pull = jnp.minimum(jnp.maximum(u_base - uhi_k, 0.0) / ws_safe, cap_k)
         P_new = jnp.where(ok & ~done, push - pull, P)
         dP = P_new - P
         r_now = jnp.max(jnp.abs(dP) * wt_k) / vref
-        v = apply_to(v, dP, nrm_k, a, b)
+        vs = apply_to(vs, dP, nrm_k, a, b)
         res = jnp.where(done, res, r_now)
         it = jnp.where(done, it, it + 1)
-        return v, P_new, res, it, done | (r_now < tol)
+        return vs, P_new, res, it, done | (r_now < tol)
 
-    carry = (v_half, jnp.zeros(ka, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+    carry = (vs, jnp.zeros(ka, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
              jnp.zeros((), bool))
     if model.option("contact.fixed_iterations"):
         # A static trip count: reverse-mode differentiable; sweeps after convergence are no-ops.
-        v, Pk, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
+        vs, Pk, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
     else:
         # Stop at the tolerance (forward-mode differentiable, the cheap default).
-        v, Pk, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
+        vs, Pk, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
     P = jnp.zeros(nc_all + 1, dtype).at[sel].set(Pk)[:nc_all]
     # A pair left out of the solve that would still interpenetrate is a solver failure.
-    missed = valid & ~engaged & (g0 + dt * rel_u_full(v) < 0.0)
+    missed = valid & ~engaged & (g0 + dt * rel_u_full(vs) < 0.0)
 
     # ---- links: work of Eq. (13), breaking, creation ----
-    P2 = P.reshape(ns, kc + kl)
+    P2 = P.reshape(ns, K)
     P_link = P2[:, kc:]
     q = jnp.maximum(-P_link, 0.0) * active
-    u_post = rel_u_full(v).reshape(ns, kc + kl)[:, kc:]
-    wl = w_true.reshape(ns, kc + kl)[:, kc:]
-    wl_safe = wt_safe.reshape(ns, kc + kl)[:, kc:]
+    u_post = rel_u_full(vs).reshape(ns, K)[:, kc:]
+    wl = w_true.reshape(ns, K)[:, kc:]
+    wl_safe = wt_safe.reshape(ns, K)[:, kc:]
     u_a = u_post + q * wl                    # opening velocity the link's impulse cancels
     # Eq. (13) evaluated across the impulse: the link's impulse q = Lambda dt takes the pair's
     # opening velocity from u_a to u_post, so its work is q (u_a + u_post)/2 = q (u_post + q w/2)
@@ -460,9 +483,8 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     disc_s = jnp.where(brk & (disc > 0), disc, 1.0)
     q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
     q_brk = jnp.clip(q_brk, 0.0, q)          # round-off guard: never pull more than solved
-    lam_brk = q_brk / dt
     corr = jnp.concatenate([jnp.zeros((ns, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
-    v = apply_to(v, corr.ravel(), nrm, A, B)  # give back the part of the pull that is not paid
+    vs = apply_to(vs, corr.ravel(), jnp.stack(nrm, axis=-1), row, part)   # give back the unpaid pull
     W_new = jnp.where(brk, E_tot, W_old + dW)
     lam = jnp.where(active, q_brk / dt, sub["link_lam"])
     active_new = active & ~brk
@@ -470,16 +492,20 @@ def contact_stage(model: Model, params, state: State, v_half, m):
 
     n_contacts = jnp.sum((P > 0) & valid).astype(jnp.int32)
     if adhesion:
-        # New links: candidate pairs (never linked before) whose contact impulse is active.
+        # New links: candidate pairs (never linked before) whose contact impulse is active. The
+        # r-th new pair of a row takes the row's r-th free link slot: queue the new partners in
+        # rank order, then each free slot of rank r < (number of new pairs) reads queue[r].
         new = (P2[:, :kc] > 0) & c_valid
         free = ~used
         r_new = jnp.cumsum(new, axis=1) - 1
         r_free = jnp.cumsum(free, axis=1) - 1
-        match = new[:, :, None] & free[:, None, :] & (r_new[:, :, None] == r_free[:, None, :])
         n_new = jnp.sum(new, axis=1)
         overflow = n_new > jnp.sum(free, axis=1)
-        put = jnp.any(match, axis=1)
-        partner = jnp.sum(jnp.where(match, cand[:, :, None], 0), axis=1)
+        rows = jnp.arange(ns)[:, None]
+        queue = jnp.full((ns, kc + 1), ns, jnp.int32).at[
+            rows, jnp.where(new, r_new, kc)].set(cand)[:, :kc]
+        put = free & (r_free < n_new[:, None])
+        partner = jnp.take_along_axis(queue, jnp.clip(r_free, 0, kc - 1), axis=1)
         link_j = jnp.where(put, partner, link_j).astype(jnp.int32)
         S_new = adhesion_surface(R[:, None], Rp[link_j], model.dim)                  # Eq. (11)
         E_tot = jnp.where(put, params.get("adhesion.G_c", 0.0) * S_new, E_tot)
@@ -492,10 +518,12 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         state = flag_error(state, ERR_LINK_OVERFLOW, bad_link)
 
     # ---- end-of-step gaps (x^{n+1} = x^n + dt v exactly), overflow and solver flags ----
-    x_end = xpad.at[:n].add(dt * v)
-    r_end = _safe_norm(x_end[A] - x_end[B], valid)
+    xs_end = xs + dt * vs
+    xep = _pad(xs_end)
+    r_end = _safe_norm([at_rows(xs_end[:, c]) - xep[:, c][part] for c in range(d)], valid)
     g_end = jnp.where(valid, r_end - (Ra + Rb), jnp.inf)
-    g_link = g_end.reshape(ns, kc + kl)[:, kc:]
+    v = v_half.at[surf].set(vs)              # only surface particles take impulses
+    g_link = g_end.reshape(ns, K)[:, kc:]
     n_act = jnp.sum(active_new)
     mean_gap = jnp.sum(jnp.where(active_new, g_link, 0.0)) / jnp.maximum(n_act, 1)
 

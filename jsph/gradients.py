@@ -103,8 +103,13 @@ def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,
 
 
 def available(sim) -> list[str]:
-    shapes = jax.eval_shape(lambda p: outcomes(sim, p), sim.params)
-    return sorted(shapes)
+    """Names of the differentiable outcomes of `sim` (traced once, by shape only, then cached in
+    sim.info: tracing the whole rollout is seconds for a contact scene)."""
+    cache = sim.info.setdefault("_outcome_names", {})
+    key = (sim.n_steps, id(sim.model))
+    if key not in cache:
+        cache[key] = sorted(jax.eval_shape(lambda p: outcomes(sim, p), sim.params))
+    return cache[key]
 
 
 def scalar_fn(sim, of: str, wrt: str, checkpoint=False):
@@ -128,6 +133,10 @@ def value_and_derivative(sim, of: str, wrt: str, mode: str = "forward"):
         f = scalar_fn(sim, of, wrt)
         val, der = jax.jit(lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),)))(x0)
     elif mode == "reverse":
+        if sim.model.has("contact") and not sim.model.option("contact.fixed_iterations"):
+            raise ValueError("reverse mode needs contact.fixed_iterations = true (the contact "
+                             "solve's early exit is a while_loop, which has no reverse-mode "
+                             "derivative); rebuild with --set contact.fixed_iterations=true")
         f = scalar_fn(sim, of, wrt, checkpoint=True)
         val, der = jax.jit(jax.value_and_grad(f))(x0)
     else:

@@ -292,9 +292,9 @@ def read_checkpoint(path):
         return {k: _attr(v) for k, v in g.attrs.items()}, _read_group(g["state"]), params, model
 
 
-def restore_model(template, arrays: dict):
-    """The Model `template` (as the scene builds it) with its arrays replaced by a checkpoint's
-    (a reference-configuration update may have changed them, capacities included)."""
+def _restore(template, arrays: dict, what: str, strict: bool):
+    """`template`'s pytree with every leaf replaced by arrays[path]; with `strict` the shape and
+    dtype of each must match the template's."""
     import jax
     import jax.numpy as jnp
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
@@ -302,28 +302,26 @@ def restore_model(template, arrays: dict):
     for path, leaf in leaves:
         name = "/".join(_key_name(k) for k in path)
         if name not in arrays:
-            raise ValueError(f"checkpoint model has no {name!r}: written by a different version")
-        out.append(jnp.asarray(arrays[name]))
+            raise ValueError(f"checkpoint {what}has no {name!r}: written by a different model or version")
+        a = np.asarray(arrays[name])
+        if strict and (a.shape != tuple(leaf.shape) or a.dtype != leaf.dtype):
+            raise ValueError(f"checkpoint {name!r} is {a.dtype}{list(a.shape)}, this model needs "
+                             f"{leaf.dtype}{list(leaf.shape)}")
+        out.append(jnp.asarray(a))
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def restore_model(template, arrays: dict):
+    """The Model `template` (as the scene builds it) with its arrays replaced by a checkpoint's
+    (a reference-configuration update may have changed them, capacities included: no shape
+    check)."""
+    return _restore(template, arrays, "model ", strict=False)
 
 
 def restore_state(template, arrays: dict):
     """A State shaped like `template` (a State or its jax.eval_shape) with leaves from `arrays`
     ({path: numpy}); every path, shape and dtype must match."""
-    import jax
-    import jax.numpy as jnp
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
-    out = []
-    for path, leaf in leaves:
-        name = "/".join(_key_name(k) for k in path)
-        if name not in arrays:
-            raise ValueError(f"checkpoint has no {name!r}: written by a different model or version")
-        a = np.asarray(arrays[name])
-        if a.shape != tuple(leaf.shape) or a.dtype != leaf.dtype:
-            raise ValueError(f"checkpoint {name!r} is {a.dtype}{list(a.shape)}, this model needs "
-                             f"{leaf.dtype}{list(leaf.shape)}")
-        out.append(jnp.asarray(a))
-    return jax.tree_util.tree_unflatten(treedef, out)
+    return _restore(template, arrays, "", strict=True)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -65,9 +65,11 @@ NEWTON_ITERATIONS = 24
 # Gradient-safe elementwise helpers (double jnp.where: the untaken branch never sees a bad input)
 # ---------------------------------------------------------------------------------------------
 def _safe_pow(x, a):
-    """x^a for x >= 0, 0 at x <= 0, with finite gradients at 0 (the true one is infinite for a < 1)."""
+    """x^a for x >= 0, 0 at x <= 0, with finite gradients at 0 (the true one is infinite for a < 1).
+    Written exp(a ln x): XLA's CPU pow with a traced exponent ran 2.4x slower than exp and log on
+    this machine (same value to about 1 ulp)."""
     ok = x > 0
-    return jnp.where(ok, jnp.where(ok, x, 1.0) ** a, 0.0)
+    return jnp.where(ok, jnp.exp(a * jnp.log(jnp.where(ok, x, 1.0))), 0.0)
 
 
 def _safe_sqrt(x):
@@ -133,19 +135,26 @@ def flow_stress(params, p, pdot, T, thermal_softening=True):
     return hard * rate * thermal_factor(params, T, thermal_softening)
 
 
-def _flow_slope(params, p, dp, dt, T, thermal_softening):
-    """d sigma_Y / d dp at p + dp, rate dp/dt (only guides the Newton iteration; capped at p -> 0
-    where the true slope of p^N is infinite)."""
+def _flow_and_slope(params, p, dp, dt, therm):
+    """sigma_Y(p + dp, dp/dt, T) of Eq. (9) and its slope d sigma_Y / d dp, for the Newton
+    iteration of `radial_return`. The thermal factor `therm` = 1 - theta^M is passed in (T is fixed
+    during the return), and the slope reuses the power and the logarithm of the flow stress
+    (d (p^N)/dp = N p^N / p), so an iteration costs one pow and one log per particle, not five
+    pows and two logs: the return is most of the plastic stress update's time. The slope only
+    guides the iteration (the root is bracketed): N p^N / max(p, 1e-12) stays finite as p -> 0,
+    where the true slope of p^N is infinite."""
     A, B, N, C = (params[f"material.{k}"] for k in "ABNC")
-    pt = jnp.maximum(p + dp, 1e-12)
-    rate_ratio = dp / (dt * params["material.pdot0"])
-    hard = A + B * pt**N
-    rate = 1.0 + C * _log_rate(rate_ratio)
-    therm = thermal_factor(params, T, thermal_softening)
-    d_hard = B * N * pt ** (N - 1.0)
-    fast = rate_ratio > 1.0
+    pt = p + dp
+    ptN = _safe_pow(pt, N)
+    ratio = dp / dt / params["material.pdot0"]
+    lr = _log_rate(ratio)
+    hard = A + B * ptN
+    rate = 1.0 + C * lr
+    y = hard * rate * therm
+    d_hard = B * N * ptN / jnp.maximum(pt, 1e-12)
+    fast = ratio > 1.0
     d_rate = jnp.where(fast, C / jnp.where(fast, dp, 1.0), 0.0)
-    return (d_hard * rate + hard * d_rate) * therm
+    return y, (d_hard * rate + hard * d_rate) * therm
 
 
 def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=NEWTON_ITERATIONS):
@@ -161,17 +170,17 @@ def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=
     lo = jnp.zeros_like(q_tr)
     hi = jnp.where(yielding, q_tr / (3.0 * G), 0.0)
     x = 0.5 * (lo + hi)
-
-    def g(dp):
-        return q_tr - 3.0 * G * dp - flow_stress(params, p + dp, dp / dt, T, thermal_softening)
+    therm = thermal_factor(params, T, thermal_softening)
 
     def body(_, c):
         x, lo, hi = c
-        gx = g(x)
+        # The barrier makes XLA compute sigma_Y and its slope once per iteration: without it the
+        # three carried arrays were three fusions, each recomputing the pow and the log.
+        y, dy = jax.lax.optimization_barrier(_flow_and_slope(params, p, x, dt, therm))
+        gx = q_tr - 3.0 * G * x - y
         lo = jnp.where(gx > 0, x, lo)
         hi = jnp.where(gx > 0, hi, x)
-        slope = -3.0 * G - _flow_slope(params, p, x, dt, T, thermal_softening)
-        xn = x - gx / slope
+        xn = x - gx / (-3.0 * G - dy)
         inside = (xn >= lo) & (xn <= hi)      # non-strict: a converged x stays put
         return jnp.where(inside, xn, 0.5 * (lo + hi)), lo, hi
 

@@ -13,7 +13,15 @@ compiled chunk over (params, state, n_end):
   101/192). A member that still overflows reports it in its own summary (`error`), the others go on;
 - `batch` members run at a time (memory), `devices` shards each batch's member axis over a 1-D
   `jax.sharding.Mesh` (padding the batch to a multiple of the device count by repeating its last
-  member, whose copy is dropped from the results).
+  member, whose copy is dropped from the results); see `jsph.sharding`.
+
+Across processes and hosts: start the same command in every process after
+`jax.distributed.initialize()` (`jsph sweep ... --coordinator HOST:PORT --num-processes N
+--process-id I`, or `jsph.sharding.initialize`). The mesh spans the devices of all processes;
+each process computes the members on its own devices (its part), the per-chunk records and
+final states are gathered with `multihost_utils.process_allgather`, so `sweep` returns the same
+complete `SweepResult` in every process, and the CLI writes `--summary` (and prints the JSON)
+in process 0 only.
 
 Results equal one-at-a-time `driver.run` calls within floating-point tolerance (tests).
 """
@@ -28,7 +36,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .build import build, choose_dt, elastic_speeds
+from . import sharding
+from .build import build
+from .diagnostics import make_observe
 from .driver import describe_error, make_advance, make_summary
 from .keys import KEYS
 from .scene import SceneError, validate
@@ -41,10 +51,12 @@ class SweepResult:
     compile_seconds: float
     batch: int
     devices: int
+    run_seconds: float = 0.0   # time in the stepping loops alone (no build, no compilation)
 
     def to_json(self) -> dict:
         return {"wall_seconds": self.wall_seconds, "compile_seconds": self.compile_seconds,
-                "batch": self.batch, "devices": self.devices, "runs": self.runs}
+                "run_seconds": self.run_seconds, "batch": self.batch, "devices": self.devices,
+                "runs": self.runs}
 
 
 def parse_vary(text: str):
@@ -86,25 +98,32 @@ def _check_varied(flat, vary):
 
 
 def member_params(sim, flat, member: dict):
-    """Params of one member: the varied leaves set, and run.dt re-derived as a single run would."""
+    """Params and step count of one member: the varied leaves set, and run.dt re-derived by the
+    builder's own rule (`sim.time_step`, e.g. `build.impact_dt`), as a single run of the member
+    would choose it (an explicit run.dt, varied or not, is kept after its stability check)."""
     mflat = validate({**flat, **member})
     p = dict(sim.params)
     for k, v in member.items():
         p[k] = jnp.asarray(v, sim.dtype)
-    c_l, _ = elastic_speeds(mflat)
-    if "run.dt" not in member:
-        dt, _ = choose_dt(mflat, sim.info.get("spacing", sim.model.spacing), c_l,
-                                    mflat.get("impact.velocity", 0.0)
-                                    if sim.scene.get("scene.kind", "impact") == "impact" else 0.0)
-        if sim.scene.get("run.dt", 0.0) == 0.0 or "impact.velocity" in member:
-            p["run.dt"] = jnp.asarray(dt if mflat.get("run.dt", 0.0) == 0.0 else mflat["run.dt"], sim.dtype)
-    n_steps = int(math.ceil(mflat["run.t_end"] / float(p["run.dt"]) - 1e-9)) if "run.t_end" in mflat else sim.n_steps
+    dt = (sim.time_step(mflat) if sim.time_step is not None
+          else float(mflat.get("run.dt") or sim.params["run.dt"]))
+    p["run.dt"] = jnp.asarray(dt, sim.dtype)
+    n_steps = int(math.ceil(mflat["run.t_end"] / dt - 1e-9)) if "run.t_end" in mflat else sim.n_steps
     return p, n_steps
+
+
+def stack(trees: list):
+    """Stack a list of equal pytrees along a new leading (batch) axis."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
 def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | None = None,
           progress: bool = False, chunk: int | None = None) -> SweepResult:
-    """Run every member of the Cartesian product `vary` {key: [values]} of the scene `flat`."""
+    """Run every member of the Cartesian product `vary` {key: [values]} of the scene `flat`.
+
+    `devices`: shard each batch over that many devices (default: all visible, across processes
+    after `jax.distributed.initialize()`); `batch`: members per compiled batch (rounded up to a
+    multiple of the device count). Every process returns the complete result."""
     _check_varied(flat, vary)
     # Size the static model (capacities) for the worst member: the largest impact velocity.
     worst = dict(flat)
@@ -113,59 +132,61 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
     sim = build(validate(worst))
     mem = members(vary)
     pars, nsteps = zip(*(member_params(sim, flat, m) for m in mem))
-    ndev = len(jax.devices()) if devices is None else int(devices)
-    if ndev < 1 or ndev > len(jax.devices()):
-        raise SceneError(f"--devices {devices}: allowed 1..{len(jax.devices())} (visible devices)")
-    batch = batch or len(mem)
-    batch = max(ndev, int(math.ceil(batch / ndev)) * ndev)
+    ndev = sharding.device_count(devices)
+    batch = sharding.padded_batch(len(mem), ndev, batch)
+    # Under vmap the guarded step's cond is a select: a member past its n_end still pays for its
+    # steps. So the chunk divides the longest member's step count into equal pieces (no
+    # overshoot past it), with at most run.chunk steps each.
     chunk = chunk or sim.scene.get("run.chunk", 500)
+    n_max = max(nsteps)
+    chunk = int(math.ceil(n_max / math.ceil(n_max / chunk)))
+    mesh = sharding.batch_mesh(ndev)
     adv = make_advance(sim, chunk)
-    vadv = jax.jit(jax.vmap(adv, in_axes=(None, 0, 0, 0)))
-    mesh = None
-    if ndev > 1:
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-        mesh = Mesh(np.array(jax.devices()[:ndev]), ("batch",))
-        shard = NamedSharding(mesh, PartitionSpec("batch"))
+    vadv = jax.jit(sharding.over_batch(jax.vmap(adv, in_axes=(None, 0, 0, 0)), mesh,
+                                       (False, True, True, True)))
+    vinit = jax.jit(sharding.over_batch(jax.vmap(sim.init), mesh, (True,)))
+    observe = make_observe(sim.model)
+    vobserve = jax.jit(sharding.over_batch(jax.vmap(observe), mesh, (True, True)))
+    model = sharding.replicate(sim.model, mesh)
     t0 = time.perf_counter()
     runs = []
-    compile_seconds = 0.0
+    compile_seconds = run_seconds = 0.0
     compiled = None
     for start in range(0, len(mem), batch):
         idx = list(range(start, min(start + batch, len(mem))))
-        pad = idx + [idx[-1]] * (batch - len(idx))
-        P = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[pars[i] for i in pad])
-        n_end = jnp.asarray([nsteps[i] for i in pad], jnp.int32)
-        S = jax.jit(jax.vmap(sim.init))(P)
-        if mesh is not None:
-            P, S, n_end = jax.device_put((P, S, n_end), shard)
+        pad = sharding.pad_indices(idx, batch)
+        P_host = stack([pars[i] for i in pad])
+        P, n_end = sharding.shard((P_host, np.asarray([nsteps[i] for i in pad], np.int32)), mesh)
+        S = vinit(P)
         if compiled is None:
             tc = time.perf_counter()
-            compiled = vadv.lower(sim.model, P, S, n_end).compile()
+            compiled = vadv.lower(model, P, S, n_end).compile()
             compile_seconds = time.perf_counter() - tc
-        from .diagnostics import make_observe
-        obs0 = jax.vmap(lambda p, s: make_observe(sim.model)(p, s))(P, S)
+        obs0 = vobserve(P, S)
         obs0["step"] = S.step
-        recs = [jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None], jax.device_get(obs0))]
+        recs = [jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None],
+                                       jax.device_get(sharding.to_local(obs0)))]
         tb = time.perf_counter()
-        total = int(np.sum(np.asarray(n_end)))
+        n_end_host = np.asarray([nsteps[i] for i in pad])
         bar = None
         if progress:
             from tqdm.auto import tqdm
-            bar = tqdm(total=total, unit="step", desc=f"sweep {start // batch + 1}")
+            bar = tqdm(total=int(n_end_host.sum()), unit="step", desc=f"sweep {start // batch + 1}")
         done_prev = 0
         while True:
-            steps, err = np.asarray(S.step), np.asarray(S.error)
-            if np.all((steps >= np.asarray(n_end)) | (err != 0)):
-                break
-            S, rec = compiled(sim.model, P, S, n_end)
-            recs.append(jax.device_get(rec))
+            steps, err = (np.asarray(a) for a in sharding.to_local((S.step, S.error)))
             if bar is not None:
-                done = int(np.sum(np.asarray(S.step)))
-                bar.update(done - done_prev)
-                done_prev = done
+                bar.update(int(steps.sum()) - done_prev)
+                done_prev = int(steps.sum())
+            if np.all((steps >= n_end_host) | (err != 0)):
+                break
+            S, rec = compiled(model, P, S, n_end)
+            recs.append(jax.device_get(sharding.to_local(rec)))
         if bar is not None:
             bar.close()
         wall_batch = time.perf_counter() - tb
+        run_seconds += wall_batch
+        S = sharding.to_local(S)
         allrec = jax.tree_util.tree_map(lambda *a: np.concatenate(a, axis=1), *recs)
         for j, i in enumerate(idx):
             st = jax.tree_util.tree_map(lambda a: a[j], S)
@@ -173,11 +194,12 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
             s = np.asarray(ser["step"])
             keep = np.concatenate([[True], s[1:] > s[:-1]])
             ser = jax.tree_util.tree_map(lambda a: a[keep], ser)
-            p_i = jax.tree_util.tree_map(lambda a: a[j], P)
+            p_i = jax.tree_util.tree_map(lambda a: a[j], P_host)
             summ = make_summary(sim, p_i, st, ser, wall_batch / len(idx), compile_seconds,
                                 int(st.step))
             if int(st.error) != 0:
                 summ["error"] = describe_error(sim, st)
             runs.append({**mem[i], **summ})
     return SweepResult(runs=runs, wall_seconds=time.perf_counter() - t0,
-                       compile_seconds=compile_seconds, batch=batch, devices=ndev)
+                       compile_seconds=compile_seconds, batch=batch, devices=ndev,
+                       run_seconds=run_seconds)

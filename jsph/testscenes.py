@@ -66,7 +66,8 @@ def _finish(flat, ps, h, dtype, fixed, velocity_fn, info, kind):
 
     def summarize(sim, params, state, series):
         return {kind: {k: v for k, v in sim.info.items() if isinstance(v, (int, float))}}
-    return Simulation(flat, model, params, n_steps, init, summarize, info)
+    return Simulation(flat, model, params, n_steps, init, summarize, info, time_step=lambda f:
+                      choose_dt(f, ps.spacing, elastic_speeds(f)[0], f.get("excitation.velocity", 1.0))[0])
 
 
 @builder("bar")
