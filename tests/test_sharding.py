@@ -56,13 +56,8 @@ CALIBRATE = textwrap.dedent("""
 """)
 
 
-def test_calibration_loss_and_gradient_match_between_1_and_2_devices(tmp_path):
-    script = tmp_path / "calibrate2.py"
-    script.write_text(CALIBRATE)
-    p = subprocess.run([sys.executable, str(script), json.dumps(CAL)], capture_output=True,
-                       text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    assert p.returncode == 0, p.stderr[-3000:]
-    out = json.loads(p.stdout.split("RESULT", 1)[1])
+def test_calibration_loss_and_gradient_match_between_1_and_2_devices(run_script):
+    out = run_script(CALIBRATE, json.dumps(CAL))
     one, two = out["1"], out["2"]
     assert (one["batch"], two["batch"]) == (3, 4)      # three velocities padded to four on 2 devices
     s = np.array(one["s"])

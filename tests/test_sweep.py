@@ -1,9 +1,6 @@
 """Velocity sweeps: one vmapped program equals one-at-a-time runs; one trace for all members;
 sharding over two host devices gives the same results as one device."""
 import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -69,13 +66,8 @@ SHARDED = textwrap.dedent("""
 """)
 
 
-def test_sharded_sweep_matches_single_device(tmp_path):
+def test_sharded_sweep_matches_single_device(run_script):
     """Three members (not a multiple of two devices) on two forced host devices."""
-    script = tmp_path / "sharded.py"
-    script.write_text(SHARDED)
-    p = subprocess.run([sys.executable, str(script), json.dumps(COARSE)], capture_output=True,
-                       text=True, timeout=600, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    assert p.returncode == 0, p.stderr[-3000:]
-    out = json.loads(p.stdout.split("RESULT", 1)[1])
+    out = run_script(SHARDED, json.dumps(COARSE))
     assert out["batch2"] == 4          # padded to a multiple of the device count
     np.testing.assert_allclose(np.array(out["1"]), np.array(out["2"]), rtol=1e-10, atol=1e-20)
