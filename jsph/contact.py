@@ -370,8 +370,13 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     Rp = _pad(R)
     Ra, Rb = jnp.broadcast_to(R[:, None], (ns, K)).ravel(), Rp[part]
     at_rows = lambda col: jnp.broadcast_to(col[:, None], (ns, K)).ravel()   # value at end A
-    xsp = _pad(xs)
-    dvec = [at_rows(xs[:, c]) - xsp[:, c][part] for c in range(d)]            # x_A - x_B
+
+    def ends_diff(a):
+        """a_A - a_B of every slot, as d component columns, for a surface field a (ns, d)."""
+        ap = _pad(a)
+        return [at_rows(a[:, c]) - ap[:, c][part] for c in range(d)]
+
+    dvec = ends_diff(xs)                                                      # x_A - x_B
     r = _safe_norm(dvec, valid)
     nrm = [jnp.where(valid, dc / r, 0.0) for dc in dvec]
     g0 = jnp.where(valid, r - (Ra + Rb), 0.0)
@@ -416,8 +421,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     ws_safe = jnp.where(ok, w_split, 1.0)
 
     def rel_u_full(vs):
-        vsp = _pad(vs)
-        return sum(nc * (at_rows(vs[:, c]) - vsp[:, c][part]) for c, nc in enumerate(nrm))
+        return sum(nc * dc for nc, dc in zip(nrm, ends_diff(vs)))
 
     nk = _cols(nrm_k)
 
@@ -518,9 +522,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         state = flag_error(state, ERR_LINK_OVERFLOW, bad_link)
 
     # ---- end-of-step gaps (x^{n+1} = x^n + dt v exactly), overflow and solver flags ----
-    xs_end = xs + dt * vs
-    xep = _pad(xs_end)
-    r_end = _safe_norm([at_rows(xs_end[:, c]) - xep[:, c][part] for c in range(d)], valid)
+    r_end = _safe_norm(ends_diff(xs + dt * vs), valid)
     g_end = jnp.where(valid, r_end - (Ra + Rb), jnp.inf)
     v = v_half.at[surf].set(vs)              # only surface particles take impulses
     g_link = g_end.reshape(ns, K)[:, kc:]

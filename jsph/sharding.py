@@ -112,11 +112,7 @@ def shard(tree, mesh):
     s = NamedSharding(mesh, PartitionSpec(AXIS))
     if jax.process_count() == 1:
         return jax.device_put(tree, s)
-
-    def put(a):
-        a = np.asarray(a)
-        return jax.make_array_from_callback(a.shape, s, lambda index: a[index])
-    return jax.tree_util.tree_map(put, tree)
+    return _global(tree, s)
 
 
 def replicate(tree, mesh):
@@ -125,8 +121,12 @@ def replicate(tree, mesh):
     if mesh is None or jax.process_count() == 1:
         return tree
     from jax.sharding import NamedSharding, PartitionSpec
-    s = NamedSharding(mesh, PartitionSpec())
+    return _global(tree, NamedSharding(mesh, PartitionSpec()))
 
+
+def _global(tree, s):
+    """Global arrays with sharding `s` built from the same full host values in every process:
+    each process places only the slices of its own devices."""
     def put(a):
         a = np.asarray(a)
         return jax.make_array_from_callback(a.shape, s, lambda index: a[index])
