@@ -43,6 +43,13 @@ def test_reverse_ad_matches_finite_differences(small_reverse, wrt):
     assert out["relative_error"] < 1e-3, out
 
 
+def test_reverse_mode_without_fixed_iterations_is_refused_with_the_fix(small):
+    """The contact solve's early exit (while_loop) has no reverse-mode derivative: the library
+    names the key that fixes it instead of failing deep inside JAX."""
+    with pytest.raises(ValueError, match="contact.fixed_iterations = true"):
+        gradients.value_and_derivative(small, "rebound_velocity", "adhesion.G_c", mode="reverse")
+
+
 def test_rebound_velocity_gradient(small):
     out = gradients.check(small, "rebound_velocity", "adhesion.G_c", rel_step=1e-5)
     assert out["relative_error"] < 1e-3, out
