@@ -207,7 +207,8 @@ def build_impact(flat: dict) -> Simulation:
     rereference = plastic and flat.get("numerics.rereference", True)
     options = {"material": "johnson_cook" if plastic else "elastic",
                "eos": flat.get("material.eos", "linear"),
-               "thermal_softening": flat.get("material.thermal_softening", True)}
+               "thermal_softening": flat.get("material.thermal_softening", True),
+               "kernels": flat.get("numerics.kernels", "auto")}
     extra = {}
     param_defaults = {}
     if plastic:

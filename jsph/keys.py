@@ -139,6 +139,7 @@ KEYS: dict[str, Key] = {
     "numerics.visc_alpha": Key(float, "", "artificial viscosity, linear coefficient (0 with beta 0: off)", **NONNEG, param=True),
     "numerics.visc_beta": Key(float, "", "artificial viscosity, quadratic coefficient", **NONNEG, param=True),
     "numerics.precision": Key(str, "", "floating point precision", choices=("float32", "float64")),
+    "numerics.kernels": Key(str, "", "SPH pair loops: 'native' C++ loops (compiled on first use, CPU only), 'jax', or 'auto' (native where it builds, else jax with a warning)", choices=("auto", "native", "jax")),
     "numerics.rereference": Key(bool, "", "Johnson–Cook: update the reference configuration when the distortion passes numerics.rereference_strain"),
     "numerics.rereference_strain": Key(float, "", "Green-strain norm |E|_F relative to the current reference that triggers a reference update", **POS, param=True),
     # run control

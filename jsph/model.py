@@ -156,13 +156,17 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
         gw, wref, dwdr = np.zeros((ps.n, 0, d)), np.zeros((ps.n, 0)), np.zeros((ps.n, 0))
         L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
     f = (lambda a: jnp.asarray(a, dtype=dtype))
+    options = dict(options or {})
+    if "sph" in terms:      # which implementation of the pair loops (static: part of the step)
+        from .native import resolve
+        options["kernels"] = resolve(options.get("kernels", "auto"))
     from .sph import pair_arrays     # sph imports this module: import here, at build time
     pairs = pair_arrays(ps.x, nl.idx, nl.mask, gw, L, ps.volume, wref, dwdr, dtype)
     fixed = np.zeros(ps.n, bool) if fixed is None else np.asarray(fixed, bool)
     return Model(
         dim=ps.dim, n=ps.n, h=float(h), spacing=float(ps.spacing),
         n_bodies=int(ps.body.max()) + 1, impactor=int(impactor), terms=tuple(terms),
-        options=tuple(sorted((options or {}).items())),
+        options=tuple(sorted(options.items())),
         X=f(ps.x), volume=f(ps.volume), body=jnp.asarray(ps.body, jnp.int32),
         fixed=jnp.asarray(fixed), surface=jnp.asarray(ps.surface),
         sets={k: jnp.asarray(v) for k, v in ps.sets.items()},

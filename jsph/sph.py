@@ -24,6 +24,8 @@ Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,15 +94,98 @@ def _unit_cols(u):
     return [a * inv for a in u], r2
 
 
-def deformation_gradient(model: Model, x):
-    """F (n, d, d) from current positions x (n, d)."""
-    pr = model.pairs
-    j, g = pr["j"], pr["g"]
+# ---------------------------------------------------------------------------------------------
+# The four pair sums, as pure functions of arrays. They are the reference implementation and
+# give the derivatives; with option kernels = 'native' the forward values come from the C++ loops
+# of `jsph.native` (same arrays, same formulas), see `_op`.
+# ---------------------------------------------------------------------------------------------
+def _grad_sum(x, j, g):
+    """sum_k (x_j - x_i) (x) g_ki, (n, d, d)."""
+    n, d = x.shape
 
     def slot(k):
         dx = x[j[k]] - x                                          # x_j - x_i, (n, d)
         return dx[:, :, None] * g[k][:, None, :]                  # (x_j - x_i) (x) L_i gw_ij
-    return _slot_sum(slot, j.shape[0], jnp.zeros((model.n, model.dim, model.dim), x.dtype))
+    return _slot_sum(slot, j.shape[0], jnp.zeros((n, d, d), x.dtype))
+
+
+def _force_sum(P, j, c, gsum, vol):
+    """V_i [P_i gsum_i + sum_k P_j c_ki], (n, d)."""
+    n, d = gsum.shape
+    own = jnp.einsum("iab,ib->ia", P, gsum)                      # P_i sum_j L_i gw_ij
+    P2 = P.reshape(n, d * d)
+
+    def slot(k):
+        Pj, ck = P2[j[k]], _cols(c[k], 0, d)                        # (n, d*d), d x (n,)
+        return tuple(_dot(_cols(Pj, a * d, a * d + d), ck) for a in range(d))   # P_j L_j gw_ij
+    nb = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, P.dtype) for _ in range(d)))
+    return vol[:, None] * (own + jnp.stack(nb, axis=-1))
+
+
+def _hourglass_sum(x, F, j, Xij, hg):
+    """sum_k hg_ki (((F_i + F_j) X_ki) . dx / |dx|^2 - 2) dx with dx = x_j - x_i, (n, d): the
+    pair's error along x^ times x^, written without the square root (see `hourglass_force`)."""
+    n, d = x.shape
+    xF = jnp.concatenate([x, F.reshape(n, d * d)], axis=1)       # one row gather per slot
+    xi, Fi = _cols(x, 0, d), F.reshape(n, d * d)
+
+    def slot(k):
+        row = xF[j[k]]                                             # (n, d + d*d)
+        dx = [row[..., a] - xi[a] for a in range(d)]
+        r2 = _dot(dx, dx)
+        X = _cols(Xij[k], 0, d)
+        pd = 0.0
+        for a in range(d):
+            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], X)
+            pd = pd + pred * dx[a]                                 # ((F_i + F_j) X_ij) . x_ij
+        ok = r2 > 0
+        s = jnp.where(ok, hg[k] * (pd / jnp.where(ok, r2, 1.0) - 2.0), 0.0)
+        return tuple(s * dx[a] for a in range(d))
+    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
+    return jnp.stack(f, axis=-1)
+
+
+def _viscosity_sums(x, v, m, j, dwdr, *, h):
+    """(A, B) = sum_k [v_ij.x_ij < 0] m_j dwdr_ki (mu, mu^2) x^_ij, (n, d) each, with
+    mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2), x_ij = x_i - x_j, v_ij = v_i - v_j. Pi_ij is linear
+    in (mu, mu^2), so the coefficients alpha, beta, c0, rho are applied outside the loop."""
+    n, d = x.shape
+    xvm = jnp.concatenate([x, v, m[:, None]], axis=1)            # one row gather per slot
+    xi, vi = _cols(x, 0, d), _cols(v, 0, d)
+
+    def slot(k):
+        row = xvm[j[k]]                                            # (n, 2d + 1)
+        xij = [xi[a] - row[..., a] for a in range(d)]
+        vij = [vi[a] - row[..., d + a] for a in range(d)]
+        e, r2 = _unit_cols(xij)
+        vr = _dot(vij, xij)
+        mu = h * vr / (r2 + 0.01 * h * h)
+        w = jnp.where(vr < 0, row[..., 2 * d] * dwdr[k] * mu, 0.0)
+        return (tuple(w * e[a] for a in range(d)), tuple(w * mu * e[a] for a in range(d)))
+    z = tuple(jnp.zeros(n, x.dtype) for _ in range(d))
+    A, B = _slot_sum(slot, j.shape[0], (z, z))
+    return jnp.stack(A, axis=-1), jnp.stack(B, axis=-1)
+
+
+def _op(model: Model, name, pure, out_shapes, **static):
+    """The pair sum `name`: the native C++ loop when the model's option 'kernels' is 'native'
+    (resolved at build time, `jsph.native.resolve`), else the pure-JAX function."""
+    if model.option("kernels", "jax") == "native":
+        from . import native
+        return native.wrap(name, functools.partial(pure, **static), out_shapes, **static)
+    return functools.partial(pure, **static)
+
+
+def _like(a):
+    return jax.ShapeDtypeStruct(a.shape, a.dtype)
+
+
+def deformation_gradient(model: Model, x):
+    """F (n, d, d) from current positions x (n, d)."""
+    pr = model.pairs
+    n, d = x.shape
+    shapes = lambda x, j, g: jax.ShapeDtypeStruct((n, d, d), x.dtype)
+    return _op(model, "grad", _grad_sum, shapes)(x, pr["j"], pr["g"])
 
 
 def velocity_gradient_rate(model: Model, v):
@@ -111,16 +196,9 @@ def velocity_gradient_rate(model: Model, v):
 def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
-    j, c = pr["j"], pr["c"]
-    n, d = model.n, model.dim
-    own = jnp.einsum("iab,ib->ia", P, pr["gsum"])                # P_i sum_j L_i gw_ij
-    P2 = P.reshape(n, d * d)
-
-    def slot(k):
-        Pj, ck = P2[j[k]], _cols(c[k], 0, d)                        # (n, d*d), d x (n,)
-        return tuple(_dot(_cols(Pj, a * d, a * d + d), ck) for a in range(d))   # P_j L_j gw_ij
-    nb = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, P.dtype) for _ in range(d)))
-    return model.volume[:, None] * (own + jnp.stack(nb, axis=-1))
+    shapes = lambda P, j, c, gsum, vol: _like(gsum)
+    return _op(model, "force", _force_sum, shapes)(P, pr["j"], pr["c"], pr["gsum"],
+                                                    model.volume.astype(P.dtype))
 
 
 def hourglass_force(model: Model, x, F, E, alpha):
@@ -130,25 +208,13 @@ def hourglass_force(model: Model, x, F, E, alpha):
         f_i = sum_j 1/2 alpha E V_i V_j W_ij / |X_ij|^2 * ((F_i + F_j) X_ij - 2 x_ij) . x^_ij  (-x^_ij)
 
     with X_ij = X_j - X_i, x_ij = x_j - x_i. Zero for any affine motion; central and pairwise
-    antisymmetric, so momentum (linear and angular) is conserved. alpha is dimensionless."""
+    antisymmetric, so momentum (linear and angular) is conserved. alpha is dimensionless.
+    (delta . x^) x^ = (delta . x_ij) x_ij / |x_ij|^2, so no square root is needed (1.4x faster
+    in the pure-JAX loop, measured)."""
     pr = model.pairs
-    j, Xij, hg = pr["j"], pr["Xij"], pr["hg"]
-    n, d = model.n, model.dim
-    xF = jnp.concatenate([x, F.reshape(n, d * d)], axis=1)       # one row gather per slot
-    xi, Fi = _cols(x, 0, d), F.reshape(n, d * d)
-
-    def slot(k):
-        row = xF[j[k]]                                             # (n, d + d*d)
-        e, _ = _unit_cols([row[..., a] - xi[a] for a in range(d)])
-        X = _cols(Xij[k], 0, d)
-        delta = 0.0
-        for a in range(d):
-            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], X)
-            delta = delta + (pred - 2.0 * (row[..., a] - xi[a])) * e[a]   # delta_i + delta_j along e
-        s = hg[k] * delta
-        return tuple(s * e[a] for a in range(d))
-    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
-    return -(0.5 * alpha * E) * jnp.stack(f, axis=-1)
+    shapes = lambda x, F, j, Xij, hg: _like(x)
+    f = _op(model, "hourglass", _hourglass_sum, shapes)(x, F, pr["j"], pr["Xij"], pr["hg"])
+    return -(0.5 * alpha * E) * f
 
 
 def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
@@ -160,20 +226,7 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
 
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
     pr = model.pairs
-    j, dwdr = pr["j"], pr["dwdr"]
-    h, n, d = model.h, model.n, model.dim
-    xvm = jnp.concatenate([x, v, mass[:, None]], axis=1)         # one row gather per slot
-    xi, vi = _cols(x, 0, d), _cols(v, 0, d)
-
-    def slot(k):
-        row = xvm[j[k]]                                            # (n, 2d + 1)
-        xij = [xi[a] - row[..., a] for a in range(d)]
-        vij = [vi[a] - row[..., d + a] for a in range(d)]
-        e, r2 = _unit_cols(xij)
-        vr = _dot(vij, xij)
-        mu = h * vr / (r2 + 0.01 * h * h)
-        pi = jnp.where(vr < 0, (-alpha * c0 * mu + beta * mu * mu) / rho, 0.0)
-        s = row[..., 2 * d] * pi * dwdr[k]
-        return tuple(s * e[a] for a in range(d))
-    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
-    return -mass[:, None] * jnp.stack(f, axis=-1)
+    shapes = lambda x, v, m, j, dwdr: (_like(x), _like(x))
+    A, B = _op(model, "viscosity", _viscosity_sums, shapes, h=model.h)(
+        x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"])
+    return -mass[:, None] * ((-alpha * c0 / rho) * A + (beta / rho) * B)

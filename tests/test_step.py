@@ -40,14 +40,17 @@ def _count(jaxpr, name):
     return n + sum(_count(sub, name) for sub in jax.extend.core.subjaxprs(jaxpr))
 
 
-def test_off_terms_absent_from_trace():
+@pytest.mark.parametrize("kernels", ["jax", "native"])
+def test_off_terms_absent_from_trace(kernels):
     """Elastic single-body physics with hourglass and viscosity off: the lowered step names only
-    the sph stage (named scopes), and it has exactly the two pair loops of F and the internal force;
-    each term switched on adds its scope and one pair loop. Contact, adhesion, absorbing and
-    plasticity never appear when off."""
-    bare, jp0 = _hlo(_impact(["numerics.hourglass=0.0", "numerics.visc_alpha=0.0",
-                              "numerics.visc_beta=0.0"]))
-    full, jp1 = _hlo(_impact())
+    the sph stage (named scopes), and it has exactly the two pair loops of F and the internal force
+    (slot loops of the pure-JAX kernels, or calls of the native ones); each term switched on adds
+    its scope and one pair loop. Contact, adhesion, absorbing and plasticity never appear when
+    off."""
+    k = [f"numerics.kernels={kernels}"]
+    bare, jp0 = _hlo(_impact(k + ["numerics.hourglass=0.0", "numerics.visc_alpha=0.0",
+                                  "numerics.visc_beta=0.0"]))
+    full, jp1 = _hlo(_impact(k))
     for word in ("hourglass", "viscosity", "contact", "adhesion", "absorbing", "plastic"):
         assert word not in bare, word
     assert "sph" in bare
@@ -55,7 +58,11 @@ def test_off_terms_absent_from_trace():
         assert word in full, word
     for word in ("contact", "adhesion", "absorbing", "plastic"):
         assert word not in full, word
-    loops = lambda jp: _count(jp.jaxpr, "scan") + _count(jp.jaxpr, "while")   # the slot loops
+    if kernels == "jax":
+        loops = lambda jp: _count(jp.jaxpr, "scan") + _count(jp.jaxpr, "while")
+    else:   # no JAX loops left at all: each pair sum is one native call
+        assert _count(jp1.jaxpr, "scan") + _count(jp1.jaxpr, "while") == 0
+        loops = lambda jp: _count(jp.jaxpr, "ffi_call")
     assert loops(jp0) == 2
     assert loops(jp1) == 4
 

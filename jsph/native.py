@@ -1,0 +1,173 @@
+"""Native CPU pair loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph` as
+XLA FFI custom calls written in C++ (`native_pairs.cc`), compiled on first use.
+
+Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
+output component and recomputes the pair arithmetic in each; the native loops compute each pair
+once and split the particles into blocks over XLA's intra-op thread pool. Measured on the 2-core
+Xeon, 17,007 particles, float32 (`benchmarks/throughput.py`): hourglass 47 -> 6.1 ms, viscosity
+30 -> 3.6 ms, internal force 12 -> 3.0 ms, deformation gradient 8.0 -> 2.1 ms.
+
+Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
+rule is the JAX derivative of the pure-JAX function of `jsph.sph` (so forward and reverse mode
+give exactly the pure-JAX derivatives, at the pure-JAX speed), and `vmap` runs the batch members
+one after the other through the native loop (`vmap_method="sequential"`).
+
+Choosing (`numerics.kernels`):
+- ``"auto"`` (default): native if the default JAX backend is the CPU and the library builds,
+  otherwise the pure-JAX loops, with one warning saying why;
+- ``"native"``: native or a clear error (no compiler, build failure);
+- ``"jax"``: the pure-JAX loops.
+
+Building: ``$JSPH_CXX`` or ``$CXX`` or the first of g++/c++/clang++ on the PATH compiles the source
+with jaxlib's FFI headers (``jax.ffi.include_dir()``) into ``$JSPH_CACHE_DIR`` (default
+``~/.cache/jsph``), keyed by a hash of the source, the flags, the jaxlib version and the CPU, and
+written atomically (parallel processes may build at the same time). About 7 s, once per machine.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import pathlib
+import shutil
+import subprocess
+import warnings
+
+import jax
+import numpy as np
+
+SOURCE = pathlib.Path(__file__).with_name("native_pairs.cc")
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+OPS = ("grad", "force", "hourglass", "viscosity")
+CHOICES = ("auto", "native", "jax")
+
+
+class NativeUnavailable(ValueError):
+    """The native loops cannot be used here (a configuration error: exit code 2 on the CLI)."""
+
+
+def _compiler() -> str:
+    for cand in (os.environ.get("JSPH_CXX"), os.environ.get("CXX"), "g++", "c++", "clang++"):
+        if cand and (shutil.which(cand) or os.path.isfile(cand)):
+            return cand
+    raise NativeUnavailable("no C++ compiler found (set JSPH_CXX or CXX, or install g++)")
+
+
+def _cpu_id() -> str:
+    try:
+        text = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        import platform
+        return platform.processor() or platform.machine()
+    lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))]
+    return "\n".join(lines[:2])
+
+
+def _cache_dir() -> pathlib.Path:
+    base = os.environ.get("JSPH_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "jsph")
+    return pathlib.Path(base)
+
+
+def build() -> pathlib.Path:
+    """Path of the compiled library, compiling it if this source/flags/jaxlib/CPU has none yet."""
+    cxx = _compiler()
+    import jaxlib
+    key = hashlib.sha256("\n".join([SOURCE.read_text(), cxx, " ".join(FLAGS), jaxlib.__version__,
+                                    _cpu_id()]).encode()).hexdigest()[:16]
+    out = _cache_dir() / f"libjsph_pairs-{key}.so"
+    if out.exists():
+        return out
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise NativeUnavailable(f"cache directory {out.parent} is not writable ({e}); "
+                                f"set JSPH_CACHE_DIR") from None
+    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
+    cmd = [cxx, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", str(tmp)]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        raise NativeUnavailable(f"compiler {cxx!r} could not run: {e}") from None
+    if res.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        tail = "\n".join(res.stderr.strip().splitlines()[-8:])
+        raise NativeUnavailable(f"building {SOURCE.name} failed ({' '.join(cmd)}):\n{tail}")
+    os.replace(tmp, out)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _load() -> str:
+    """Build, load and register the FFI targets once per process. Returns '' or the reason why
+    the native loops are unavailable."""
+    if jax.default_backend() != "cpu":
+        return f"the default JAX backend is {jax.default_backend()!r}, the native loops are CPU-only"
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(build()))
+    except NativeUnavailable as e:
+        return str(e)
+    except OSError as e:
+        return f"loading the compiled library failed: {e}"
+    for op in OPS:
+        for sfx in ("F32", "F64"):
+            fn = getattr(lib, f"Jsph{op.capitalize()}{sfx}")
+            jax.ffi.register_ffi_target(f"jsph_{op}_{sfx.lower()}", jax.ffi.pycapsule(fn),
+                                        platform="cpu")
+    return ""
+
+
+def available() -> bool:
+    return _load() == ""
+
+
+def why_unavailable() -> str:
+    return _load()
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_once(reason: str):
+    warnings.warn(f"jsph: using the pure-JAX pair loops (numerics.kernels = 'auto'): {reason}",
+                  RuntimeWarning, stacklevel=3)
+
+
+def resolve(choice: str) -> str:
+    """'native' or 'jax' for the key value `choice` (see the module docstring)."""
+    if choice not in CHOICES:
+        raise ValueError(f"numerics.kernels = {choice!r}: must be one of {', '.join(CHOICES)}")
+    if choice == "jax":
+        return "jax"
+    reason = _load()
+    if not reason:
+        return "native"
+    if choice == "native":
+        raise NativeUnavailable(f"numerics.kernels = 'native' but the native pair loops are "
+                                f"unavailable: {reason}. Use numerics.kernels = 'jax' or 'auto'.")
+    _warn_once(reason)
+    return "jax"
+
+
+def _suffix(dtype) -> str:
+    dtype = np.dtype(dtype)
+    if dtype == np.float32:
+        return "f32"
+    if dtype == np.float64:
+        return "f64"
+    raise TypeError(f"native pair loops support float32 and float64, not {dtype}")
+
+
+def wrap(op: str, pure, out_shapes, **attrs):
+    """The native op `jsph_<op>_<dtype>` as a function of the same arrays as `pure`: its value
+    comes from the C++ loop, its derivatives from `jax.jvp(pure)`. `out_shapes(*arrays)` gives the
+    result ShapeDtypeStructs; `attrs` are static floats passed to the C++ side (e.g. h)."""
+    @jax.custom_jvp
+    def f(*arrays):
+        call = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),
+                                vmap_method="sequential")
+        return call(*arrays, **{k: np.float64(v) for k, v in attrs.items()})
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(pure, primals, tangents)
+    return f

@@ -1,0 +1,302 @@
+// Native CPU pair loops of jsph.sph, as XLA FFI custom calls (see jsph/native.py).
+//
+// Why: XLA's CPU backend compiles the slot loops of jsph.sph into one elementwise kernel per
+// output component and recomputes the pair arithmetic in each of them (measured: the hourglass
+// term ran 3 x 219 arithmetic ops per 4 slots where 230 are needed), and its gathers materialise
+// every neighbour row. Here each pair is computed once, its neighbour row is read once, and the
+// particles are split into blocks over XLA's own intra-op thread pool.
+//
+// Same arrays and the same formulas as the pure-JAX functions of jsph.sph (which stay the
+// reference and give the derivatives): slot-major pair data (K, n, ...), empty slots point at the
+// particle itself with zero weights, so they add exactly nothing. Results differ from the JAX
+// functions only by the order of floating-point additions.
+//
+//   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
+//   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
+//   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ki) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i
+//   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
+//                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <memory>
+#include <thread>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kBlock = 256;   // particles per task: accumulators stay in L1
+
+// Run body(i0, i1) over [0, n) in blocks on XLA's thread pool. The caller claims blocks too and
+// then waits only for blocks other threads have already claimed (and are running), so it cannot
+// deadlock when every pool thread is itself inside such a call. Tasks that start late find no
+// block left and return without touching `body`.
+template <class Body>
+void parallel_blocks(ffi::ThreadPool& pool, int64_t n, Body&& body) {
+  const int64_t nb = (n + kBlock - 1) / kBlock;
+  const int64_t nt = std::min<int64_t>(pool.num_threads(), nb);
+  if (nt <= 1) {
+    for (int64_t b = 0; b < nb; ++b) body(b * kBlock, std::min(n, (b + 1) * kBlock));
+    return;
+  }
+  struct Shared {
+    std::atomic<int64_t> next{0}, done{0};
+  };
+  auto sh = std::make_shared<Shared>();
+  auto* bp = &body;
+  auto run = [sh, bp, nb, n]() {
+    for (int64_t b; (b = sh->next.fetch_add(1)) < nb;) {
+      (*bp)(b * kBlock, std::min(n, (b + 1) * kBlock));
+      sh->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  for (int64_t t = 1; t < nt; ++t) pool.Schedule(decltype(run)(run));
+  run();
+  while (sh->done.load(std::memory_order_acquire) < nb) std::this_thread::yield();
+}
+
+template <typename T, int D>
+void grad_block(const T* __restrict x, const int32_t* __restrict j, const T* __restrict g,
+                T* __restrict F, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  T acc[D * D][kBlock] = {};
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* gk = g + k * n * D;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      for (int a = 0; a < D; ++a) {
+        const T dxa = x[jj * D + a] - x[i * D + a];
+        for (int b = 0; b < D; ++b) acc[a * D + b][l] += dxa * gk[i * D + b];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int ab = 0; ab < D * D; ++ab) F[i * D * D + ab] = acc[ab][i - i0];
+}
+
+template <typename T, int D>
+void force_block(const T* __restrict P, const int32_t* __restrict j, const T* __restrict c,
+                 const T* __restrict gsum, const T* __restrict vol, T* __restrict f, int64_t n,
+                 int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {};
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* ck = c + k * n * D;
+    for (int64_t i = i0; i < i1; ++i) {
+      const T* Pj = P + int64_t(jk[i]) * D * D;
+      const int64_t l = i - i0;
+      for (int a = 0; a < D; ++a) {
+        T s = 0;
+        for (int b = 0; b < D; ++b) s += Pj[a * D + b] * ck[i * D + b];
+        acc[a][l] += s;
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    const T* Pi = P + i * D * D;
+    for (int a = 0; a < D; ++a) {
+      T own = 0;
+      for (int b = 0; b < D; ++b) own += Pi[a * D + b] * gsum[i * D + b];
+      f[i * D + a] = vol[i] * (own + acc[a][i - i0]);
+    }
+  }
+}
+
+template <typename T, int D>
+void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t* __restrict j,
+                     const T* __restrict Xij, const T* __restrict hg, T* __restrict f, int64_t n,
+                     int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {};
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* Xk = Xij + k * n * D;
+    const T* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T dx[D], r2 = 0, pd = 0;
+      for (int a = 0; a < D; ++a) {
+        dx[a] = x[jj * D + a] - x[i * D + a];
+        r2 += dx[a] * dx[a];
+      }
+      for (int a = 0; a < D; ++a) {
+        T pred = 0;
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xk[i * D + b];
+        pd += pred * dx[a];
+      }
+      const T s = r2 > 0 ? hk[i] * (pd / r2 - T(2)) : T(0);
+      for (int a = 0; a < D; ++a) acc[a][l] += s * dx[a];
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < D; ++a) f[i * D + a] = acc[a][i - i0];
+}
+
+template <typename T, int D>
+void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
+                     const int32_t* __restrict j, const T* __restrict dwdr, T h,
+                     T* __restrict A, T* __restrict B, int64_t n, int64_t K, int64_t i0,
+                     int64_t i1) {
+  T accA[D][kBlock] = {}, accB[D][kBlock] = {};
+  const T eps2 = T(0.01) * h * h;
+  for (int64_t k = 0; k < K; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* wk = dwdr + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      T xij[D], r2 = 0, vr = 0;
+      for (int a = 0; a < D; ++a) {
+        xij[a] = x[i * D + a] - x[jj * D + a];
+        r2 += xij[a] * xij[a];
+        vr += (v[i * D + a] - v[jj * D + a]) * xij[a];
+      }
+      const bool on = (vr < 0) && (r2 > 0);
+      const T mu = h * vr / (r2 + eps2);
+      const T w = on ? m[jj] * wk[i] / std::sqrt(on ? r2 : T(1)) : T(0);
+      for (int a = 0; a < D; ++a) {
+        accA[a][l] += w * mu * xij[a];
+        accB[a][l] += w * mu * mu * xij[a];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < D; ++a) {
+      A[i * D + a] = accA[a][i - i0];
+      B[i * D + a] = accB[a][i - i0];
+    }
+}
+
+// Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
+template <typename T>
+ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
+                int64_t& K, int& D) {
+  if (xd.size() != 2 || jd.size() != 2) return ffi::Error::InvalidArgument("jsph: bad ranks");
+  n = xd[0];
+  D = int(xd[1]);
+  K = jd[0];
+  if (jd[1] != n) return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
+  if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
+                    ffi::Buffer<DT> g, ffi::ResultBuffer<DT> F) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pg = g.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pF = F->typed_data();
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    if (D == 3) grad_block<T, 3>(px, pj, pg, pF, n, K, i0, i1);
+    else grad_block<T, 2>(px, pj, pg, pF, n, K, i0, i1);
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
+                     ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
+                     ffi::ResultBuffer<DT> f) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims<T>(gsum.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *pP = P.typed_data(), *pc = c.typed_data(), *ps = gsum.typed_data(),
+          *pv = vol.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pf = f->typed_data();
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    if (D == 3) force_block<T, 3>(pP, pj, pc, ps, pv, pf, n, K, i0, i1);
+    else force_block<T, 2>(pP, pj, pc, ps, pv, pf, n, K, i0, i1);
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                         ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> Xij, ffi::Buffer<DT> hg,
+                         ffi::ResultBuffer<DT> f) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = Xij.typed_data(),
+          *ph = hg.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pf = f->typed_data();
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    if (D == 3) hourglass_block<T, 3>(px, pF, pj, pX, ph, pf, n, K, i0, i1);
+    else hourglass_block<T, 2>(px, pF, pj, pX, ph, pf, n, K, i0, i1);
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                         ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
+                         double h, ffi::ResultBuffer<DT> A, ffi::ResultBuffer<DT> B) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pv = v.typed_data(), *pm = m.typed_data(),
+          *pw = dwdr.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *pA = A->typed_data(), *pB = B->typed_data();
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    if (D == 3) viscosity_block<T, 3>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    else viscosity_block<T, 2>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define JSPH_HANDLERS(SUFFIX, DT)                                                             \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                              \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForce##SUFFIX, ForceImpl<DT>,                            \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglass##SUFFIX, HourglassImpl<DT>,                    \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                    \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());
+
+JSPH_HANDLERS(F32, ffi::F32)
+JSPH_HANDLERS(F64, ffi::F64)

@@ -1,0 +1,157 @@
+"""Native C++ pair loops (jsph.native, option numerics.kernels): the same values as the pure-JAX
+loops of jsph.sph (which test_sph checks against a direct (n, K) evaluation of the formulas), the
+same derivatives (forward and reverse), batching under vmap, a whole impact step by step, and a
+clear fallback or error where no compiler is available."""
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+import jsph
+from jsph import geometry, native, sph
+from jsph.driver import simulate
+from jsph.model import build_model
+
+pytestmark = pytest.mark.skipif(
+    not any(shutil.which(c) for c in ("g++", "c++", "clang++")) and "JSPH_CXX" not in os.environ,
+    reason="no C++ compiler on this machine (the native loops fall back to JAX; see test_fallback)")
+
+
+def _models(dim, dtype):
+    ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], 1e-3, "hcp")
+    terms = ("sph", "hourglass", "viscosity")
+    a = build_model(ps, 1.2e-3, terms, options={"kernels": "jax"}, dtype=dtype)
+    b = dataclasses.replace(a, options=tuple(sorted({**dict(a.options), "kernels": "native"}.items())))
+    return ps, a, b
+
+
+def _fields(model, seed=0):
+    rng = np.random.default_rng(seed)
+    n, d = model.n, model.dim
+    dt = model.X.dtype
+    x = model.X + jnp.asarray(2e-5 * rng.standard_normal((n, d)), dt)
+    v = jnp.asarray(30.0 * rng.standard_normal((n, d)), dt)
+    m = jnp.asarray(1e-6 * (1 + rng.random(n)), dt)
+    P = jnp.asarray(1e8 * rng.standard_normal((n, d, d)), dt)
+    return x, v, m, P
+
+
+def _terms(model, x, v, m, P):
+    F = sph.deformation_gradient(model, x)
+    return {"F": F, "force": sph.internal_force(model, P),
+            "hourglass": sph.hourglass_force(model, x, F, 7e10, 1.0),
+            "viscosity": sph.viscosity_force(model, x, v, m, 2700.0, 6000.0, 1.0, 2.0)}
+
+
+def test_native_builds():
+    assert native.available(), native.why_unavailable()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-12), (jnp.float32, 2e-5)])
+def test_native_equals_jax(dim, dtype, tol):
+    """Each of the four pair sums: native and pure-JAX agree to rounding (relative to the largest
+    entry), in 2D and 3D, float32 and float64."""
+    _, a, b = _models(dim, dtype)
+    args = _fields(a)
+    ra, rb = jax.jit(_terms)(a, *args), jax.jit(_terms)(b, *args)
+    for k in ra:
+        scale = float(jnp.max(jnp.abs(ra[k])))
+        assert scale > 0
+        err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
+        assert err < tol, (k, err)
+
+
+def test_native_derivatives_equal_jax():
+    """jvp and vjp of all four terms through the native ops equal those of the pure-JAX loops (the
+    native ops take their derivative rule from the pure functions), float64."""
+    _, a, b = _models(3, jnp.float64)
+    args = _fields(a)
+    tangents = _fields(a, seed=1)
+
+    def total(model, x, v, m, P):
+        r = _terms(model, x, v, m, P)
+        return r["force"] + r["hourglass"] + r["viscosity"] + r["F"].sum(axis=-1)
+
+    ja = jax.jvp(lambda *p: total(a, *p), args, tangents)[1]
+    jb = jax.jvp(lambda *p: total(b, *p), args, tangents)[1]
+    assert float(jnp.max(jnp.abs(jb - ja)) / jnp.max(jnp.abs(ja))) < 1e-12
+    w = jnp.asarray(np.random.default_rng(2).standard_normal(ja.shape))
+    ga = jax.grad(lambda *p: jnp.sum(w * total(a, *p)), argnums=(0, 1, 3))(*args)
+    gb = jax.grad(lambda *p: jnp.sum(w * total(b, *p)), argnums=(0, 1, 3))(*args)
+    for u, z in zip(ga, gb):
+        assert float(jnp.max(jnp.abs(z - u)) / jnp.max(jnp.abs(u))) < 1e-12
+
+
+def test_native_vmap():
+    """vmap over a batch of configurations gives each member's own result."""
+    _, a, b = _models(3, jnp.float64)
+    x0, v, m, P = _fields(a)
+    xs = jnp.stack([x0, x0 * 1.001, x0 * 0.999])
+    batched = jax.vmap(lambda x: _terms(b, x, v, m, P)["hourglass"])(xs)
+    for i in range(3):
+        one = _terms(a, xs[i], v, m, P)["hourglass"]
+        assert float(jnp.max(jnp.abs(batched[i] - one)) / jnp.max(jnp.abs(one))) < 1e-12
+
+
+def test_impact_native_equals_jax():
+    """The whole Johnson-Cook impact with contact and adhesion (quick sphere, 600 m/s, 150 steps,
+    float64) follows the same trajectory with both implementations."""
+    out = {}
+    for k in ("jax", "native"):
+        flat = jsph.load_scene("sphere", ["impact.velocity=600.0", "discretization.spacing=5e-06",
+                                          "numerics.precision=float64", f"numerics.kernels={k}"])
+        sim = jsph.build(flat)
+        assert sim.model.option("kernels") == k
+        out[k] = simulate(sim, n_steps=150)[0]
+        X = sim.model.X
+    a, b = out["jax"], out["native"]
+    scale = float(jnp.max(jnp.abs(a.x - X)))
+    assert scale > 0
+    assert float(jnp.max(jnp.abs(b.x - a.x))) < 1e-9 * scale
+    assert float(jnp.max(jnp.abs(b.v - a.v)) / jnp.max(jnp.abs(a.v))) < 1e-9
+    assert int(b.error) == int(a.error)
+
+
+SCRIPT = textwrap.dedent("""
+    import json, sys, warnings
+    import jsph
+    choice = sys.argv[1]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        sim = jsph.build(jsph.load_scene("cylinder", ["discretization.spacing=5e-06",
+                                                      f"numerics.kernels={choice}"]))
+    print("RESULT", json.dumps({"kernels": sim.model.option("kernels"),
+                                "warnings": [str(x.message) for x in w]}))
+""")
+
+
+def test_fallback_without_compiler(tmp_path):
+    """No compiler: 'auto' falls back to the JAX loops with one warning naming the reason;
+    'native' is refused on the command line with exit code 2 and a message naming the key."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JSPH_CXX": str(tmp_path / "no-such-compiler"),
+           "CXX": "", "PATH": "/nonexistent", "JSPH_CACHE_DIR": str(tmp_path / "cache")}
+    script = tmp_path / "s.py"
+    script.write_text(SCRIPT)
+    p = subprocess.run([sys.executable, str(script), "auto"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.split("RESULT", 1)[1])
+    assert res["kernels"] == "jax"
+    assert any("no C++ compiler" in m for m in res["warnings"]), res
+    p = subprocess.run([sys.executable, "-m", "jsph", "run", "cylinder", "--quiet",
+                        "--set", "numerics.kernels=native", "--set", "run.t_end=1e-9",
+                        "--summary", str(tmp_path / "s.json")],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "numerics.kernels" in p.stderr and "no C++ compiler" in p.stderr
+    assert not (tmp_path / "s.json").exists()
