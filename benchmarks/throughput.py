@@ -3,6 +3,7 @@ stability limit of the scheme.
 
     python benchmarks/throughput.py [--quick] [--out benchmarks/results/throughput.json]
     python benchmarks/throughput.py --impact [--change "what changed"]   # JC + contact case only
+    python benchmarks/throughput.py --kernels jax ...      # the pure-JAX pair loops (default auto)
 
 Johnson-Cook + contact case (`--impact`, issue 7 item 3): the full sphere scene (Johnson-Cook,
 contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rollout brings it to
@@ -86,9 +87,10 @@ def _time(fn, args, repeats):
     return compile_s, float(np.median(ts)), ts
 
 
-def bench_step(spacing, precision, steps, repeats, extra=()):
+def bench_step(spacing, precision, steps, repeats, extra=(), kernels="auto"):
     flat = jsph.load_scene("sphere", OFF + [f"discretization.spacing={spacing!r}",
-                                            f'numerics.precision="{precision}"', *extra])
+                                            f'numerics.precision="{precision}"',
+                                            f"numerics.kernels={kernels}", *extra])
     t0 = time.perf_counter()
     sim = jsph.build(flat)
     build_s = time.perf_counter() - t0
@@ -101,6 +103,7 @@ def bench_step(spacing, precision, steps, repeats, extra=()):
     compile_s, med, ts = _time(many, (model, sim.params, state), repeats)
     per = med / steps
     return sim, {"spacing": spacing, "precision": precision, "particles": model.n,
+                 "kernels": model.option("kernels"),
                  "neighbor_capacity": model.capacity, "terms": list(model.terms),
                  "build_seconds": build_s, "compile_seconds": compile_s, "steps_per_repeat": steps,
                  "repeats": repeats, "us_per_step": per * 1e6,
@@ -112,10 +115,11 @@ def bench_step(spacing, precision, steps, repeats, extra=()):
 IMPACT = ["impact.velocity=500.0"]      # the sphere scene's own JC, contact, adhesion, absorbing
 
 
-def bench_impact(spacing, precision, warm, steps, repeats):
+def bench_impact(spacing, precision, warm, steps, repeats, kernels="auto"):
     """Particle-steps/s of the Johnson-Cook + contact + adhesion step during the impact."""
     flat = jsph.load_scene("sphere", IMPACT + [f"discretization.spacing={spacing!r}",
-                                               f'numerics.precision="{precision}"'])
+                                               f'numerics.precision="{precision}"',
+                                               f"numerics.kernels={kernels}"])
     sim = jsph.build(flat)
     model = sim.model
 
@@ -139,6 +143,7 @@ def bench_impact(spacing, precision, warm, steps, repeats):
     sub = end.terms["contact"]
     best = float(np.min(ts))
     return {"case": f"sphere JC+contact+adhesion 500 m/s, {precision}, spacing {spacing:g} m",
+            "kernels": model.option("kernels"),
             "particles": model.n, "surface_particles": int(model.extra["contact_surf"].shape[0]),
             "warm_steps": warm, "timed_steps": steps, "repeats": repeats,
             "compile_seconds": compile_s, "ms_per_step": best / steps * 1e3,
@@ -244,10 +249,12 @@ def main(argv=None):
     ap.add_argument("--impact-steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--change", default="current tree", help="history label of this figure")
+    ap.add_argument("--kernels", default="auto", choices=("auto", "native", "jax"),
+                    help="numerics.kernels of every case (SPH pair loops)")
     a = ap.parse_args(argv)
     if a.impact:
         r = bench_impact(a.impact_spacing, a.impact_precision, a.impact_warm, a.impact_steps,
-                         a.repeats)
+                         a.repeats, a.kernels)
         print(f"{r['case']}: {r['particles']} particles, {r['ms_per_step']:.1f} ms/step, "
               f"{r['particle_steps_per_second']:.3g} particle-steps/s (CPU "
               f"{r['cpu_ms_per_step_min']:.1f} ms/step, compile {r['compile_seconds']:.1f} s, "
@@ -261,7 +268,7 @@ def main(argv=None):
     main_sim = None
     for precision in ("float32", "float64"):
         for sp in spacings:
-            sim, r = bench_step(sp, precision, steps, repeats)
+            sim, r = bench_step(sp, precision, steps, repeats, kernels=a.kernels)
             results.append(r)
             print(f"{precision} {r['particles']:6d} particles (K {r['neighbor_capacity']}): "
                   f"{r['us_per_step']:10.0f} us/step  {r['particle_steps_per_second']:.3g} "
@@ -271,14 +278,16 @@ def main(argv=None):
                 main_sim = sim
     extra = {}
     _, r = bench_step(2.5e-6, "float32", steps, repeats,
-                      ["numerics.hourglass=0.0", "numerics.visc_alpha=0.0", "numerics.visc_beta=0.0"])
+                      ["numerics.hourglass=0.0", "numerics.visc_alpha=0.0", "numerics.visc_beta=0.0"],
+                      kernels=a.kernels)
     extra["sph_only_float32"] = r
     print(f"sph only float32: {r['us_per_step']:.0f} us/step {r['particle_steps_per_second']:.3g}")
     extra["driver_float32"] = bench_driver(main_sim, 5 if a.quick else 20, repeats)
     print(f"driver chunk float32: {extra['driver_float32']['us_per_step']:.0f} us/step")
     stab = [] if a.no_stability else stability([0.8, 1.0, 1.2] if a.quick else
                                                  [0.7, 0.8, 0.9, 1.0, 1.2, 1.5], a.quick)
-    payload = {"benchmark": "elastic TLSPH step, sphere-on-block particle set", "results": results,
+    payload = {"benchmark": "elastic TLSPH step, sphere-on-block particle set",
+               "kernels": a.kernels, "results": results,
                **extra, "stability": stab, "history": HISTORY,
                "bar_particle_steps_per_second": 2e7,
                "load_average_before": load0, "load_average_after": os.getloadavg(),

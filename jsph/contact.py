@@ -90,6 +90,7 @@ tables and the sweeps update an (n_s, d) velocity.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -332,6 +333,56 @@ def _pad(a, value=0):
     return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], value, a.dtype)])
 
 
+def _apply(vs, ims, dP, nr, i, j):
+    """vs + the impulses dP along the normals nr (k, d) on the pair ends i (+) and j (-); the
+    sentinel row n_s takes the empty slots."""
+    ns = vs.shape[0]
+    f = dP[:, None] * nr
+    dv = (jax.ops.segment_sum(f, i, num_segments=ns + 1)
+          - jax.ops.segment_sum(f, j, num_segments=ns + 1))[:ns]
+    return vs + ims[:, None] * dv
+
+
+def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, fixed):
+    """Projected Jacobi sweeps with mass splitting on the compacted engaged constraints
+    (module docstring, "Contact"): each sweep re-solves every constraint k exactly on the same
+    velocities vs (n_s, d) with its own impulse removed, u_base = n_k.(v_a - v_b) - P_k w_k, so
+    that ulo_k <= u <= uhi_k with a pull of at most cap_k, then applies all changes. Stops when
+    max|dP| wt / vref < tol or after `iters` sweeps; `fixed` runs the static trip count (frozen
+    after convergence, same result) that reverse-mode AD needs. Returns (vs, P (k,), final
+    relative residual, sweeps). The native kernel jsph_jacobi does exactly this."""
+    okb = ok > 0
+    nk = _cols(nrm)
+
+    def rel_u(vs):
+        vsp = _pad(vs)
+        return sum(nc * (vsp[:, c][a] - vsp[:, c][b]) for c, nc in enumerate(nk))
+
+    def sweep(carry):
+        vs, P, res, it, done = carry
+        u_base = rel_u(vs) - P * w             # this constraint's own impulse removed
+        push = jnp.maximum(ulo - u_base, 0.0) / w
+        pull = jnp.minimum(jnp.maximum(u_base - uhi, 0.0) / w, cap)
+        P_new = jnp.where(okb & ~done, push - pull, P)
+        dP = P_new - P
+        r_now = jnp.max(jnp.abs(dP) * wt) / vref
+        vs = _apply(vs, ims, dP, nrm, a, b)
+        res = jnp.where(done, res, r_now)
+        it = jnp.where(done, it, it + 1)
+        return vs, P_new, res, it, done | (r_now < tol)
+
+    dtype = vs.dtype
+    carry = (vs, jnp.zeros(a.shape[0], dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+             jnp.zeros((), bool))
+    if fixed:
+        # A static trip count: reverse-mode differentiable; sweeps after convergence are no-ops.
+        vs, P, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
+    else:
+        # Stop at the tolerance (forward-mode differentiable, the cheap default).
+        vs, P, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
+    return vs, P, res, it
+
+
 def contact_stage(model: Model, params, state: State, v_half, m):
     """Correct v_half (n, d) [m/s] by the contact and link impulses of this step; update the
     candidate list, the link table, the diagnostics and state.work["contact"]."""
@@ -417,58 +468,37 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     cnt = (jax.ops.segment_sum(ok.astype(dtype), a, num_segments=ns + 1)
            + jax.ops.segment_sum(ok.astype(dtype), b, num_segments=ns + 1))
     cnt = jnp.maximum(cnt, 1.0)
-    w_split = cnt[a] * imsp[a] + cnt[b] * imsp[b]
-    ws_safe = jnp.where(ok, w_split, 1.0)
+    ws_safe = jnp.where(ok, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)    # split inverse masses
 
     def rel_u_full(vs):
         return sum(nc * dc for nc, dc in zip(nrm, ends_diff(vs)))
 
-    nk = _cols(nrm_k)
-
-    def rel_u(vs):
-        vsp = _pad(vs)
-        return sum(nc * (vsp[:, c][a] - vsp[:, c][b]) for c, nc in enumerate(nk))
-
-    def apply_to(vs, dP, nr, i, j):
-        f = dP[:, None] * nr
-        dv = (jax.ops.segment_sum(f, i, num_segments=ns + 1)
-              - jax.ops.segment_sum(f, j, num_segments=ns + 1))[:ns]
-        return vs + ims[:, None] * dv
-
     vref = jnp.maximum(jnp.max(jnp.abs(v_half)), jnp.finfo(dtype).tiny)
-    tol = model.option("contact.tolerance")
-    iters = model.option("contact.iterations")
 
-    def sweep(carry):
-        vs, P, res, it, done = carry
-        u_base = rel_u(vs) - P * w_split       # this constraint's own impulse removed
-        push = jnp.maximum(ulo_k - u_base, 0.0) / ws_safe
-        pull = jnp.minimum(jnp.maximum(u_base - uhi_k, 0.0) / ws_safe, cap_k)
-        P_new = jnp.where(ok & ~done, push - pull, P)
-        dP = P_new - P
-        r_now = jnp.max(jnp.abs(dP) * wt_k) / vref
-        vs = apply_to(vs, dP, nrm_k, a, b)
-        res = jnp.where(done, res, r_now)
-        it = jnp.where(done, it, it + 1)
-        return vs, P_new, res, it, done | (r_now < tol)
-
-    carry = (vs, jnp.zeros(ka, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
-             jnp.zeros((), bool))
-    if model.option("contact.fixed_iterations"):
-        # A static trip count: reverse-mode differentiable; sweeps after convergence are no-ops.
-        vs, Pk, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
-    else:
-        # Stop at the tolerance (forward-mode differentiable, the cheap default).
-        vs, Pk, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
+    solve = functools.partial(_jacobi, tol=model.option("contact.tolerance"),
+                              iters=model.option("contact.iterations"),
+                              fixed=model.option("contact.fixed_iterations"))
+    i32 = lambda t: t.astype(jnp.int32)
+    args = (vs, i32(a), i32(b), nrm_k, ulo_k, uhi_k, cap_k, ws_safe, wt_k, i32(ok), ims, vref)
+    if model.option("kernels", "jax") == "native":
+        from . import native
+        shapes = lambda vs, *rest: (jax.ShapeDtypeStruct(vs.shape, vs.dtype),
+                                    jax.ShapeDtypeStruct((ka,), vs.dtype),
+                                    jax.ShapeDtypeStruct((), vs.dtype),
+                                    jax.ShapeDtypeStruct((), jnp.int32))
+        solve = native.wrap("jacobi", solve, shapes, tol=float(model.option("contact.tolerance")),
+                            iters=int(model.option("contact.iterations")))
+    vs, Pk, res, it = solve(*args)
     P = jnp.zeros(nc_all + 1, dtype).at[sel].set(Pk)[:nc_all]
     # A pair left out of the solve that would still interpenetrate is a solver failure.
-    missed = valid & ~engaged & (g0 + dt * rel_u_full(vs) < 0.0)
+    u_full = rel_u_full(vs)
+    missed = valid & ~engaged & (g0 + dt * u_full < 0.0)
 
     # ---- links: work of Eq. (13), breaking, creation ----
     P2 = P.reshape(ns, K)
     P_link = P2[:, kc:]
     q = jnp.maximum(-P_link, 0.0) * active
-    u_post = rel_u_full(vs).reshape(ns, K)[:, kc:]
+    u_post = u_full.reshape(ns, K)[:, kc:]
     wl = w_true.reshape(ns, K)[:, kc:]
     wl_safe = wt_safe.reshape(ns, K)[:, kc:]
     u_a = u_post + q * wl                    # opening velocity the link's impulse cancels
@@ -488,7 +518,9 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
     q_brk = jnp.clip(q_brk, 0.0, q)          # round-off guard: never pull more than solved
     corr = jnp.concatenate([jnp.zeros((ns, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
-    vs = apply_to(vs, corr.ravel(), jnp.stack(nrm, axis=-1), row, part)   # give back the unpaid pull
+    # Give back the unpaid pull. Only solved (engaged) link slots carry a pull, so the correction
+    # goes through the compacted list: a scatter of ka entries instead of n_s (Kc + Kl).
+    vs = _apply(vs, ims, jnp.where(ok, corr.ravel()[selc], 0.0), nrm_k, a, b)
     W_new = jnp.where(brk, E_tot, W_old + dW)
     lam = jnp.where(active, q_brk / dt, sub["link_lam"])
     active_new = active & ~brk

@@ -157,7 +157,7 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
         L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
     f = (lambda a: jnp.asarray(a, dtype=dtype))
     options = dict(options or {})
-    if "sph" in terms:      # which implementation of the pair loops (static: part of the step)
+    if "sph" in terms or "contact" in terms:    # pair loops and contact solve: native or JAX
         from .native import resolve
         options["kernels"] = resolve(options.get("kernels", "auto"))
     from .sph import pair_arrays     # sph imports this module: import here, at build time

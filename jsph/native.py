@@ -1,5 +1,6 @@
-"""Native CPU pair loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph` as
-XLA FFI custom calls written in C++ (`native_pairs.cc`), compiled on first use.
+"""Native CPU loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph` and the
+contact solver sweeps of `jsph.contact` as XLA FFI custom calls written in C++
+(`native_pairs.cc`), compiled on first use.
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
@@ -39,7 +40,7 @@ import numpy as np
 
 SOURCE = pathlib.Path(__file__).with_name("native_pairs.cc")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
-OPS = ("grad", "force", "hourglass", "viscosity")
+OPS = ("grad", "force", "hourglass", "viscosity", "jacobi")
 CHOICES = ("auto", "native", "jax")
 
 
@@ -160,12 +161,14 @@ def _suffix(dtype) -> str:
 def wrap(op: str, pure, out_shapes, **attrs):
     """The native op `jsph_<op>_<dtype>` as a function of the same arrays as `pure`: its value
     comes from the C++ loop, its derivatives from `jax.jvp(pure)`. `out_shapes(*arrays)` gives the
-    result ShapeDtypeStructs; `attrs` are static floats passed to the C++ side (e.g. h)."""
+    result ShapeDtypeStructs; `attrs` are static numbers passed to the C++ side (e.g. h; ints as
+    int64, other numbers as float64)."""
     @jax.custom_jvp
     def f(*arrays):
         call = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),
                                 vmap_method="sequential")
-        return call(*arrays, **{k: np.float64(v) for k, v in attrs.items()})
+        return call(*arrays, **{k: (np.int64(v) if isinstance(v, (int, np.integer))
+                                    else np.float64(v)) for k, v in attrs.items()})
 
     @f.defjvp
     def _jvp(primals, tangents):

@@ -16,12 +16,16 @@
 //   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ki) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i
 //   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
+//   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.contact._jacobi): on
+//                   the compacted list of engaged constraints, until the relative residual is
+//                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <memory>
 #include <thread>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -258,6 +262,80 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   return ffi::Error::Success();
 }
 
+// The contact solve of jsph.contact (see `_jacobi` there for the formulas): Jacobi sweeps, every
+// constraint re-solved from the same velocities with its own impulse removed, then all applied.
+template <typename T, int D>
+void jacobi(T* __restrict vs, const int32_t* __restrict a, const int32_t* __restrict b,
+            const T* __restrict nrm, const T* __restrict ulo, const T* __restrict uhi,
+            const T* __restrict cap, const T* __restrict ws, const T* __restrict wt,
+            const int32_t* __restrict ok, const T* __restrict ims, T vref, int64_t ns,
+            int64_t ka, double tol, int64_t iters, T* __restrict P, T* res, int32_t* it) {
+  std::vector<T> dP(ka, T(0));
+  std::vector<int64_t> list;
+  for (int64_t k = 0; k < ka; ++k)
+    if (ok[k] && a[k] < ns && b[k] < ns) list.push_back(k);
+  for (int64_t k = 0; k < ka; ++k) P[k] = 0;
+  *res = 0;
+  *it = 0;
+  for (int64_t sweep = 0; sweep < iters; ++sweep) {
+    T rmax = 0;
+    for (int64_t k : list) {
+      const T* va = vs + int64_t(a[k]) * D;
+      const T* vb = vs + int64_t(b[k]) * D;
+      T u = 0;
+      for (int c = 0; c < D; ++c) u += nrm[k * D + c] * (va[c] - vb[c]);
+      const T ub = u - P[k] * ws[k];
+      const T push = std::max(ulo[k] - ub, T(0)) / ws[k];
+      const T pull = std::min(std::max(ub - uhi[k], T(0)) / ws[k], cap[k]);
+      dP[k] = (push - pull) - P[k];
+      rmax = std::max(rmax, std::abs(dP[k]) * wt[k]);
+    }
+    for (int64_t k : list) {
+      const T f = dP[k];
+      P[k] += f;
+      T* va = vs + int64_t(a[k]) * D;
+      T* vb = vs + int64_t(b[k]) * D;
+      for (int c = 0; c < D; ++c) {
+        va[c] += ims[a[k]] * f * nrm[k * D + c];
+        vb[c] -= ims[b[k]] * f * nrm[k * D + c];
+      }
+    }
+    const T r_now = rmax / vref;
+    *res = r_now;
+    *it = int32_t(sweep + 1);
+    if (r_now < T(tol)) break;
+  }
+}
+
+template <ffi::DataType DT>
+ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<ffi::S32> b,
+                      ffi::Buffer<DT> nrm, ffi::Buffer<DT> ulo, ffi::Buffer<DT> uhi,
+                      ffi::Buffer<DT> cap, ffi::Buffer<DT> ws, ffi::Buffer<DT> wt,
+                      ffi::Buffer<ffi::S32> ok, ffi::Buffer<DT> ims, ffi::Buffer<DT> vref,
+                      double tol, int64_t iters, ffi::ResultBuffer<DT> vs_out,
+                      ffi::ResultBuffer<DT> P, ffi::ResultBuffer<DT> res,
+                      ffi::ResultBuffer<ffi::S32> it) {
+  using T = ffi::NativeType<DT>;
+  auto vd = vs.dimensions();
+  if (vd.size() != 2 || (vd[1] != 2 && vd[1] != 3))
+    return ffi::Error::InvalidArgument("jsph_jacobi: vs must be (n_s, 2 or 3)");
+  const int64_t ns = vd[0], ka = a.element_count();
+  T* v = vs_out->typed_data();
+  std::copy(vs.typed_data(), vs.typed_data() + ns * vd[1], v);
+  const T vr = vref.typed_data()[0];
+  if (vd[1] == 3)
+    jacobi<T, 3>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
+                 uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
+                 ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters, P->typed_data(),
+                 res->typed_data(), it->typed_data());
+  else
+    jacobi<T, 2>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
+                 uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
+                 ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters, P->typed_data(),
+                 res->typed_data(), it->typed_data());
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define JSPH_HANDLERS(SUFFIX, DT)                                                             \
@@ -296,7 +374,27 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \
-                                    .Ret<ffi::Buffer<DT>>());
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphJacobi##SUFFIX, JacobiImpl<DT>,                          \
+                                ffi::Ffi::Bind()                                              \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("tol")                                      \
+                                    .Attr<int64_t>("iters")                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<ffi::S32>>());
 
 JSPH_HANDLERS(F32, ffi::F32)
 JSPH_HANDLERS(F64, ffi::F64)

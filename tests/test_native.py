@@ -155,3 +155,25 @@ def test_fallback_without_compiler(tmp_path):
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "numerics.kernels" in p.stderr and "no C++ compiler" in p.stderr
     assert not (tmp_path / "s.json").exists()
+
+
+DISC = ["discretization.spacing=5e-6", "run.t_end=6e-8", "numerics.precision=float64",
+        "material.plastic=false", "boundary.absorbing=false", "impact.velocity=60",
+        "adhesion.G_c=40.0", "adhesion.sigma_c=300e6", "adhesion.relaxation=1.0",
+        "contact.fixed_iterations=true"]
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_outcome_derivative_native_equals_jax(mode):
+    """d(stuck fraction)/dG_c through contact, adhesion and the SPH terms of the 2D disc: the
+    native kernels (pair loops and contact sweeps) give the pure-JAX value and derivative, in
+    forward and in reverse mode (test_gradients checks both against finite differences)."""
+    from jsph import gradients
+    res = {}
+    for k in ("jax", "native"):
+        sim = jsph.build(jsph.load_scene("disc2d", DISC + [f"numerics.kernels={k}"]))
+        res[k] = gradients.value_and_derivative(sim, "soft_stuck_fraction", "adhesion.G_c", mode)
+    (va, da), (vb, db) = res["jax"], res["native"]
+    assert abs(float(da)) > 0
+    assert abs(float(vb) - float(va)) <= 1e-10 * max(abs(float(va)), 1e-12)
+    assert abs(float(db) - float(da)) <= 1e-8 * abs(float(da))
