@@ -20,6 +20,15 @@ stays in cache. The per-pair reference data is precomputed once, slot-major, by 
 (x_j - x_i = 0) and carry zero reference weights, so they add exactly nothing and no sentinel row
 has to be padded onto the gathered arrays.
 
+Two implementations of the four pair sums (option ``kernels``, key ``numerics.kernels``):
+- the pure-JAX slot loops below: the reference, and the source of every derivative;
+- native C++ loops (`jsph.native`, default where they build): the same arrays and formulas as XLA
+  FFI calls, each pair computed once. The slot loops above are the best layout found for XLA,
+  but XLA's CPU backend still emits one elementwise kernel per output component and recomputes
+  the pair arithmetic in each (3 x 219 ops per 4 slots of the hourglass term, where ~230 are
+  needed: read off the compiled HLO). Measured at 17,007 particles, float32: the four sums went
+  from ~97 to ~15 ms per step.
+
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """
 from __future__ import annotations
