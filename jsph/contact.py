@@ -134,6 +134,20 @@ def pinball_radii(ps, flat: dict) -> np.ndarray:
     return 0.5 * nearest
 
 
+def pair_rows(body_s) -> int:
+    """Number of leading surface indices that can hold a pair. A pair joins two bodies and is
+    stored in the row of its lower surface index, so row i is usable iff a later surface particle
+    belongs to another body. With t the last index whose body differs from the last particle's,
+    every i <= t is usable (i < t: t or the last particle differs from body[i]; i = t: the last
+    one does) and no i > t is: the count is t + 1. Bodies are contiguous (`geometry.concat`), so
+    for an impactor listed before its target this is the impactor's surface count, and the
+    candidate and link tables and the per-slot work of a step are (rows, K), not (n_s, K). Exact,
+    not a capacity: no pair can fall outside."""
+    body_s = np.asarray(body_s)
+    other = np.nonzero(body_s != body_s[-1])[0] if len(body_s) else np.zeros(0, int)
+    return int(other.max()) + 1 if len(other) else 0
+
+
 def _ceil4(k: float) -> int:
     return max(4, int(math.ceil(k / 4.0)) * 4)
 
@@ -185,6 +199,7 @@ def static_options(ps, flat: dict, radius=None) -> dict:
     cc = flat.get("contact.cell_capacity", 0) or _ceil4(2.5 * occ)
     kl = flat.get("adhesion.capacity", 0) or kc
     return {"contact.cutoff": float(rc), "contact.skin": float(skin),
+            "contact.rows": pair_rows(bs),
             "contact.capacity": int(kc), "contact.cell_capacity": int(cc),
             "adhesion.capacity": int(kl),
             "contact.rebuild_every": int(flat.get("contact.rebuild_every", 100)),
@@ -202,14 +217,16 @@ def static_options(ps, flat: dict, radius=None) -> dict:
 def build_candidates(model: Model, xs):
     """Candidate pairs of surface particles of different bodies closer than r_c.
 
-    xs: (n_s, d) surface positions [m]. Returns (cand (n_s, Kc) int32 partner surface index with
-    sentinel n_s, in the row of the lower index; need_rows () int32 longest row; need_cells ()
-    int32 busiest cell). Integer work only: no gradient flows through it."""
+    xs: (n_s, d) surface positions [m]. Returns (cand (rows, Kc) int32 partner surface index with
+    sentinel n_s, in the row of the lower index (rows = `pair_rows`: only those rows can hold a
+    pair, so only they query the grid); need_rows () int32 longest row; need_cells () int32
+    busiest cell). Integer work only: no gradient flows through it."""
     xs = jax.lax.stop_gradient(xs)
     ns, d = xs.shape
     rc = model.option("contact.cutoff")
     cc = model.option("contact.cell_capacity")
     kc = model.option("contact.capacity")
+    nr = model.option("contact.rows", ns)
     G = GRID[d]
     body = model.extra["contact_body"]
     lo = jnp.min(xs, axis=0) - rc
@@ -219,25 +236,25 @@ def build_candidates(model: Model, xs):
     order = jnp.argsort(key)
     skey = key[order]
     offs = jnp.asarray(list(itertools.product((-1, 0, 1), repeat=d)), jnp.int32)   # (3^d, d)
-    nc = c[:, None, :] + offs[None]                                                  # (ns, 3^d, d)
+    nc = c[:nr, None, :] + offs[None]                                                # (nr, 3^d, d)
     inside = jnp.all((nc >= 0) & (nc < G), axis=-1)
     nkey = jnp.where(inside, nc @ strides, -1)
     start = jnp.searchsorted(skey, nkey, side="left", method="scan_unrolled")
     stop = jnp.searchsorted(skey, nkey, side="right", method="scan_unrolled")
     cnt = jnp.where(inside, stop - start, 0)
     t = jnp.arange(cc)
-    ok = t[None, None, :] < cnt[..., None]                                          # (ns, 3^d, C)
+    ok = t[None, None, :] < cnt[..., None]                                          # (nr, 3^d, C)
     j = order[jnp.clip(start[..., None] + t, 0, ns - 1)]
-    j = jnp.where(ok, j, ns).reshape(ns, -1)
-    ok = ok.reshape(ns, -1)
-    i = jnp.arange(ns)[:, None]
+    j = jnp.where(ok, j, ns).reshape(nr, -1)
+    ok = ok.reshape(nr, -1)
+    i = jnp.arange(nr)[:, None]
     xp = jnp.concatenate([xs, jnp.zeros((1, d), xs.dtype)])
     bp = jnp.concatenate([body, jnp.full((1,), -1, body.dtype)])
-    r2 = sum((xs[:, None, a] - xp[:, a][j]) ** 2 for a in range(d))          # column-wise
-    valid = ok & (j > i) & (bp[j] != body[:, None]) & (r2 < rc * rc)
+    r2 = sum((xs[:nr, None, a] - xp[:, a][j]) ** 2 for a in range(d))        # column-wise
+    valid = ok & (j > i) & (bp[j] != body[:nr, None]) & (r2 < rc * rc)
     rank = jnp.cumsum(valid, axis=1) - 1
     slot = jnp.where(valid & (rank < kc), rank, kc)
-    cand = jnp.full((ns, kc + 1), ns, jnp.int32).at[i, slot].set(j.astype(jnp.int32))[:, :kc]
+    cand = jnp.full((nr, kc + 1), ns, jnp.int32).at[i, slot].set(j.astype(jnp.int32))[:, :kc]
     return cand, jnp.max(jnp.sum(valid, axis=1)).astype(jnp.int32), jnp.max(cnt).astype(jnp.int32)
 
 
@@ -247,19 +264,21 @@ def build_candidates(model: Model, xs):
 def initial_substate(model: Model, params) -> dict:
     """Candidate list at the reference positions, empty link table (or the scene's t = 0 links).
 
-    Shapes: cand (n_s, Kc) int32; x_build (n_s, d) [m]; link_j (n_s, Kl) int32 (sentinel n_s);
-    link_active, link_broken (n_s, Kl) bool; link_W [J], link_lam [N], link_E [J] (n_s, Kl)."""
+    Shapes (rows = `pair_rows`, the surface indices that can hold a pair): cand (rows, Kc) int32;
+    x_build (n_s, d) [m]; link_j (rows, Kl) int32 (sentinel n_s); link_active, link_broken
+    (rows, Kl) bool; link_W [J], link_lam [N], link_E [J] (rows, Kl)."""
     surf = model.extra["contact_surf"]
     ns = int(surf.shape[0])
     kl = model.option("adhesion.capacity")
+    nr = model.option("contact.rows", ns)
     dtype = model.X.dtype
     xs = model.X[surf]
     cand, need_rows, need_cells = build_candidates(model, xs)
-    link_j = np.full((ns, kl), ns, np.int32)
+    link_j = np.full((nr, kl), ns, np.int32)
     links0 = np.asarray(model.extra.get("contact_links0", np.zeros((0, 2), np.int32)))
     if len(links0):
         pos = {int(p): k for k, p in enumerate(np.asarray(surf))}
-        fill = np.zeros(ns, int)
+        fill = np.zeros(nr, int)
         for a, b in links0:
             ra, rb = sorted((pos[int(a)], pos[int(b)]))
             link_j[ra, fill[ra]] = rb
@@ -268,14 +287,14 @@ def initial_substate(model: Model, params) -> dict:
     used = link_j < ns
     R = model.extra["contact_radius"]
     Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
-    S = adhesion_surface(R[:, None], Rp[link_j], model.dim)                          # Eq. (11)
+    S = adhesion_surface(R[:nr, None], Rp[link_j], model.dim)                        # Eq. (11)
     E = jnp.where(used, params.get("adhesion.G_c", 0.0) * S, 0.0).astype(dtype)
-    z = jnp.zeros((ns, kl), dtype)
+    z = jnp.zeros((nr, kl), dtype)
     return {"cand": cand, "x_build": xs, "build_step": jnp.zeros((), jnp.int32),
             "rebuilds": jnp.zeros((), jnp.int32), "need_rows": need_rows, "need_cells": need_cells,
             "need_links": jnp.sum(used, axis=1).max().astype(jnp.int32),
             "need_active": jnp.zeros((), jnp.int32),
-            "link_j": link_j, "link_active": used, "link_broken": jnp.zeros((ns, kl), bool),
+            "link_j": link_j, "link_active": used, "link_broken": jnp.zeros((nr, kl), bool),
             "link_W": z, "link_lam": z, "link_E": E,
             "residual": jnp.zeros((), dtype), "iterations": jnp.zeros((), jnp.int32),
             "n_contacts": jnp.zeros((), jnp.int32),
@@ -395,6 +414,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     n, d = model.n, model.dim
     kc = model.option("contact.capacity")
     kl = model.option("adhesion.capacity")
+    nr = model.option("contact.rows", ns)     # rows of the pair tables (`pair_rows`)
     adhesion = model.has("adhesion")
     dtype = v_half.dtype
 
@@ -414,13 +434,13 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     # One constraint per slot: candidate slots first, then link slots. Row end A = the row's
     # surface particle (a broadcast, no gather), partner end B = part (surface index).
     K = kc + kl
-    row = jnp.broadcast_to(jnp.arange(ns)[:, None], (ns, K)).ravel()
+    row = jnp.broadcast_to(jnp.arange(nr)[:, None], (nr, K)).ravel()
     part = jnp.concatenate([cand, link_j], axis=1).ravel()
     valid = jnp.concatenate([c_valid, used], axis=1).ravel()
     linked = jnp.concatenate([jnp.zeros_like(c_valid), active], axis=1).ravel()
     Rp = _pad(R)
-    Ra, Rb = jnp.broadcast_to(R[:, None], (ns, K)).ravel(), Rp[part]
-    at_rows = lambda col: jnp.broadcast_to(col[:, None], (ns, K)).ravel()   # value at end A
+    Ra, Rb = jnp.broadcast_to(R[:nr, None], (nr, K)).ravel(), Rp[part]
+    at_rows = lambda col: jnp.broadcast_to(col[:nr, None], (nr, K)).ravel()  # value at end A
 
     def ends_diff(a):
         """a_A - a_B of every slot, as d component columns, for a surface field a (ns, d)."""
@@ -495,12 +515,12 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     missed = valid & ~engaged & (g0 + dt * u_full < 0.0)
 
     # ---- links: work of Eq. (13), breaking, creation ----
-    P2 = P.reshape(ns, K)
+    P2 = P.reshape(nr, K)
     P_link = P2[:, kc:]
     q = jnp.maximum(-P_link, 0.0) * active
-    u_post = u_full.reshape(ns, K)[:, kc:]
-    wl = w_true.reshape(ns, K)[:, kc:]
-    wl_safe = wt_safe.reshape(ns, K)[:, kc:]
+    u_post = u_full.reshape(nr, K)[:, kc:]
+    wl = w_true.reshape(nr, K)[:, kc:]
+    wl_safe = wt_safe.reshape(nr, K)[:, kc:]
     u_a = u_post + q * wl                    # opening velocity the link's impulse cancels
     # Eq. (13) evaluated across the impulse: the link's impulse q = Lambda dt takes the pair's
     # opening velocity from u_a to u_post, so its work is q (u_a + u_post)/2 = q (u_post + q w/2)
@@ -517,7 +537,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     disc_s = jnp.where(brk & (disc > 0), disc, 1.0)
     q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
     q_brk = jnp.clip(q_brk, 0.0, q)          # round-off guard: never pull more than solved
-    corr = jnp.concatenate([jnp.zeros((ns, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
+    corr = jnp.concatenate([jnp.zeros((nr, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
     # Give back the unpaid pull. Only solved (engaged) link slots carry a pull, so the correction
     # goes through the compacted list: a scatter of ka entries instead of n_s (Kc + Kl).
     vs = _apply(vs, ims, jnp.where(ok, corr.ravel()[selc], 0.0), nrm_k, a, b)
@@ -537,27 +557,27 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         r_free = jnp.cumsum(free, axis=1) - 1
         n_new = jnp.sum(new, axis=1)
         overflow = n_new > jnp.sum(free, axis=1)
-        rows = jnp.arange(ns)[:, None]
-        queue = jnp.full((ns, kc + 1), ns, jnp.int32).at[
+        rows = jnp.arange(nr)[:, None]
+        queue = jnp.full((nr, kc + 1), ns, jnp.int32).at[
             rows, jnp.where(new, r_new, kc)].set(cand)[:, :kc]
         put = free & (r_free < n_new[:, None])
         partner = jnp.take_along_axis(queue, jnp.clip(r_free, 0, kc - 1), axis=1)
         link_j = jnp.where(put, partner, link_j).astype(jnp.int32)
-        S_new = adhesion_surface(R[:, None], Rp[link_j], model.dim)                  # Eq. (11)
+        S_new = adhesion_surface(R[:nr, None], Rp[link_j], model.dim)                # Eq. (11)
         E_tot = jnp.where(put, params.get("adhesion.G_c", 0.0) * S_new, E_tot)
         W_new = jnp.where(put, 0.0, W_new)
         lam = jnp.where(put, 0.0, lam)
         active_new = active_new | put
         sub["need_links"] = jnp.maximum(sub["need_links"],
                                         jnp.max(jnp.sum(used, axis=1) + n_new).astype(jnp.int32))
-        bad_link = jnp.zeros(n, bool).at[surf].set(overflow)
+        bad_link = jnp.zeros(n, bool).at[surf[:nr]].set(overflow)
         state = flag_error(state, ERR_LINK_OVERFLOW, bad_link)
 
     # ---- end-of-step gaps (x^{n+1} = x^n + dt v exactly), overflow and solver flags ----
     r_end = _safe_norm(ends_diff(xs + dt * vs), valid)
     g_end = jnp.where(valid, r_end - (Ra + Rb), jnp.inf)
     v = v_half.at[surf].set(vs)              # only surface particles take impulses
-    g_link = g_end.reshape(ns, K)[:, kc:]
+    g_link = g_end.reshape(nr, K)[:, kc:]
     n_act = jnp.sum(active_new)
     mean_gap = jnp.sum(jnp.where(active_new, g_link, 0.0)) / jnp.maximum(n_act, 1)
 
@@ -593,8 +613,8 @@ def contact_stage(model: Model, params, state: State, v_half, m):
 def stuck_mask(model: Model, sub: dict):
     """(n_s,) bool: surface particle in at least one active link (either end of the pair)."""
     ns = int(model.extra["contact_surf"].shape[0])
-    act = sub["link_active"]
-    as_row = jnp.any(act, axis=1)
+    act = sub["link_active"]                                  # (rows, Kl), rows <= n_s
+    as_row = jnp.zeros(ns, bool).at[:act.shape[0]].set(jnp.any(act, axis=1))
     as_partner = jnp.zeros(ns + 1, jnp.int32).at[sub["link_j"]].max(act.astype(jnp.int32))[:ns]
     return as_row | (as_partner > 0)
 

@@ -32,7 +32,7 @@ def _smoothstep(z):
 
 
 def link_integrity(sub: dict, tau):
-    """(n_s, Kl) integrity of every link slot (0 for broken / empty slots)."""
+    """(rows, Kl) integrity of every link slot (0 for broken / empty slots)."""
     E, W, act = sub["link_E"], sub["link_W"], sub["link_active"]
     Es = jnp.where(act & (E > 0), E, 1.0)
     margin = jnp.where(act, (E - W) / Es, 0.0)
@@ -50,9 +50,11 @@ def soft_stuck_nodes(model, sub: dict, tau):
     # link makes the OR exactly 1, handled apart so that log(0) never appears (double where).
     logk = jnp.where(full, 0.0, jnp.log1p(-jnp.where(full, 0.0, phi)))
     j = sub["link_j"].ravel()
-    nfull = (jnp.sum(full, axis=1)
+    rows = phi.shape[0]          # the link table holds the first `rows` <= n_s surface indices
+    own = lambda a: jnp.zeros(ns, a.dtype).at[:rows].set(a)
+    nfull = (own(jnp.sum(full, axis=1).astype(jnp.int32))
              + jnp.zeros(ns + 1, jnp.int32).at[j].add(full.ravel().astype(jnp.int32))[:ns])
-    logsum = jnp.sum(logk, axis=1) + jnp.zeros(ns + 1, phi.dtype).at[j].add(logk.ravel())[:ns]
+    logsum = own(jnp.sum(logk, axis=1)) + jnp.zeros(ns + 1, phi.dtype).at[j].add(logk.ravel())[:ns]
     return jnp.where(nfull > 0, 1.0, -jnp.expm1(logsum))
 
 

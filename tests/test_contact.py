@@ -41,7 +41,10 @@ def test_candidates_match_brute_force():
     cand, need_rows, need_cells = jax.jit(lambda x: contact.build_candidates(model, x))(xs)
     cand = np.asarray(cand)
     ns = len(surf)
-    got = {(r, int(c)) for r in range(ns) for c in cand[r] if c < ns}
+    # the table has only the rows that can hold a pair (contact.pair_rows); the brute-force set
+    # has every pair, so a pair stored outside those rows would be missed and fail the test
+    assert cand.shape[0] == contact.pair_rows(body) < ns
+    got = {(r, int(c)) for r in range(cand.shape[0]) for c in cand[r] if c < ns}
     ref = brute_pairs(xs, body, rc)
     assert len(ref) > 50
     assert int(need_rows) <= model.option("contact.capacity")
