@@ -15,7 +15,9 @@ Pinballs (§2.4)
 
 Candidates (§2.4)
     Pairs (i, j) of surface particles of different bodies, stored once, in the row of the lower
-    surface index: a fixed-capacity (n_s, Kc) list (sentinel n_s) of all pairs closer than the
+    surface index: a fixed-capacity (rows, Kc) list (sentinel n_s; rows = `pair_rows`, the
+    leading surface indices that can be the lower end of a pair: the impactor's surface
+    particles when it is listed first) of all pairs closer than the
     cutoff r_c = 2 R_max + skin. It is rebuilt inside the jitted step when any surface particle
     has moved, at the start or at the predicted end of the step, more than skin/2 since the last
     build (so no pair that is not listed can reach contact: its distance stays above r_c - skin),
@@ -83,8 +85,8 @@ is reported separately: for a link held shut under a steady load, Eq. (13) consu
 rate O(dt) (the multiplier cancels the opening the kicks predict every step) that the leapfrog
 identity does not see as lost; this is the paper's model and vanishes as dt -> 0.
 
-Complexity per step: O(n_s) for the skin test, O(n_s (Kc + Kl)) for the pair geometry, O(engaged)
-per solver sweep, and at a rebuild O(n_s log n_s + n_s 3^d C). Only the two O(n) copies in and out
+Complexity per step: O(n_s) for the skin test, O(rows (Kc + Kl)) for the pair geometry,
+O(engaged) per solver sweep, and at a rebuild O(n_s log n_s + rows 3^d C). Only the two O(n) copies in and out
 (x, v at the surface particles) touch the whole model: the pair geometry gathers from (n_s + 1)-row
 tables and the sweeps update an (n_s, d) velocity.
 """
@@ -352,11 +354,11 @@ def _pad(a, value=0):
     return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], value, a.dtype)])
 
 
-def _apply(vs, ims, dP, nr, i, j):
-    """vs + the impulses dP along the normals nr (k, d) on the pair ends i (+) and j (-); the
+def _apply(vs, ims, dP, nrm, i, j):
+    """vs + the impulses dP along the normals nrm (k, d) on the pair ends i (+) and j (-); the
     sentinel row n_s takes the empty slots."""
     ns = vs.shape[0]
-    f = dP[:, None] * nr
+    f = dP[:, None] * nrm
     dv = (jax.ops.segment_sum(f, i, num_segments=ns + 1)
           - jax.ops.segment_sum(f, j, num_segments=ns + 1))[:ns]
     return vs + ims[:, None] * dv

@@ -5,7 +5,7 @@ contact solver sweeps of `jsph.contact` as XLA FFI custom calls written in C++
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
 once and split the particles into blocks over XLA's intra-op thread pool. Measured on the 2-core
-Xeon, 17,007 particles, float32 (`benchmarks/throughput.py`): hourglass 47 -> 6.1 ms, viscosity
+Xeon, 17,007 particles, float32, each function alone: hourglass 47 -> 6.1 ms, viscosity
 30 -> 3.6 ms, internal force 12 -> 3.0 ms, deformation gradient 8.0 -> 2.1 ms.
 
 Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
@@ -163,6 +163,10 @@ def wrap(op: str, pure, out_shapes, **attrs):
     comes from the C++ loop, its derivatives from `jax.jvp(pure)`. `out_shapes(*arrays)` gives the
     result ShapeDtypeStructs; `attrs` are static numbers passed to the C++ side (e.g. h; ints as
     int64, other numbers as float64)."""
+    reason = _load()            # registers the targets (a model may say 'native' without resolve)
+    if reason:
+        raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
+                                f"{reason}")
     @jax.custom_jvp
     def f(*arrays):
         call = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),

@@ -63,11 +63,27 @@ void parallel_blocks(ffi::ThreadPool& pool, int64_t n, Body&& body) {
   while (sh->done.load(std::memory_order_acquire) < nb) std::this_thread::yield();
 }
 
+// Slots a block needs: empty slots point at the particle itself and add exactly zero, so the
+// block's loops can stop after the last slot where one of its particles has a neighbour
+// (correct for any slot order; it pays because the neighbour lists fill their slots in order and
+// the capacity has a margin: at the paper's sphere at most 80 of 92 slots are used, 76 % on
+// average).
+inline int64_t block_slots(const int32_t* __restrict j, int64_t n, int64_t K, int64_t i0,
+                           int64_t i1) {
+  for (int64_t k = K - 1; k >= 0; --k) {
+    const int32_t* jk = j + k * n;
+    for (int64_t i = i0; i < i1; ++i)
+      if (jk[i] != i) return k + 1;
+  }
+  return 0;
+}
+
 template <typename T, int D>
 void grad_block(const T* __restrict x, const int32_t* __restrict j, const T* __restrict g,
                 T* __restrict F, int64_t n, int64_t K, int64_t i0, int64_t i1) {
   T acc[D * D][kBlock] = {};
-  for (int64_t k = 0; k < K; ++k) {
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
     const T* gk = g + k * n * D;
     for (int64_t i = i0; i < i1; ++i) {
@@ -87,7 +103,8 @@ void force_block(const T* __restrict P, const int32_t* __restrict j, const T* __
                  const T* __restrict gsum, const T* __restrict vol, T* __restrict f, int64_t n,
                  int64_t K, int64_t i0, int64_t i1) {
   T acc[D][kBlock] = {};
-  for (int64_t k = 0; k < K; ++k) {
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
     const T* ck = c + k * n * D;
     for (int64_t i = i0; i < i1; ++i) {
@@ -115,7 +132,8 @@ void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t
                      const T* __restrict Xij, const T* __restrict hg, T* __restrict f, int64_t n,
                      int64_t K, int64_t i0, int64_t i1) {
   T acc[D][kBlock] = {};
-  for (int64_t k = 0; k < K; ++k) {
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
     const T* Xk = Xij + k * n * D;
     const T* hk = hg + k * n;
@@ -148,7 +166,8 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
                      int64_t i1) {
   T accA[D][kBlock] = {}, accB[D][kBlock] = {};
   const T eps2 = T(0.01) * h * h;
-  for (int64_t k = 0; k < K; ++k) {
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
     const T* wk = dwdr + k * n;
     for (int64_t i = i0; i < i1; ++i) {
