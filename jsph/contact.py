@@ -100,6 +100,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .model import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, Model, State
 
 # A cell grid of at most GRID cells per axis keeps the flat cell key below 2^30 (int32).
@@ -497,19 +498,16 @@ def contact_stage(model: Model, params, state: State, v_half, m):
 
     vref = jnp.maximum(jnp.max(jnp.abs(v_half)), jnp.finfo(dtype).tiny)
 
-    solve = functools.partial(_jacobi, tol=model.option("contact.tolerance"),
-                              iters=model.option("contact.iterations"),
-                              fixed=model.option("contact.fixed_iterations"))
+    shapes = lambda vs, *rest: (jax.ShapeDtypeStruct(vs.shape, vs.dtype),
+                                jax.ShapeDtypeStruct((ka,), vs.dtype),
+                                jax.ShapeDtypeStruct((), vs.dtype),
+                                jax.ShapeDtypeStruct((), jnp.int32))
+    pure = functools.partial(_jacobi, fixed=model.option("contact.fixed_iterations"))
+    solve = native.kernel(model, "jacobi", pure, shapes,
+                          tol=float(model.option("contact.tolerance")),
+                          iters=int(model.option("contact.iterations")))
     i32 = lambda t: t.astype(jnp.int32)
     args = (vs, i32(a), i32(b), nrm_k, ulo_k, uhi_k, cap_k, ws_safe, wt_k, i32(ok), ims, vref)
-    if model.option("kernels", "jax") == "native":
-        from . import native
-        shapes = lambda vs, *rest: (jax.ShapeDtypeStruct(vs.shape, vs.dtype),
-                                    jax.ShapeDtypeStruct((ka,), vs.dtype),
-                                    jax.ShapeDtypeStruct((), vs.dtype),
-                                    jax.ShapeDtypeStruct((), jnp.int32))
-        solve = native.wrap("jacobi", solve, shapes, tol=float(model.option("contact.tolerance")),
-                            iters=int(model.option("contact.iterations")))
     vs, Pk, res, it = solve(*args)
     P = jnp.zeros(nc_all + 1, dtype).at[sel].set(Pk)[:nc_all]
     # A pair left out of the solve that would still interpenetrate is a solver failure.
@@ -612,11 +610,17 @@ def contact_stage(model: Model, params, state: State, v_half, m):
 # ---------------------------------------------------------------------------------------------
 # Diagnostics and summary
 # ---------------------------------------------------------------------------------------------
+def rows_to_surface(a, ns: int):
+    """A per-row value of the pair tables (rows,) as a per-surface-particle array (n_s,): the
+    tables hold the first rows <= n_s surface indices (`pair_rows`), the others get zero."""
+    return jnp.zeros(ns, a.dtype).at[:a.shape[0]].set(a)
+
+
 def stuck_mask(model: Model, sub: dict):
     """(n_s,) bool: surface particle in at least one active link (either end of the pair)."""
     ns = int(model.extra["contact_surf"].shape[0])
-    act = sub["link_active"]                                  # (rows, Kl), rows <= n_s
-    as_row = jnp.zeros(ns, bool).at[:act.shape[0]].set(jnp.any(act, axis=1))
+    act = sub["link_active"]                                  # (rows, Kl)
+    as_row = rows_to_surface(jnp.any(act, axis=1), ns)
     as_partner = jnp.zeros(ns + 1, jnp.int32).at[sub["link_j"]].max(act.astype(jnp.int32))[:ns]
     return as_row | (as_partner > 0)
 

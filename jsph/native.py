@@ -38,10 +38,12 @@ import warnings
 import jax
 import numpy as np
 
+from .keys import KEYS
+
 SOURCE = pathlib.Path(__file__).with_name("native_pairs.cc")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 OPS = ("grad", "force", "hourglass", "viscosity", "jacobi")
-CHOICES = ("auto", "native", "jax")
+CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
 class NativeUnavailable(ValueError):
@@ -104,7 +106,8 @@ def _load() -> str:
     """Build, load and register the FFI targets once per process. Returns '' or the reason why
     the native loops are unavailable."""
     if jax.default_backend() != "cpu":
-        return f"the default JAX backend is {jax.default_backend()!r}, the native loops are CPU-only"
+        return (f"the default JAX backend is {jax.default_backend()!r}, "
+                "the native loops are CPU-only")
     try:
         lib = ctypes.cdll.LoadLibrary(str(build()))
     except NativeUnavailable as e:
@@ -178,3 +181,13 @@ def wrap(op: str, pure, out_shapes, **attrs):
     def _jvp(primals, tangents):
         return jax.jvp(pure, primals, tangents)
     return f
+
+
+def kernel(model, op: str, pure, out_shapes, **attrs):
+    """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
+    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the same arrays
+    plus `attrs` as keywords; the native side gets `attrs` as FFI attributes."""
+    bound = functools.partial(pure, **attrs)
+    if model.option("kernels", "jax") == "native":
+        return wrap(op, bound, out_shapes, **attrs)
+    return bound

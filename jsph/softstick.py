@@ -26,6 +26,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .contact import rows_to_surface
+
 
 def _smoothstep(z):
     return z * z * (3.0 - 2.0 * z)
@@ -50,8 +52,7 @@ def soft_stuck_nodes(model, sub: dict, tau):
     # link makes the OR exactly 1, handled apart so that log(0) never appears (double where).
     logk = jnp.where(full, 0.0, jnp.log1p(-jnp.where(full, 0.0, phi)))
     j = sub["link_j"].ravel()
-    rows = phi.shape[0]          # the link table holds the first `rows` <= n_s surface indices
-    own = lambda a: jnp.zeros(ns, a.dtype).at[:rows].set(a)
+    own = lambda a: rows_to_surface(a, ns)          # the row end of each link
     nfull = (own(jnp.sum(full, axis=1).astype(jnp.int32))
              + jnp.zeros(ns + 1, jnp.int32).at[j].add(full.ravel().astype(jnp.int32))[:ns])
     logsum = own(jnp.sum(logk, axis=1)) + jnp.zeros(ns + 1, phi.dtype).at[j].add(logk.ravel())[:ns]

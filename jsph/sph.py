@@ -22,23 +22,22 @@ has to be padded onto the gathered arrays.
 
 Two implementations of the four pair sums (option ``kernels``, key ``numerics.kernels``):
 - the pure-JAX slot loops below: the reference, and the source of every derivative;
-- native C++ loops (`jsph.native`, default where they build): the same arrays and formulas as XLA
-  FFI calls, each pair computed once. The slot loops above are the best layout found for XLA,
-  but XLA's CPU backend still emits one elementwise kernel per output component and recomputes
-  the pair arithmetic in each (3 x 219 ops per 4 slots of the hourglass term, where ~230 are
-  needed: read off the compiled HLO). Measured at 17,007 particles, float32: the four sums went
-  from ~97 to ~15 ms per step.
+- native C++ loops (`jsph.native`, default where they build; chosen by `native.kernel`): the
+  same arrays and formulas as XLA FFI calls, each pair computed once. The slot loops above are
+  the best layout found for XLA, but XLA's CPU backend still emits one elementwise kernel per
+  output component and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the
+  hourglass term, where ~230 are needed: read off the compiled HLO). Measured at 17,007
+  particles, float32: the four sums went from ~97 to ~10 ms per step.
 
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import native
 from .model import Model
 
 
@@ -106,7 +105,7 @@ def _unit_cols(u):
 # ---------------------------------------------------------------------------------------------
 # The four pair sums, as pure functions of arrays. They are the reference implementation and
 # give the derivatives; with option kernels = 'native' the forward values come from the C++ loops
-# of `jsph.native` (same arrays, same formulas), see `_op`.
+# of `jsph.native` (same arrays, same formulas), see `native.kernel`.
 # ---------------------------------------------------------------------------------------------
 def _grad_sum(x, j, g):
     """sum_k (x_j - x_i) (x) g_ki, (n, d, d)."""
@@ -176,15 +175,6 @@ def _viscosity_sums(x, v, m, j, dwdr, *, h):
     return jnp.stack(A, axis=-1), jnp.stack(B, axis=-1)
 
 
-def _op(model: Model, name, pure, out_shapes, **static):
-    """The pair sum `name`: the native C++ loop when the model's option 'kernels' is 'native'
-    (resolved at build time, `jsph.native.resolve`), else the pure-JAX function."""
-    if model.option("kernels", "jax") == "native":
-        from . import native
-        return native.wrap(name, functools.partial(pure, **static), out_shapes, **static)
-    return functools.partial(pure, **static)
-
-
 def _like(a):
     return jax.ShapeDtypeStruct(a.shape, a.dtype)
 
@@ -194,7 +184,7 @@ def deformation_gradient(model: Model, x):
     pr = model.pairs
     n, d = x.shape
     shapes = lambda x, j, g: jax.ShapeDtypeStruct((n, d, d), x.dtype)
-    return _op(model, "grad", _grad_sum, shapes)(x, pr["j"], pr["g"])
+    return native.kernel(model, "grad", _grad_sum, shapes)(x, pr["j"], pr["g"])
 
 
 def velocity_gradient_rate(model: Model, v):
@@ -206,7 +196,7 @@ def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
     shapes = lambda P, j, c, gsum, vol: _like(gsum)
-    return _op(model, "force", _force_sum, shapes)(P, pr["j"], pr["c"], pr["gsum"],
+    return native.kernel(model, "force", _force_sum, shapes)(P, pr["j"], pr["c"], pr["gsum"],
                                                     model.volume.astype(P.dtype))
 
 
@@ -222,7 +212,8 @@ def hourglass_force(model: Model, x, F, E, alpha):
     in the pure-JAX loop, measured)."""
     pr = model.pairs
     shapes = lambda x, F, j, Xij, hg: _like(x)
-    f = _op(model, "hourglass", _hourglass_sum, shapes)(x, F, pr["j"], pr["Xij"], pr["hg"])
+    hourglass = native.kernel(model, "hourglass", _hourglass_sum, shapes)
+    f = hourglass(x, F, pr["j"], pr["Xij"], pr["hg"])
     return -(0.5 * alpha * E) * f
 
 
@@ -236,6 +227,6 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
     pr = model.pairs
     shapes = lambda x, v, m, j, dwdr: (_like(x), _like(x))
-    A, B = _op(model, "viscosity", _viscosity_sums, shapes, h=model.h)(
+    A, B = native.kernel(model, "viscosity", _viscosity_sums, shapes, h=model.h)(
         x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"])
     return -mass[:, None] * ((-alpha * c0 / rho) * A + (beta / rho) * B)
