@@ -25,6 +25,7 @@
 #include <cstdint>
 #include <memory>
 #include <thread>
+#include <type_traits>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -194,8 +195,15 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
     }
 }
 
+// f(std::integral_constant<int, D>) for the run-time dimension D (2 or 3), so each loop is
+// compiled with D known and its small vector loops unrolled.
+template <class F>
+void by_dim(int D, F&& f) {
+  if (D == 3) f(std::integral_constant<int, 3>{});
+  else f(std::integral_constant<int, 2>{});
+}
+
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
-template <typename T>
 ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
                 int64_t& K, int& D) {
   if (xd.size() != 2 || jd.size() != 2) return ffi::Error::InvalidArgument("jsph: bad ranks");
@@ -213,13 +221,12 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
-  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
   const T *px = x.typed_data(), *pg = g.typed_data();
   const int32_t* pj = j.typed_data();
   T* pF = F->typed_data();
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    if (D == 3) grad_block<T, 3>(px, pj, pg, pF, n, K, i0, i1);
-    else grad_block<T, 2>(px, pj, pg, pF, n, K, i0, i1);
+    by_dim(D, [&](auto d) { grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1); });
   });
   return ffi::Error::Success();
 }
@@ -231,14 +238,13 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
-  if (auto e = Dims<T>(gsum.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  if (auto e = Dims(gsum.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
   const T *pP = P.typed_data(), *pc = c.typed_data(), *ps = gsum.typed_data(),
           *pv = vol.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    if (D == 3) force_block<T, 3>(pP, pj, pc, ps, pv, pf, n, K, i0, i1);
-    else force_block<T, 2>(pP, pj, pc, ps, pv, pf, n, K, i0, i1);
+    by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
   });
   return ffi::Error::Success();
 }
@@ -250,14 +256,13 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
-  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
   const T *px = x.typed_data(), *pF = F.typed_data(), *pX = Xij.typed_data(),
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    if (D == 3) hourglass_block<T, 3>(px, pF, pj, pX, ph, pf, n, K, i0, i1);
-    else hourglass_block<T, 2>(px, pF, pj, pX, ph, pf, n, K, i0, i1);
+    by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
   });
   return ffi::Error::Success();
 }
@@ -269,14 +274,15 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
-  if (auto e = Dims<T>(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
   const T *px = x.typed_data(), *pv = v.typed_data(), *pm = m.typed_data(),
           *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    if (D == 3) viscosity_block<T, 3>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
-    else viscosity_block<T, 2>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    by_dim(D, [&](auto d) {
+      viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    });
   });
   return ffi::Error::Success();
 }
@@ -342,16 +348,12 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
   T* v = vs_out->typed_data();
   std::copy(vs.typed_data(), vs.typed_data() + ns * vd[1], v);
   const T vr = vref.typed_data()[0];
-  if (vd[1] == 3)
-    jacobi<T, 3>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
-                 uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
-                 ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters, P->typed_data(),
-                 res->typed_data(), it->typed_data());
-  else
-    jacobi<T, 2>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
-                 uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
-                 ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters, P->typed_data(),
-                 res->typed_data(), it->typed_data());
+  by_dim(int(vd[1]), [&](auto d) {
+    jacobi<T, d.value>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
+                       uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
+                       ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters,
+                       P->typed_data(), res->typed_data(), it->typed_data());
+  });
   return ffi::Error::Success();
 }
 
