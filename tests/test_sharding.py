@@ -36,10 +36,7 @@ def test_padding_helpers():
 
 
 CALIBRATE = textwrap.dedent("""
-    import json, os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-    import jax
-    jax.config.update("jax_enable_x64", True)
+    import json, sys
     import numpy as np
     import jsph
     from jsph import calibrate
@@ -57,7 +54,7 @@ CALIBRATE = textwrap.dedent("""
 
 
 def test_calibration_loss_and_gradient_match_between_1_and_2_devices(run_script):
-    out = run_script(CALIBRATE, json.dumps(CAL))
+    out = run_script(CALIBRATE, json.dumps(CAL), devices=2)
     one, two = out["1"], out["2"]
     assert (one["batch"], two["batch"]) == (3, 4)      # three velocities padded to four on 2 devices
     s = np.array(one["s"])

@@ -50,10 +50,7 @@ def test_sweep_equals_single_runs_and_traces_once(monkeypatch):
 
 
 SHARDED = textwrap.dedent("""
-    import json, os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-    import jax
-    jax.config.update("jax_enable_x64", True)
+    import json, sys
     import jsph
     from jsph import sweep
     flat = jsph.load_scene("cylinder", json.loads(sys.argv[1]))
@@ -68,6 +65,6 @@ SHARDED = textwrap.dedent("""
 
 def test_sharded_sweep_matches_single_device(run_script):
     """Three members (not a multiple of two devices) on two forced host devices."""
-    out = run_script(SHARDED, json.dumps(COARSE))
+    out = run_script(SHARDED, json.dumps(COARSE), devices=2)
     assert out["batch2"] == 4          # padded to a multiple of the device count
     np.testing.assert_allclose(np.array(out["1"]), np.array(out["2"]), rtol=1e-10, atol=1e-20)
