@@ -4,6 +4,7 @@ stability limit of the scheme.
     python benchmarks/throughput.py [--quick] [--out benchmarks/results/throughput.json]
     python benchmarks/throughput.py --impact [--change "what changed"]   # JC + contact case only
     python benchmarks/throughput.py --kernels jax ...      # the pure-JAX pair loops (default auto)
+    python benchmarks/throughput.py --terms                # per-term profile, both implementations
 
 Johnson-Cook + contact case (`--impact`, issue 7 item 3): the full sphere scene (Johnson-Cook,
 contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rollout brings it to
@@ -154,6 +155,61 @@ def bench_impact(spacing, precision, warm, steps, repeats, kernels="auto"):
             "solver_sweeps_last_step": int(sub["iterations"])}
 
 
+def bench_terms(spacing, warm, repeats):
+    """Wall ms per call of each term of the Johnson-Cook + contact step, for both implementations
+    of the loops (numerics.kernels = jax and native), on one state of the 500 m/s impact after
+    `warm` steps (reached with the native step): the four pair sums, the stress update, the
+    contact stage, a candidate rebuild and the whole step (mean of 20 steps)."""
+    from jsph import contact, plasticity, sph
+    out = {}
+    state = None
+    for kernels in ("native", "jax"):
+        flat = jsph.load_scene("sphere", IMPACT + [f"discretization.spacing={spacing!r}",
+                                                   f"numerics.kernels={kernels}"])
+        sim = jsph.build(flat)
+        model, params = sim.model, sim.params
+        many = jax.jit(lambda m, p, s, n: jax.lax.fori_loop(
+            0, n, lambda i, s: make_step(m)(p, s), s))
+        if state is None:
+            state = many(model, params, sim.init(params), jnp.int32(warm))
+            jax.block_until_ready(state)
+        m = masses(model, params)
+        v_half = state.v + 0.5 * params["run.dt"] * state.a
+        F = sph.deformation_gradient(model, state.x)
+        P = state.terms["sph"]["P"]
+        E, a_hg = params["material.E"], params["numerics.hourglass"]
+        calls = {
+            "deformation_gradient": (lambda mo, x: sph.deformation_gradient(mo, x), (state.x,)),
+            "internal_force": (lambda mo, P: sph.internal_force(mo, P), (P,)),
+            "hourglass": (lambda mo, x, F: sph.hourglass_force(mo, x, F, E, a_hg), (state.x, F)),
+            "viscosity": (lambda mo, x, v, m: sph.viscosity_force(
+                mo, x, v, m, params["material.rho"], 6000.0, 1.0, 2.0), (state.x, v_half, m)),
+            "stress_update": (lambda mo, sub, F, v: plasticity.stress_update(
+                mo, params, sub, F, v), (state.terms["sph"], F, v_half)),
+            "contact_stage": (lambda mo, s, v, m: contact.contact_stage(mo, params, s, v, m),
+                              (state, v_half, m)),
+            "candidate_rebuild": (lambda mo, x: contact.build_candidates(
+                mo, x[mo.extra["contact_surf"]]), (state.x,)),
+        }
+        row = {}
+        for name, (fn, args) in calls.items():
+            _, med, ts = _time(lambda mo, *a, fn=fn: fn(mo, *a), (model, *args), repeats)
+            row[name] = float(np.min(ts)) * 1e3
+        _, med, ts = _time(lambda mo, p, s: many(mo, p, s, jnp.int32(20)), (model, params, state),
+                           repeats)
+        row["whole_step"] = float(np.min(ts)) / 20 * 1e3
+        out[kernels] = row
+        print(kernels, {k: round(v, 2) for k, v in row.items()}, flush=True)
+    sc = state.terms["contact"]
+    return {"case": f"sphere JC+contact+adhesion 500 m/s, float32, spacing {spacing:g} m, state "
+                    f"after {warm} steps", "particles": int(state.x.shape[0]),
+            "contact_rows": dict(model.options)["contact.rows"],
+            "surface_particles": int(model.extra["contact_surf"].shape[0]),
+            "contacts": int(sc["n_contacts"]), "solver_sweeps": int(sc["iterations"]),
+            "repeats": repeats, "unit": "wall ms per call (best of repeats)", "terms": out,
+            "load_average": os.getloadavg()}
+
+
 def record_history(entry: dict, change: str):
     """Append one figure to benchmarks/results/throughput_history.json (a list)."""
     import json
@@ -249,9 +305,15 @@ def main(argv=None):
     ap.add_argument("--impact-steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--change", default="current tree", help="history label of this figure")
+    ap.add_argument("--terms", action="store_true",
+                    help="only the per-term profile of the impact step, both implementations")
     ap.add_argument("--kernels", default="auto", choices=("auto", "native", "jax"),
                     help="numerics.kernels of every case (SPH pair loops)")
     a = ap.parse_args(argv)
+    if a.terms:
+        r = bench_terms(a.impact_spacing, 60, max(a.repeats, 5))
+        print(f"wrote {_common.write('step_terms.json', r)}")
+        return
     if a.impact:
         r = bench_impact(a.impact_spacing, a.impact_precision, a.impact_warm, a.impact_steps,
                          a.repeats, a.kernels)

@@ -5,8 +5,9 @@ contact solver sweeps of `jsph.contact` as XLA FFI custom calls written in C++
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
 once and split the particles into blocks over XLA's intra-op thread pool. Measured on the 2-core
-Xeon, 17,007 particles, float32, each function alone: hourglass 47 -> 6.1 ms, viscosity
-30 -> 3.6 ms, internal force 12 -> 3.0 ms, deformation gradient 8.0 -> 2.1 ms.
+Xeon, 17,007 particles, float32, pure-JAX -> native, ms per call (`benchmarks/throughput.py
+--terms`, results/step_terms.json): hourglass 23.2 -> 5.0, viscosity 45.2 -> 2.7, internal force
+12.8 -> 2.7, deformation gradient 10.3 -> 1.6.
 
 Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
 rule is the JAX derivative of the pure-JAX function of `jsph.sph` (so forward and reverse mode

@@ -27,7 +27,7 @@ Two implementations of the four pair sums (option ``kernels``, key ``numerics.ke
   the best layout found for XLA, but XLA's CPU backend still emits one elementwise kernel per
   output component and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the
   hourglass term, where ~230 are needed: read off the compiled HLO). Measured at 17,007
-  particles, float32: the four sums went from ~97 to ~10 ms per step.
+  particles, float32: the four sums went from 91 to 12 ms per step (results/step_terms.json).
 
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """
