@@ -41,9 +41,11 @@ import numpy as np
 
 from .keys import KEYS
 
-SOURCE = pathlib.Path(__file__).with_name("native_pairs.cc")
+_HERE = pathlib.Path(__file__).parent
+SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc")   # one library
+HEADERS = (_HERE / "native_common.h",)
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
-OPS = ("grad", "force", "hourglass", "viscosity", "jacobi")
+OPS = ("grad", "force", "hourglass", "viscosity", "jacobi", "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
@@ -78,7 +80,8 @@ def build() -> pathlib.Path:
     """Path of the compiled library, compiling it if this source/flags/jaxlib/CPU has none yet."""
     cxx = _compiler()
     import jaxlib
-    key = hashlib.sha256("\n".join([SOURCE.read_text(), cxx, " ".join(FLAGS), jaxlib.__version__,
+    texts = [f.read_text() for f in (*SOURCES, *HEADERS)]
+    key = hashlib.sha256("\n".join([*texts, cxx, " ".join(FLAGS), jaxlib.__version__,
                                     _cpu_id()]).encode()).hexdigest()[:16]
     out = _cache_dir() / f"libjsph_pairs-{key}.so"
     if out.exists():
@@ -89,7 +92,7 @@ def build() -> pathlib.Path:
         raise NativeUnavailable(f"cache directory {out.parent} is not writable ({e}); "
                                 f"set JSPH_CACHE_DIR") from None
     tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    cmd = [cxx, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", str(tmp)]
+    cmd = [cxx, *FLAGS, "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", str(tmp)]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     except (OSError, subprocess.TimeoutExpired) as e:
@@ -97,7 +100,7 @@ def build() -> pathlib.Path:
     if res.returncode != 0:
         tmp.unlink(missing_ok=True)
         tail = "\n".join(res.stderr.strip().splitlines()[-8:])
-        raise NativeUnavailable(f"building {SOURCE.name} failed ({' '.join(cmd)}):\n{tail}")
+        raise NativeUnavailable(f"building {' + '.join(f.name for f in SOURCES)} failed ({' '.join(cmd)}):\n{tail}")
     os.replace(tmp, out)
     return out
 

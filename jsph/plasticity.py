@@ -193,7 +193,7 @@ def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=
 # Material-point update (pure; used by the SPH hook and driven directly by the tests)
 # ---------------------------------------------------------------------------------------------
 def material_update(params, F_old, F_new, sigma, p, T, J0, dt, *, eos_kind="linear",
-                    thermal_softening=True):
+                    thermal_softening=True, iterations=NEWTON_ITERATIONS):
     """One hypoelastic–plastic step of a batch of material points.
 
     F_old, F_new (n, d, d) deformation gradients relative to the current reference; sigma (n, 3, 3)
@@ -217,7 +217,7 @@ def material_update(params, F_old, F_new, sigma, p, T, J0, dt, *, eos_kind="line
     s_old = _dev(sigma)
     s_tr = Q @ s_old @ jnp.swapaxes(Q, -1, -2) + 2.0 * G * _dev(dD)
     q_tr = von_mises(s_tr)
-    dp = radial_return(params, q_tr, p, T, G, dt, thermal_softening)
+    dp = radial_return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
     scale = jnp.where(q_tr > 0, 1.0 - 3.0 * G * dp / jnp.where(q_tr > 0, q_tr, 1.0), 1.0)
     s_new = s_tr * scale[..., None, None]
     q = q_tr - 3.0 * G * dp
@@ -254,30 +254,69 @@ def initial_substate(model: Model, params) -> dict:
             "e_int": jnp.zeros(n, dt), "w_p": jnp.zeros(n, dt)}
 
 
+# The constants of the material-point update, in the order of the vector the native loop reads
+# (native_material.cc's enum): the params are traced (differentiable), so they travel as an array.
+MATERIAL_CONSTANTS = ("material.E", "material.nu", "material.rho", "material.A", "material.B",
+                      "material.N", "material.C", "material.pdot0", "material.T0",
+                      "material.T_melt", "material.M", "material.taylor_quinney", "material.cp",
+                      "run.dt", "material.c0", "material.s", "material.gamma0")
+
+
+def _pack_constants(params, dtype):
+    get = lambda k: params[k] if k in params else eos.STEINBERG_AL[k]
+    return jnp.stack([jnp.asarray(get(k), dtype) for k in MATERIAL_CONSTANTS])
+
+
+def _material_point(c, F_old, F_new, sigma, P_old, p, T, J0, V, *, eos_index, softening,
+                    iterations):
+    """The per-particle part of `stress_update` as a pure function of arrays (the reference of
+    the native loop `jsph_material`, and the source of its derivatives): `material_update` with
+    the constants c (MATERIAL_CONSTANTS), plus the step's stress power de (trapezoid in P), its
+    plastic work dwp [J] and the Green-strain norm of F_new (the re-reference trigger).
+    eos_index: into eos.EOS_CHOICES; softening: 0/1; iterations: of the radial return. Returns
+    (sigma, P, p, pdot, T, de, dwp, strain)."""
+    params = dict(zip(MATERIAL_CONSTANTS, c))
+    out = material_update(params, F_old, F_new, sigma, p, T, J0, params["run.dt"],
+                          eos_kind=eos.EOS_CHOICES[eos_index],
+                          thermal_softening=bool(softening), iterations=iterations)
+    de = V * 0.5 * jnp.sum((P_old + out["P"]) * (F_new - F_old), axis=(-2, -1))
+    d = F_new.shape[-1]
+    Ed = 0.5 * (jnp.swapaxes(F_new, -1, -2) @ F_new - jnp.eye(d, dtype=F_new.dtype))
+    strain = _safe_sqrt(jnp.sum(Ed * Ed, axis=(-2, -1)))
+    return (out["sigma"], out["P"], out["p"], out["pdot"], out["T"], de,
+            V * out["w_p_density"], strain)
+
+
 def stress_update(model: Model, params, sub: dict, F, v_half):
     """Hook of step.sph_internal: (P (n, d, d), new sub-state, {error bit: (n,) bool mask}).
 
     sub['F'] still holds F^n when this is called (sph_internal stores F^{n+1} afterwards). v_half is
     not needed: F^{n+1} - F^n = dt * velocity_gradient_rate(model, v_half) exactly, and the
-    difference is cheaper than a second gather."""
+    difference is cheaper than a second gather. The per-particle work is `_material_point`, run
+    by the native loop when the model's option 'kernels' is 'native' (`jsph.native`)."""
     del v_half
-    out = material_update(params, sub["F"], F, sub["sigma"], sub["p"], sub["T"], _J0(model),
-                          params["run.dt"], eos_kind=model.option("eos", "linear"),
-                          thermal_softening=model.option("thermal_softening", True))
-    V = model.volume
-    dF = F - sub["F"]
-    de = V * 0.5 * jnp.sum((sub["P"] + out["P"]) * dF, axis=(-2, -1))   # stress power, trapezoid
+    from . import native
+    dtype = F.dtype
+    n = F.shape[0]
+    like = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)
+    scalar = jax.ShapeDtypeStruct((n,), dtype)
+    shapes = lambda c, Fo, Fn, sig, Po, *rest: (like(sig), like(Fn), *([scalar] * 6))
+    point = native.kernel(model, "material", _material_point, shapes,
+                          eos_index=eos.EOS_CHOICES.index(model.option("eos", "linear")),
+                          softening=int(model.option("thermal_softening", True)),
+                          iterations=NEWTON_ITERATIONS)
+    sigma, P, p, pdot, T, de, dwp, strain = point(
+        _pack_constants(params, dtype), sub["F"], F, sub["sigma"], sub["P"], sub["p"], sub["T"],
+        _J0(model).astype(dtype), model.volume.astype(dtype))
     new = dict(sub)
-    new.update(sigma=out["sigma"], P=out["P"], p=out["p"], pdot=out["pdot"], T=out["T"],
-               e_int=sub["e_int"] + de, w_p=sub["w_p"] + V * out["w_p_density"])
+    new.update(sigma=sigma, P=P, p=p, pdot=pdot, T=T, e_int=sub["e_int"] + de,
+               w_p=sub["w_p"] + dwp)
     new["strain_energy"] = jax.ops.segment_sum(new["e_int"] - new["w_p"], model.body,
                                                num_segments=model.n_bodies)
-    flags = {ERR_NONFINITE: ~jnp.all(jnp.isfinite(out["sigma"]), axis=(-2, -1))}
+    flags = {ERR_NONFINITE: ~jnp.all(jnp.isfinite(sigma), axis=(-2, -1))}
     if model.option("rereference", False):
-        Ed = 0.5 * (jnp.swapaxes(F, -1, -2) @ F - jnp.eye(model.dim, dtype=F.dtype))
-        strain = _safe_sqrt(jnp.sum(Ed * Ed, axis=(-2, -1)))
         flags[ERR_DISTORTION] = strain > params["numerics.rereference_strain"]
-    return out["P"], new, flags
+    return P, new, flags
 
 
 def observe(model: Model, params, state: State) -> dict:

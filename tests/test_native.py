@@ -1,7 +1,8 @@
-"""Native C++ pair loops (jsph.native, option numerics.kernels): the same values as the pure-JAX
-loops of jsph.sph (which test_sph checks against a direct (n, K) evaluation of the formulas), the
-same derivatives (forward and reverse), batching under vmap, a whole impact step by step, and a
-clear fallback or error where no compiler is available."""
+"""Native C++ loops (jsph.native, option numerics.kernels): the same values as the pure-JAX
+pair loops of jsph.sph (which test_sph checks against a direct (n, K) evaluation of the formulas)
+and material-point update of jsph.plasticity (which test_plasticity checks against Eq. (9) and
+closed forms), the same derivatives (forward and reverse), batching under vmap, a whole impact
+step by step, and a clear fallback or error where no compiler is available."""
 import dataclasses
 import json
 import os
@@ -120,6 +121,82 @@ def test_impact_native_equals_jax():
     assert float(jnp.max(jnp.abs(b.x - a.x))) < 1e-9 * scale
     assert float(jnp.max(jnp.abs(b.v - a.v)) / jnp.max(jnp.abs(a.v))) < 1e-9
     assert int(b.error) == int(a.error)
+
+
+def _material_inputs(dim, dtype, seed=0):
+    """A batch of Johnson-Cook material points (Table 2 aluminium, the sphere scene's params)
+    in mixed states: strain increments from elastic to strongly plastic, prestressed, some already
+    hot, with the deformation gradients of a large-distortion step."""
+    from jsph import plasticity
+    rng = np.random.default_rng(seed)
+    n = 600
+    params = jsph.build(jsph.load_scene("sphere", ["discretization.spacing=1e-5"])).params
+    c = plasticity._pack_constants(params, dtype)
+    eye = np.eye(dim)
+    Fo = eye + 0.05 * rng.standard_normal((n, dim, dim))
+    step = 10.0 ** rng.uniform(-7, -2, n)[:, None, None]         # elastic ... plastic increments
+    Fn = Fo + step * rng.standard_normal((n, dim, dim))
+    s = 4e7 * rng.standard_normal((n, 3, 3))
+    sig = 0.5 * (s + np.swapaxes(s, 1, 2))
+    Po = 1e8 * rng.standard_normal((n, dim, dim))
+    p = np.abs(rng.standard_normal(n)) * rng.integers(0, 2, n)
+    T = 293.0 + 400.0 * rng.random(n)
+    J0 = 1.0 + 0.05 * rng.standard_normal(n)
+    V = 1e-17 * (1.0 + rng.random(n))
+    f = lambda a: jnp.asarray(a, dtype)
+    return c, tuple(f(a) for a in (Fo, Fn, sig, Po, p, T, J0, V))
+
+
+def _material(kernels, eos_index, softening):
+    from jsph import plasticity
+    shapes = lambda c, Fo, Fn, sig, *rest: (
+        jax.ShapeDtypeStruct(sig.shape, sig.dtype), jax.ShapeDtypeStruct(Fn.shape, Fn.dtype),
+        *[jax.ShapeDtypeStruct(Fn.shape[:1], Fn.dtype)] * 6)
+    model = type("M", (), {"option": lambda self, k, d=None: kernels})()
+    return native.kernel(model, "material", plasticity._material_point, shapes,
+                         eos_index=eos_index, softening=softening,
+                         iterations=plasticity.NEWTON_ITERATIONS)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("eos_index,softening", [(0, 1), (1, 1), (0, 0)])
+@pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-12), (jnp.float32, 5e-6)])
+def test_native_material_equals_jax(dim, eos_index, softening, dtype, tol):
+    """The Johnson-Cook material-point update (hypoelastic predictor, radial return with its early
+    exit, heating, EOS, P, stress power, plastic work, strain norm): native and pure-JAX agree on
+    every output, relative to its largest entry, with both EOS, with and without softening. Each
+    case has particles that yield and particles that stay elastic."""
+    c, args = _material_inputs(dim, dtype)
+    ra = jax.jit(_material("jax", eos_index, softening))(c, *args)
+    rb = jax.jit(_material("native", eos_index, softening))(c, *args)
+    dp = np.asarray(ra[2] - args[4])
+    assert 50 < np.sum(dp > 0) < len(dp) - 50          # both kinds of particle are present
+    names = ("sigma", "P", "p", "pdot", "T", "de", "dwp", "strain")
+    for name, u, z in zip(names, ra, rb):
+        scale = float(jnp.max(jnp.abs(u)))
+        assert scale > 0, name
+        err = float(jnp.max(jnp.abs(z - u))) / scale
+        assert err < tol, (name, err)
+
+
+def test_native_material_derivatives_equal_jax():
+    """Forward and reverse derivatives through the native material update equal the pure-JAX
+    ones, with respect to the deformation gradient and to the material constants (G_c-style
+    calibration of A, B, ... goes through them), float64."""
+    c, args = _material_inputs(3, jnp.float64, seed=3)
+    fa, fb = _material("jax", 0, 1), _material("native", 0, 1)
+    w = [jnp.asarray(np.random.default_rng(4).standard_normal(o.shape)) for o in fa(c, *args)]
+
+    def loss(f):
+        return lambda c, Fn: sum(jnp.sum(wi * o) for wi, o in zip(w, f(c, args[0], Fn, *args[2:])))
+    ga, gb = jax.grad(loss(fa), argnums=(0, 1))(c, args[1]), jax.grad(loss(fb), argnums=(0, 1))(c, args[1])
+    for u, z in zip(ga, gb):
+        assert float(jnp.max(jnp.abs(u))) > 0
+        assert float(jnp.max(jnp.abs(z - u)) / jnp.max(jnp.abs(u))) < 1e-12
+    tc = jnp.asarray(np.random.default_rng(5).standard_normal(c.shape)) * c
+    ja = jax.jvp(loss(fa), (c, args[1]), (tc, jnp.zeros_like(args[1])))[1]
+    jb = jax.jvp(loss(fb), (c, args[1]), (tc, jnp.zeros_like(args[1])))[1]
+    assert abs(float(jb - ja)) <= 1e-12 * abs(float(ja))
 
 
 SCRIPT = textwrap.dedent("""
