@@ -13,7 +13,8 @@
 //
 //   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
 //   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
-//   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ki) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i
+//   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i,
+//                   X_ij = X_j - X_i from the reference positions (cheaper than reading it)
 //   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.contact._jacobi): on
@@ -101,26 +102,26 @@ void force_block(const T* __restrict P, const int32_t* __restrict j, const T* __
 
 template <typename T, int D>
 void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t* __restrict j,
-                     const T* __restrict Xij, const T* __restrict hg, T* __restrict f, int64_t n,
+                     const T* __restrict X, const T* __restrict hg, T* __restrict f, int64_t n,
                      int64_t K, int64_t i0, int64_t i1) {
   T acc[D][kBlock] = {};
   const int64_t Kb = block_slots(j, n, K, i0, i1);
   for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
-    const T* Xk = Xij + k * n * D;
     const T* hk = hg + k * n;
     for (int64_t i = i0; i < i1; ++i) {
       const int64_t jj = jk[i], l = i - i0;
       const T* Fi = F + i * D * D;
       const T* Fj = F + jj * D * D;
-      T dx[D], r2 = 0, pd = 0;
+      T dx[D], Xij[D], r2 = 0, pd = 0;
       for (int a = 0; a < D; ++a) {
         dx[a] = x[jj * D + a] - x[i * D + a];
+        Xij[a] = X[jj * D + a] - X[i * D + a];
         r2 += dx[a] * dx[a];
       }
       for (int a = 0; a < D; ++a) {
         T pred = 0;
-        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xk[i * D + b];
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
         pd += pred * dx[a];
       }
       const T s = r2 > 0 ? hk[i] * (pd / r2 - T(2)) : T(0);
@@ -214,13 +215,13 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
 
 template <ffi::DataType DT>
 ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
-                         ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> Xij, ffi::Buffer<DT> hg,
+                         ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
                          ffi::ResultBuffer<DT> f) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
   if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
-  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = Xij.typed_data(),
+  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = X.typed_data(),
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();

@@ -51,7 +51,6 @@ def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
     - ``g``    (K, n, d) L_i gw_ij   (F_i = sum_j (x_j - x_i) (x) g_ij)                [1/m]
     - ``c``    (K, n, d) L_j gw_ij   (f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij])      [1/m]
     - ``gsum`` (n, d)    sum_j g_ij                                                 [1/m]
-    - ``Xij``  (K, n, d) X_j - X_i                                                  [m]
     - ``hg``   (K, n) V_i V_j W_ij / |X_ij|^2, the hourglass pair weight              [m^(d-2)]
     - ``dwdr`` (K, n) dW/dr(|X_ij|), the viscosity pair slope                        [1/m^(d+1)]
     all zero on empty slots."""
@@ -69,7 +68,7 @@ def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
     R2 = np.where(mask, np.sum(Xij**2, axis=-1), 1.0)
     f = lambda a: jnp.asarray(a, dtype)
     return {"j": jnp.asarray(np.ascontiguousarray(j.T)), "g": f(g), "c": f(c),
-            "gsum": f(g.sum(axis=0)), "Xij": f(np.transpose(Xij, (1, 0, 2))),
+            "gsum": f(g.sum(axis=0)),
             "hg": f(np.where(mask, vol[:, None] * vol[j] * w_ref / R2, 0.0).T),
             "dwdr": f(np.where(mask, dwdr_ref, 0.0).T)}
 
@@ -130,21 +129,23 @@ def _force_sum(P, j, c, gsum, vol):
     return vol[:, None] * (own + jnp.stack(nb, axis=-1))
 
 
-def _hourglass_sum(x, F, j, Xij, hg):
-    """sum_k hg_ki (((F_i + F_j) X_ki) . dx / |dx|^2 - 2) dx with dx = x_j - x_i, (n, d): the
-    pair's error along x^ times x^, written without the square root (see `hourglass_force`)."""
+def _hourglass_sum(x, F, j, X, hg):
+    """sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx with dx = x_j - x_i and
+    X_ij = X_j - X_i, (n, d): the pair's error along x^ times x^, written without the square root
+    (see `hourglass_force`). X_ij is formed from the reference positions X in the same row gather
+    as x_j and F_j: reading a stored (K, n, d) X_ij cost more memory traffic than the subtraction."""
     n, d = x.shape
-    xF = jnp.concatenate([x, F.reshape(n, d * d)], axis=1)       # one row gather per slot
-    xi, Fi = _cols(x, 0, d), F.reshape(n, d * d)
+    xFX = jnp.concatenate([x, F.reshape(n, d * d), X], axis=1)   # one row gather per slot
+    xi, Fi, Xi = _cols(x, 0, d), F.reshape(n, d * d), _cols(X, 0, d)
 
     def slot(k):
-        row = xF[j[k]]                                             # (n, d + d*d)
+        row = xFX[j[k]]                                            # (n, d + d*d + d)
         dx = [row[..., a] - xi[a] for a in range(d)]
         r2 = _dot(dx, dx)
-        X = _cols(Xij[k], 0, d)
+        Xk = [row[..., d + d * d + b] - Xi[b] for b in range(d)]
         pd = 0.0
         for a in range(d):
-            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], X)
+            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], Xk)
             pd = pd + pred * dx[a]                                 # ((F_i + F_j) X_ij) . x_ij
         ok = r2 > 0
         s = jnp.where(ok, hg[k] * (pd / jnp.where(ok, r2, 1.0) - 2.0), 0.0)
@@ -211,9 +212,9 @@ def hourglass_force(model: Model, x, F, E, alpha):
     (delta . x^) x^ = (delta . x_ij) x_ij / |x_ij|^2, so no square root is needed (1.4x faster
     in the pure-JAX loop, measured)."""
     pr = model.pairs
-    shapes = lambda x, F, j, Xij, hg: _like(x)
+    shapes = lambda x, F, j, X, hg: _like(x)
     hourglass = native.kernel(model, "hourglass", _hourglass_sum, shapes)
-    f = hourglass(x, F, pr["j"], pr["Xij"], pr["hg"])
+    f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
     return -(0.5 * alpha * E) * f
 
 
