@@ -1,13 +1,15 @@
-"""Native CPU loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph` and the
-contact solver sweeps of `jsph.contact` as XLA FFI custom calls written in C++
-(`native_pairs.cc`), compiled on first use.
+"""Native CPU loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph`, the
+contact solver sweeps of `jsph.contact` (`native_pairs.cc`) and the Johnson–Cook material-point
+update of `jsph.plasticity` (`native_material.cc`) as XLA FFI custom calls written in C++,
+compiled on first use into one library.
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
-once and split the particles into blocks over XLA's intra-op thread pool. Measured on the 2-core
-Xeon, 17,007 particles, float32, pure-JAX -> native, ms per call (`benchmarks/throughput.py
---terms`, results/step_terms.json): hourglass 23.2 -> 5.0, viscosity 45.2 -> 2.7, internal force
-12.8 -> 2.7, deformation gradient 10.3 -> 1.6.
+once and split the particles into blocks over XLA's intra-op thread pool. The material update is
+~40 small XLA kernels over (n, 3, 3) arrays plus 24 fixed Newton iterations on every particle;
+natively it is one pass per particle with a converged exit. Per-call figures (2-core Xeon,
+17,007 particles, float32, pure-JAX -> native) are in results/step_terms.json
+(`benchmarks/throughput.py --terms`).
 
 Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
 rule is the JAX derivative of the pure-JAX function of `jsph.sph` (so forward and reverse mode
