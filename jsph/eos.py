@@ -33,7 +33,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-EOS_CHOICES = ("linear", "mie-gruneisen")
+from .keys import KEYS
+
+# The key's choices, in the order of the native material loop's eos_index (native_material.cc).
+EOS_CHOICES = KEYS["material.eos"].choices
 
 # Steinberg (1996), Al 6061-T6; the defaults when a scene does not set them.
 STEINBERG_AL = {"material.c0": 5386.0, "material.s": 1.339, "material.gamma0": 1.97}

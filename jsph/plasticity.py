@@ -23,7 +23,10 @@ the Cauchy stress sigma = s - p I is updated hypoelastically in the current conf
   exactly R^{n+1} R^{n T}: the update is incrementally objective (tests/test_plasticity.py).
 - Elastic predictor s_tr = Q s^n Q^T + 2 G dev(dD); J2 radial return, Eq. (9) solved implicitly
   for dp (safeguarded Newton with bisection fallback, fixed iteration count so it traces; the last
-  iterations are Newton steps, so AD through them gives the implicit-function derivative).
+  iterations are Newton steps, so AD through them gives the implicit-function derivative). With
+  option kernels = 'native' the per-particle update (`_material_point`) runs as one C++ pass
+  (jsph/native_material.cc) whose Newton iteration stops once converged; its derivatives are
+  those of `_material_point` (tests/test_native.py checks values and derivatives).
 - Pressure p = eos.pressure(J) with the total volume ratio J (a state function).
 - First Piola–Kirchhoff stress for the TLSPH force: P = J sigma F^{-T} (J and F relative to the
   current reference configuration).
@@ -127,11 +130,18 @@ def thermal_factor(params, T, enabled=True):
     return 1.0 - _safe_pow(theta, params["material.M"])
 
 
+def _hardening_and_rate(params, p, ratio):
+    """The strain and rate factors of Eq. (9): (p^N, A + B p^N, 1 + C ln max(ratio, 1)), with
+    ratio = pdot / pdot0. Shared by `flow_stress` and the Newton iteration's `_flow_and_slope`."""
+    pN = _safe_pow(p, params["material.N"])
+    hard = params["material.A"] + params["material.B"] * pN
+    return pN, hard, 1.0 + params["material.C"] * _log_rate(ratio)
+
+
 def flow_stress(params, p, pdot, T, thermal_softening=True):
     """Johnson–Cook yield stress sigma_Y [Pa], Eq. (9): p plastic strain, pdot its rate [1/s],
     T temperature [K]; all (n,) or scalars."""
-    hard = params["material.A"] + params["material.B"] * _safe_pow(p, params["material.N"])
-    rate = 1.0 + params["material.C"] * _log_rate(pdot / params["material.pdot0"])
+    _, hard, rate = _hardening_and_rate(params, p, pdot / params["material.pdot0"])
     return hard * rate * thermal_factor(params, T, thermal_softening)
 
 
@@ -143,13 +153,10 @@ def _flow_and_slope(params, p, dp, dt, therm):
     pows and two logs: the return is most of the plastic stress update's time. The slope only
     guides the iteration (the root is bracketed): N p^N / max(p, 1e-12) stays finite as p -> 0,
     where the true slope of p^N is infinite."""
-    A, B, N, C = (params[f"material.{k}"] for k in "ABNC")
+    B, N, C = (params[f"material.{k}"] for k in "BNC")
     pt = p + dp
-    ptN = _safe_pow(pt, N)
     ratio = dp / dt / params["material.pdot0"]
-    lr = _log_rate(ratio)
-    hard = A + B * ptN
-    rate = 1.0 + C * lr
+    ptN, hard, rate = _hardening_and_rate(params, pt, ratio)
     y = hard * rate * therm
     d_hard = B * N * ptN / jnp.maximum(pt, 1e-12)
     fast = ratio > 1.0

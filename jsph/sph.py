@@ -53,24 +53,30 @@ def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
     - ``gsum`` (n, d)    sum_j g_ij                                                 [1/m]
     - ``hg``   (K, n) V_i V_j W_ij / |X_ij|^2, the hourglass pair weight              [m^(d-2)]
     - ``dwdr`` (K, n) dW/dr(|X_ij|), the viscosity pair slope                        [1/m^(d+1)]
-    all zero on empty slots."""
+    all zero on empty slots. The list must be symmetric (j in row i <=> i in row j, as
+    `jsph.neighbors.build` makes it), and hg and dwdr are symmetric in the pair: the native
+    hourglass and viscosity loops visit each pair once and add it to both ends."""
     nbr, mask = np.asarray(nbr), np.asarray(mask)
     n, K = nbr.shape
-    self_idx = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], (n, K))
-    j = np.where(mask, nbr, self_idx).astype(np.int32)
-    gw = np.where(mask[..., None], gw, 0.0)
+    jT = np.where(mask, nbr, np.arange(n, dtype=np.int32)[:, None]).astype(np.int32).T  # (K, n)
+    maskT = mask.T
+    gwT = np.where(maskT[..., None], np.transpose(gw, (1, 0, 2)), 0.0)           # (K, n, d)
     L = np.asarray(L, np.float64)
-    g = np.einsum("iab,ikb->kia", L, gw)                         # L_i gw_ij
-    c = np.einsum("ikab,ikb->kia", L[j], gw)                      # L_j gw_ij
+    g = np.einsum("iab,kib->kia", L, gwT)                        # L_i gw_ij
+    c = np.empty_like(g)
+    for k in range(K):      # L_j gw_ij slot by slot: a (K, n, d, d) gather of L_j is 113 MB here
+        c[k] = np.einsum("iab,ib->ia", L[jT[k]], gwT[k])
     vol = np.asarray(volume, np.float64)
     X = np.asarray(X, np.float64)
-    Xij = np.where(mask[..., None], X[j] - X[:, None, :], 0.0)
-    R2 = np.where(mask, np.sum(Xij**2, axis=-1), 1.0)
-    f = lambda a: jnp.asarray(a, dtype)
-    return {"j": jnp.asarray(np.ascontiguousarray(j.T)), "g": f(g), "c": f(c),
+    R2 = np.where(maskT, np.sum((X[jT] - X[None]) ** 2, axis=-1), 1.0)
+    host = np.dtype(jnp.dtype(dtype))
+    # Cast on the host: a float64 array handed to jnp.asarray(..., float32) is copied at 8 bytes
+    # per entry and converted on the device.
+    f = lambda a: jnp.asarray(np.asarray(a, host))
+    return {"j": jnp.asarray(np.ascontiguousarray(jT)), "g": f(g), "c": f(c),
             "gsum": f(g.sum(axis=0)),
-            "hg": f(np.where(mask, vol[:, None] * vol[j] * w_ref / R2, 0.0).T),
-            "dwdr": f(np.where(mask, dwdr_ref, 0.0).T)}
+            "hg": f(np.where(maskT, vol[None, :] * vol[jT] * np.asarray(w_ref).T / R2, 0.0)),
+            "dwdr": f(np.where(maskT, np.asarray(dwdr_ref).T, 0.0))}
 
 
 def _slot_sum(fn, K, init):
