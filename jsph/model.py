@@ -124,14 +124,12 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
     Xp = np.concatenate([X, np.zeros((1, dim))])
     Vp = np.concatenate([volume, np.zeros(1)])
     d = X[:, None, :] - Xp[nl.idx]                               # X_i - X_j
-    r = np.linalg.norm(d, axis=-1)
     m = nl.mask
-    rs = np.where(m, r, 1.0)
+    rs = np.where(m, np.sqrt(np.einsum("ika,ika->ik", d, d)), 1.0)
     dwdr = np.where(m, np.asarray(kernel.dw_dr(rs, h, dim)), 0.0)
     wref = np.where(m, np.asarray(kernel.w(rs, h, dim)), 0.0)
-    g = dwdr[..., None] * d / rs[..., None]
-    gw = Vp[nl.idx][..., None] * g
-    B = np.einsum("ika,ikb->iab", -d, gw)                         # sum (X_j - X_i) (x) gw
+    gw = (Vp[nl.idx] * dwdr / rs)[..., None] * d                  # V_j dW/dr (X_i - X_j)/r
+    B = -np.matmul(np.swapaxes(d, 1, 2), gw)                      # sum (X_j - X_i) (x) gw
     det = np.linalg.det(B)
     if np.any(np.abs(det) < 1e-8):
         bad = int(np.argmin(np.abs(det)))
