@@ -16,9 +16,9 @@ Outputs under benchmarks/results/ (suffix _quick with --quick):
 
 Table 3 protocol (§4.4): Johnson–Cook with adiabatic heating, no sigma_c cap, run to 0.35 µs; the
 percentage is the share of the impactor's nodes still in an active link at the end; "sticks" when
-it exceeds 1 %. Sequential runs use the host driver (with the reference-configuration update);
-`--sweep` vmaps each G_c row over the velocities (one compile), which cannot re-reference
-(the model is shared by the batch), so it runs with numerics.rereference = false.
+it exceeds 1 %. Sequential runs use the host driver, `--sweep` vmaps each G_c row over the
+velocities (one compile, `jsph.sweep`); both with the reference-configuration update (in the
+sweep each member re-references on its own).
 """
 from __future__ import annotations
 
@@ -66,8 +66,7 @@ def table3(base, velocities, gcs, use_sweep, t_end, keep_states):
         import jsph
         from jsph import sweep as sw
         for gc in gcs:
-            flat = jsph.load_scene("sphere", base + [f"adhesion.G_c={gc}", f"run.t_end={t_end}",
-                                                     "numerics.rereference=false"])
+            flat = jsph.load_scene("sphere", base + [f"adhesion.G_c={gc}", f"run.t_end={t_end}"])
             res = sw.sweep(flat, {"impact.velocity": [float(v) for v in velocities]})
             for run in res.runs:
                 rows.append({"velocity": run["impact.velocity"], "G_c": gc, **_row(run)})
@@ -165,7 +164,7 @@ def main(argv=None):
     ap.add_argument("--velocities", type=int, nargs="*", default=VELOCITIES)
     ap.add_argument("--gc", type=float, nargs="*", default=GC)
     ap.add_argument("--sigma-c", type=float, nargs="*", default=SIGMA_C)
-    ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (no re-reference)")
+    ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (jsph.sweep)")
     ap.add_argument("--t-end", type=float, default=3.5e-7)
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
     ap.add_argument("--tag", default="", help="appended to the output file names")

@@ -38,7 +38,9 @@ def main():
     from jsph import sweep as sw
     base = [f"discretization.spacing={args.spacing}",
             f"geometry.target_size=[{args.target[0]}, {args.target[1]}, {args.target[2]}]",
-            "numerics.rereference=false"]       # a vmapped sweep shares one reference (sweep.py)
+            # As recorded in results/sticking_threshold.json: sweeps could not re-reference when
+            # it was run (they can now, per member; drop this line to use it).
+            "numerics.rereference=false"]
     flat = jsph.load_scene("sphere", base)
     sim = jsph.build(flat)
     imp = sim.model.impactor

@@ -139,6 +139,32 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
     return nl, gw, L, gw.sum(axis=1), wref, dwdr
 
 
+def with_capacity(model: Model, K: int) -> Model:
+    """The same model with K >= model.capacity neighbour slots: the new slots are empty (sentinel
+    n / the particle itself in the pair loops, zero weights), so every sum is unchanged. Used to
+    give the members of a vmapped sweep one capacity after one member's reference update needed
+    more (jsph.sweep)."""
+    k0 = model.capacity
+    if K == k0:
+        return model
+    if K < k0:
+        raise ValueError(f"with_capacity: {K} slots < the model's {k0}")
+    e = K - k0
+    rows = lambda a, fill: jnp.concatenate([a, jnp.full(a.shape[:1] + (e,) + a.shape[2:], fill,
+                                                         a.dtype)], axis=1)
+    changes = dict(nbr=rows(model.nbr, model.n), nbr_mask=rows(model.nbr_mask, False),
+                   gw=rows(model.gw, 0), w_ref=rows(model.w_ref, 0), dwdr_ref=rows(model.dwdr_ref, 0))
+    if model.pairs is not None:
+        slots = lambda a, fill: jnp.concatenate([a, jnp.broadcast_to(
+            jnp.asarray(fill, a.dtype), (e,) + a.shape[1:])], axis=0)
+        pr = dict(model.pairs)
+        pr["j"] = slots(pr["j"], jnp.arange(model.n, dtype=pr["j"].dtype))   # empty: itself
+        for k in ("g", "c", "hg", "dwdr"):
+            pr[k] = slots(pr[k], 0)
+        changes["pairs"] = pr
+    return dataclasses.replace(model, **changes)
+
+
 def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None,
                 options: dict | None = None, capacity: int | None = None, extra=None,
                 dtype=None) -> Model:

@@ -11,6 +11,12 @@ compiled chunk over (params, state, n_end):
 - capacities (contact candidates, links) are sized once, by the builder, for the member with the
   largest impact velocity: fixed-capacity lists cannot be reallocated under vmap (jax-md issues
   101/192). A member that still overflows reports it in its own summary (`error`), the others go on;
+- reference-configuration updates (Johnson–Cook with numerics.rereference, `jsph.plasticity`):
+  each member then carries its own Model (a batch axis on every model array). A member whose
+  distortion passes the threshold freezes (as in the host driver), the host re-references that
+  member alone after the chunk, and the batch goes on; when a member's rebuilt neighbour lists
+  need more slots, every member gets that capacity (`model.with_capacity`, empty slots add
+  nothing) and the chunk is compiled again;
 - `batch` members run at a time (memory), `devices` shards each batch's member axis over a 1-D
   `jax.sharding.Mesh` (padding the batch to a multiple of the device count by repeating its last
   member, whose copy is dropped from the results); see `jsph.sharding`.
@@ -41,6 +47,7 @@ from .build import build
 from .diagnostics import make_observe
 from .driver import describe_error, make_advance, make_summary
 from .keys import KEYS
+from .model import ERR_DISTORTION, with_capacity
 from .scene import SceneError, validate
 
 
@@ -117,6 +124,22 @@ def stack(trees: list):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
 
 
+def _rereference_members(sims: list, P_host, S, which) -> tuple[list, object]:
+    """Reference-configuration update of the members `which` (frozen at ERR_DISTORTION) of a
+    batch: each through its own Simulation's hook (`plasticity.rereference_simulation`, on the
+    host), then every member's model padded to the largest neighbour capacity. Returns the new
+    Simulations and the restacked (host) state."""
+    sims = list(sims)
+    states = [jax.tree_util.tree_map(lambda a, j=j: a[j], S) for j in range(len(sims))]
+    for j in which:
+        p_j = jax.tree_util.tree_map(lambda a, j=j: a[j], P_host)
+        sims[j], states[j] = sims[j].rereference(sims[j], p_j, states[j])
+    K = max(s_.model.capacity for s_ in sims)
+    sims = [s_ if s_.model.capacity == K else dataclasses.replace(s_, model=with_capacity(s_.model, K))
+            for s_ in sims]
+    return sims, stack(states)
+
+
 def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | None = None,
           progress: bool = False, chunk: int | None = None) -> SweepResult:
     """Run every member of the Cartesian product `vary` {key: [values]} of the scene `flat`.
@@ -142,26 +165,37 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
     chunk = int(math.ceil(n_max / math.ceil(n_max / chunk)))
     mesh = sharding.batch_mesh(ndev)
     adv = make_advance(sim, chunk)
-    vadv = jax.jit(sharding.over_batch(jax.vmap(adv, in_axes=(None, 0, 0, 0)), mesh,
-                                       (False, True, True, True)))
+    # With reference updates every member has its own model (batched, sharded); else one model.
+    per_member = getattr(sim, "rereference", None) is not None
+    vadv = jax.jit(sharding.over_batch(jax.vmap(adv, in_axes=(0 if per_member else None, 0, 0, 0)),
+                                       mesh, (per_member, True, True, True)))
     vinit = jax.jit(sharding.over_batch(jax.vmap(sim.init), mesh, (True,)))
     observe = make_observe(sim.model)
     vobserve = jax.jit(sharding.over_batch(jax.vmap(observe), mesh, (True, True)))
-    model = sharding.replicate(sim.model, mesh)
+    shared_model = sharding.replicate(sim.model, mesh)
     t0 = time.perf_counter()
     runs = []
     compile_seconds = run_seconds = 0.0
-    compiled = None
+    compiled = {}       # by the model's shapes (a grown neighbour capacity compiles again)
+
+    def compiled_for(model, P, S, n_end):
+        key = jax.tree_util.tree_structure(model), tuple(np.shape(a) for a in jax.tree_util.tree_leaves(model))
+        if key not in compiled:
+            nonlocal compile_seconds
+            tc = time.perf_counter()
+            compiled[key] = vadv.lower(model, P, S, n_end).compile()
+            compile_seconds += time.perf_counter() - tc
+        return compiled[key]
+
     for start in range(0, len(mem), batch):
         idx = list(range(start, min(start + batch, len(mem))))
         pad = sharding.pad_indices(idx, batch)
         P_host = stack([pars[i] for i in pad])
         P, n_end = sharding.shard((P_host, np.asarray([nsteps[i] for i in pad], np.int32)), mesh)
         S = vinit(P)
-        if compiled is None:
-            tc = time.perf_counter()
-            compiled = vadv.lower(model, P, S, n_end).compile()
-            compile_seconds = time.perf_counter() - tc
+        sims = [sim] * len(pad)             # each member's Simulation (its model after updates)
+        model = sharding.shard(stack([s_.model for s_ in sims]), mesh) if per_member else shared_model
+        step_fn = compiled_for(model, P, S, n_end)
         obs0 = vobserve(P, S)
         obs0["step"] = S.step
         recs = [jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None],
@@ -175,12 +209,18 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
         done_prev = 0
         while True:
             steps, err = (np.asarray(a) for a in sharding.to_local((S.step, S.error)))
+            if per_member and np.any(err == ERR_DISTORTION):
+                sims, S = _rereference_members(sims, P_host, sharding.to_local(S),
+                                               np.flatnonzero(err == ERR_DISTORTION))
+                model, S = sharding.shard((stack([s_.model for s_ in sims]), S), mesh)
+                step_fn = compiled_for(model, P, S, n_end)
+                continue
             if bar is not None:
                 bar.update(int(steps.sum()) - done_prev)
                 done_prev = int(steps.sum())
             if np.all((steps >= n_end_host) | (err != 0)):
                 break
-            S, rec = compiled(model, P, S, n_end)
+            S, rec = step_fn(model, P, S, n_end)
             recs.append(jax.device_get(sharding.to_local(rec)))
         if bar is not None:
             bar.close()
@@ -195,10 +235,10 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
             keep = np.concatenate([[True], s[1:] > s[:-1]])
             ser = jax.tree_util.tree_map(lambda a: a[keep], ser)
             p_i = jax.tree_util.tree_map(lambda a: a[j], P_host)
-            summ = make_summary(sim, p_i, st, ser, wall_batch / len(idx), compile_seconds,
+            summ = make_summary(sims[j], p_i, st, ser, wall_batch / len(idx), compile_seconds,
                                 int(st.step))
             if int(st.error) != 0:
-                summ["error"] = describe_error(sim, st)
+                summ["error"] = describe_error(sims[j], st)
             runs.append({**mem[i], **summ})
     return SweepResult(runs=runs, wall_seconds=time.perf_counter() - t0,
                        compile_seconds=compile_seconds, batch=batch, devices=ndev,

@@ -1,5 +1,6 @@
-"""Velocity sweeps: one vmapped program equals one-at-a-time runs; one trace for all members;
-sharding over two host devices gives the same results as one device."""
+"""Velocity sweeps: one vmapped program equals one-at-a-time runs (also with per-member reference
+updates); one trace for all members; sharding over two host devices gives the same results as
+one device."""
 import json
 import textwrap
 
@@ -68,3 +69,44 @@ def test_sharded_sweep_matches_single_device(run_script):
     out = run_script(SHARDED, json.dumps(COARSE), devices=2)
     assert out["batch2"] == 4          # padded to a multiple of the device count
     np.testing.assert_allclose(np.array(out["1"]), np.array(out["2"]), rtol=1e-10, atol=1e-20)
+
+
+JC = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]",
+      "numerics.precision=float64", "run.t_end=4e-8", "numerics.rereference_strain=0.1"]
+
+
+def test_sweep_with_reference_updates_equals_single_runs():
+    """Johnson-Cook sweep with reference-configuration updates: every member re-references on
+    its own (different numbers of updates at 300 and 700 m/s) and ends where its single driver run
+    ends: same updates, steps, plastic strain, temperature and rebound."""
+    flat = jsph.load_scene("sphere", JC)
+    velocities = [300.0, 700.0]
+    res = sweep.sweep(flat, {"impact.velocity": velocities})
+    counts = []
+    for r in res.runs:
+        single = jsph.run(jsph.build(jsph.load_scene(
+            "sphere", JC + [f"impact.velocity={r['impact.velocity']}"])), progress=False).summary
+        assert r["error"] is None and single["error"] is None
+        assert r["rereferences"] == single["rereferences"] > 0
+        counts.append(r["rereferences"])
+        assert r["steps"] == single["steps"]
+        for key in ("max_plastic_strain", "max_temperature", "rebound_velocity"):
+            assert r[key] == pytest.approx(single[key], rel=1e-10), key
+    assert counts[0] != counts[1], counts     # the members re-referenced at different steps
+
+
+def test_with_capacity_adds_nothing():
+    """Padding a model's neighbour capacity (what a sweep does when one member's reference update
+    needs more slots) leaves every force term unchanged."""
+    import jax
+    import jax.numpy as jnp
+    from jsph.model import with_capacity
+    from jsph.step import make_step
+    sim = jsph.build(jsph.load_scene("sphere", JC + ["impact.velocity=500.0"]))
+    big = with_capacity(sim.model, sim.model.capacity + 8)
+    assert big.capacity == sim.model.capacity + 8
+    s0 = sim.init(sim.params)
+    roll = jax.jit(lambda m, s: jax.lax.fori_loop(0, 30, lambda i, s: make_step(m)(sim.params, s), s))
+    a, b = roll(sim.model, s0), roll(big, s0)
+    assert float(jnp.max(jnp.abs(a.x - sim.model.X))) > 0
+    assert float(jnp.max(jnp.abs(b.x - a.x))) <= 1e-12 * float(jnp.max(jnp.abs(a.x - sim.model.X)))
