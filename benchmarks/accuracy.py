@@ -443,7 +443,7 @@ def main(argv=None):
                     finish_sphere(c.split("_", 1)[1], data, args)
                 except Exception as e:  # noqa: BLE001
                     data["finish_error"] = f"{type(e).__name__}: {e}"
-            png = out.parent / f"accuracy_{c}.png"
+            png = out.parent / f"{out.stem}_{c}.png"      # accuracy.json -> accuracy_<case>.png
             try:
                 data["png"] = png.name if plot_case(c, data, png) else None
             except Exception as e:  # noqa: BLE001
