@@ -58,7 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import elastic, eos
+from . import elastic, eos, native
 from .model import ERR_DISTORTION, ERR_NONFINITE, Model, State
 
 NEWTON_ITERATIONS = 24
@@ -302,7 +302,6 @@ def stress_update(model: Model, params, sub: dict, F, v_half):
     difference is cheaper than a second gather. The per-particle work is `_material_point`, run
     by the native loop when the model's option 'kernels' is 'native' (`jsph.native`)."""
     del v_half
-    from . import native
     dtype = F.dtype
     n = F.shape[0]
     like = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)
