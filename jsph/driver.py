@@ -24,7 +24,7 @@ import numpy as np
 
 from .build import Simulation
 from .diagnostics import make_observe, total_energy
-from .model import ERR_DISTORTION, ERROR_NAMES, State
+from .model import ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, State
 from .step import make_step, rollout
 
 
@@ -153,6 +153,8 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     if progress is None:
         progress = sys.stderr.isatty()
     bar = _Progress(sim, progress, int(state.step), compile_seconds)
+    guard = float(sim.scene.get("numerics.energy_guard", ENERGY_GUARD))
+    energy_note = ""
     interrupted = False
     t_run = time.perf_counter()
     start_step = int(state.step)
@@ -176,6 +178,11 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
                     records.append(rec)
                     state = new_state
                 bar.update(int(state.step), float(state.t))
+                if guard > 0 and int(state.error) in (0, ERR_DISTORTION):
+                    diverged = _energy_divergence(records[0], rec, guard)
+                    if diverged is not None:
+                        state, energy_note = _flag_energy(state, guard, *diverged)
+                        break
                 if getattr(sim, "rereference", None) is not None and int(state.error) == ERR_DISTORTION:
                     # Reference-configuration update (issue 4, plasticity.rereference_simulation):
                     # the chunk froze at the step whose distortion passed the threshold; the host
@@ -202,11 +209,54 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     summary["interrupted"] = interrupted
     result = Result(sim, state, series, summary, interrupted)
     if int(state.error) != 0:
-        msg = describe_error(sim, state)
+        msg = describe_error(sim, state) + energy_note
         summary["error"] = msg
         if throw:
             raise SimulationError(msg, result)
     return result
+
+
+# numerics.energy_guard default: a balance error of 100 % (accurate impacts close to ~1 %, a blown-up
+# hourglass or contact term gives 100 % and more; seen at 900-1000 m/s at the paper's resolution).
+ENERGY_GUARD = 1.0
+
+
+def _energy_divergence(first: dict, rec: dict, limit: float):
+    """The first record of the chunk `rec` whose energy balance error |E - E_0| / ref exceeds
+    `limit`, with ref the larger of |E_0| and the largest kinetic + stored energy recorded in the
+    chunk (so a scene that starts at rest is not flagged for its first joule). Returns (step,
+    error, name and value of the largest non-conservative work) or None. Energy that a term
+    creates shows up either as kinetic energy or as a work counter of the wrong size (e.g. an
+    hourglass term "dissipating" more than the impact brought in); both break the balance."""
+    e0 = float(np.asarray(total_energy(first))[0])
+    tot = np.asarray(total_energy(rec))
+    if tot.size == 0:
+        return None
+    stored = np.asarray(rec["kinetic"]).sum(-1) + np.asarray(rec["internal"]).sum(-1)
+    ref = max(abs(e0), float(np.max(np.abs(stored))), 1e-300)
+    err = np.abs(tot - e0) / ref
+    bad = np.flatnonzero(~(err <= limit))             # NaN counts as exceeded
+    if bad.size == 0:
+        return None
+    k = int(bad[0])
+    works = {name: float(np.asarray(v)[k]) for name, v in rec["work"].items()}
+    term = max(works, key=lambda n: abs(works[n])) if works else None
+    return int(np.asarray(rec["step"])[k]), float(err[k]), term, works.get(term), e0
+
+
+def _flag_energy(state: State, limit, step, err, term, work, e0):
+    """ERR_ENERGY on the state (step of the offending record, the fastest particle), and the
+    message's tail: the balance error and the largest work term."""
+    speed = np.linalg.norm(np.asarray(state.v, np.float64), axis=1)
+    state = state.replace(error=jnp.asarray(int(state.error) | ERR_ENERGY, jnp.int32),
+                          err_step=jnp.asarray(step, jnp.int32),
+                          err_index=jnp.asarray(int(np.nanargmax(speed)), jnp.int32))
+    note = (f"; |E - E_0| / E_ref = {err:.3g} > numerics.energy_guard = {limit:g} (the particle "
+            f"named is the fastest)")
+    if term is not None:
+        note += (f"; largest non-conservative work: {term} = {work:.4g} J against an initial "
+                 f"energy of {e0:.4g} J")
+    return state, note
 
 
 class _StopRequest:

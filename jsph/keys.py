@@ -139,8 +139,9 @@ KEYS: dict[str, Key] = {
     "numerics.visc_alpha": Key(float, "", "artificial viscosity, linear coefficient (0 with beta 0: off)", **NONNEG, param=True),
     "numerics.visc_beta": Key(float, "", "artificial viscosity, quadratic coefficient", **NONNEG, param=True),
     "numerics.precision": Key(str, "", "floating point precision", choices=("float32", "float64")),
-    "numerics.kernels": Key(str, "", "SPH pair loops: 'native' C++ loops (compiled on first use, CPU only), 'jax', or 'auto' (native where it builds, else jax with a warning)", choices=("auto", "native", "jax")),
+    "numerics.kernels": Key(str, "", "SPH pair loops, contact sweeps and material update: 'native' C++ loops (compiled on first use, CPU only), 'jax', or 'auto' (native where it builds, else jax with a warning)", choices=("auto", "native", "jax")),
     "numerics.rereference": Key(bool, "", "Johnson–Cook: update the reference configuration when the distortion passes numerics.rereference_strain"),
+    "numerics.energy_guard": Key(float, "", "stop the run when the energy balance error (initial energy minus the sum of all parts, relative to the larger of the initial and the largest kinetic + stored energy) exceeds this at a record; 0: off", **NONNEG),
     "numerics.rereference_strain": Key(float, "", "Green-strain norm |E|_F relative to the current reference that triggers a reference update", **POS, param=True),
     # run control
     "run.t_end": Key(float, "s", "simulated time", **POS),

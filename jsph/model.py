@@ -39,11 +39,13 @@ ERR_CONTACT_OVERFLOW = 4  # contact candidate list needed more slots than it has
 ERR_LINK_OVERFLOW = 8    # adhesion link table full
 ERR_CONTACT_SOLVE = 16   # contact iterations did not converge
 ERR_DISTORTION = 32      # reference configuration too distorted (see plasticity)
+ERR_ENERGY = 64          # energy balance diverged (host check, numerics.energy_guard)
 ERROR_NAMES = {ERR_NONFINITE: "non-finite value", ERR_DET_F: "det F <= 0 (inverted particle)",
                ERR_CONTACT_OVERFLOW: "contact candidate list overflow",
                ERR_LINK_OVERFLOW: "adhesion link table overflow",
                ERR_CONTACT_SOLVE: "contact solver did not converge",
-               ERR_DISTORTION: "excessive distortion of the reference configuration"}
+               ERR_DISTORTION: "excessive distortion of the reference configuration",
+               ERR_ENERGY: "energy balance diverged"}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -185,3 +185,24 @@ def test_rebound_gradient_in_G_c(mode):
     exact = -(2 / 3) * c / math.sqrt(1 - 2 * G * c)
     assert float(val) == pytest.approx(closed_form_k0(), rel=1e-9)
     assert float(d) == pytest.approx(exact, rel=1e-6)
+
+
+def test_diverging_energy_stops_the_run():
+    """The central-difference spring integration above its stability limit (dt = 0.2 > 2/omega =
+    0.16) gains energy every step without any NaN: the energy guard stops it within a few steps
+    and names the cause; with the guard off the same run goes on past that point."""
+    import jsph
+    from jsph import driver
+    sets = ["spring.k=100.0", "run.dt=0.2", "run.force_dt=true", "run.t_end=40", "run.chunk=10",
+            "contact.fixed_iterations=true"]
+    with pytest.raises(driver.SimulationError) as exc:
+        driver.run(jsph.build(jsph.load_scene("two-mass", sets)), progress=False)
+    msg = str(exc.value)
+    assert "energy balance diverged" in msg and "numerics.energy_guard = 1" in msg
+    assert "largest non-conservative work: spring" in msg
+    res = exc.value.result
+    assert res.summary["error"] == msg and int(res.state.step) <= 10
+    off = driver.run(jsph.build(jsph.load_scene("two-mass", sets + ["numerics.energy_guard=0"])),
+                     progress=False, throw=False)
+    assert "energy balance" not in (off.summary["error"] or "")
+    assert int(off.state.step) > int(res.state.step)
