@@ -8,7 +8,6 @@
 #include <memory>
 #include <thread>
 #include <type_traits>
-#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -18,47 +17,32 @@ namespace ffi = xla::ffi;
 
 constexpr int64_t kBlock = 256;   // particles per task: accumulators stay in L1
 
-// Workers `parallel_blocks_by_worker` may use for n particles (for per-worker buffers).
-inline int64_t num_workers(ffi::ThreadPool& pool, int64_t n) {
-  const int64_t nb = (n + kBlock - 1) / kBlock;
-  return std::max<int64_t>(1, std::min<int64_t>(pool.num_threads(), nb));
-}
-
-// Run body(w, i0, i1) over [0, n) in blocks on XLA's thread pool; w in [0, num_workers(pool, n))
-// names the worker running the block (two blocks with the same w never run at the same time).
-// The caller claims blocks too and then waits only for blocks other threads have already claimed
-// (and are running), so it cannot deadlock when every pool thread is itself inside such a call.
-// Tasks that start late find no block left and return without touching `body`.
+// Run body(i0, i1) over [0, n) in blocks on XLA's thread pool. The caller claims blocks too and
+// then waits only for blocks other threads have already claimed (and are running), so it cannot
+// deadlock when every pool thread is itself inside such a call. Tasks that start late find no
+// block left and return without touching `body`.
 template <class Body>
-void parallel_blocks_by_worker(ffi::ThreadPool& pool, int64_t n, Body&& body) {
+void parallel_blocks(ffi::ThreadPool& pool, int64_t n, Body&& body) {
   const int64_t nb = (n + kBlock - 1) / kBlock;
-  const int64_t nt = num_workers(pool, n);
+  const int64_t nt = std::min<int64_t>(pool.num_threads(), nb);
   if (nt <= 1) {
-    for (int64_t b = 0; b < nb; ++b) body(int64_t(0), b * kBlock, std::min(n, (b + 1) * kBlock));
+    for (int64_t b = 0; b < nb; ++b) body(b * kBlock, std::min(n, (b + 1) * kBlock));
     return;
   }
   struct Shared {
-    std::atomic<int64_t> next{0}, done{0}, workers{0};
+    std::atomic<int64_t> next{0}, done{0};
   };
   auto sh = std::make_shared<Shared>();
   auto* bp = &body;
   auto run = [sh, bp, nb, n]() {
-    int64_t w = -1;
     for (int64_t b; (b = sh->next.fetch_add(1)) < nb;) {
-      if (w < 0) w = sh->workers.fetch_add(1);   // at most nt runs exist: w < nt
-      (*bp)(w, b * kBlock, std::min(n, (b + 1) * kBlock));
+      (*bp)(b * kBlock, std::min(n, (b + 1) * kBlock));
       sh->done.fetch_add(1, std::memory_order_release);
     }
   };
   for (int64_t t = 1; t < nt; ++t) pool.Schedule(decltype(run)(run));
   run();
   while (sh->done.load(std::memory_order_acquire) < nb) std::this_thread::yield();
-}
-
-// body(i0, i1) over [0, n) in blocks (parallel_blocks_by_worker without the worker index).
-template <class Body>
-void parallel_blocks(ffi::ThreadPool& pool, int64_t n, Body&& body) {
-  parallel_blocks_by_worker(pool, n, [&](int64_t, int64_t i0, int64_t i1) { body(i0, i1); });
 }
 
 // f(std::integral_constant<int, D>) for the run-time dimension D (2 or 3), so each loop is

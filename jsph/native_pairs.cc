@@ -9,9 +9,7 @@
 // Same arrays and the same formulas as the pure-JAX functions of jsph.sph (which stay the
 // reference and give the derivatives): slot-major pair data (K, n, ...), empty slots point at the
 // particle itself with zero weights, so they add exactly nothing. Results differ from the JAX
-// functions only by the order of floating-point additions. The two antisymmetric sums (hourglass,
-// viscosity) visit each pair once and add it to both ends (`antisymmetric_sum`); that relies on
-// the symmetric neighbour lists and pair weights jsph.neighbors and jsph.sph.pair_arrays build.
+// functions only by the order of floating-point additions.
 //
 //   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
 //   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
@@ -102,98 +100,71 @@ void force_block(const T* __restrict P, const int32_t* __restrict j, const T* __
   }
 }
 
-// Pair sums that are antisymmetric in the pair (hourglass, viscosity) visit each pair once: row i
-// takes its neighbours j > i and adds the pair's terms to both ends. The SPH neighbour lists are
-// symmetric (j in row i <=> i in row j, jsph.neighbors) and their pair weights too (hg_ij = hg_ji,
-// dwdr_ij = dwdr_ji), so this is the same sum with half the pair arithmetic. Each worker adds
-// into its own (NO, n, D) buffer (a pair's j may belong to another worker's block); the buffers
-// are summed at the end. pair(i, jj, k, ti, tj) gives the NO D-vectors added to i and to jj.
-template <typename T, int D, int NO, class Pair>
-void antisymmetric_sum(ffi::ThreadPool& pool, const int32_t* __restrict j, int64_t n, int64_t K,
-                       T* const (&out)[NO], Pair&& pair) {
-  const int64_t nw = jsph::num_workers(pool, n), stride = NO * n * D;
-  std::vector<T> acc(size_t(nw * stride), T(0));
-  jsph::parallel_blocks_by_worker(pool, n, [&](int64_t w, int64_t i0, int64_t i1) {
-    T* __restrict aw = acc.data() + w * stride;
-    const int64_t Kb = block_slots(j, n, K, i0, i1);
-    for (int64_t k = 0; k < Kb; ++k) {
-      const int32_t* jk = j + k * n;
-      for (int64_t i = i0; i < i1; ++i) {
-        const int64_t jj = jk[i];
-        if (jj <= i) continue;            // the pair's other visit, or an empty slot (jj == i)
-        T ti[NO][D], tj[NO][D];
-        pair(i, jj, k, ti, tj);
-        for (int o = 0; o < NO; ++o)
-          for (int a = 0; a < D; ++a) {
-            aw[(o * n + i) * D + a] += ti[o][a];
-            aw[(o * n + jj) * D + a] += tj[o][a];
-          }
+template <typename T, int D>
+void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t* __restrict j,
+                     const T* __restrict X, const T* __restrict hg, T* __restrict f, int64_t n,
+                     int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T dx[D], Xij[D], r2 = 0, pd = 0;
+      for (int a = 0; a < D; ++a) {
+        dx[a] = x[jj * D + a] - x[i * D + a];
+        Xij[a] = X[jj * D + a] - X[i * D + a];
+        r2 += dx[a] * dx[a];
       }
+      for (int a = 0; a < D; ++a) {
+        T pred = 0;
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
+        pd += pred * dx[a];
+      }
+      const T s = r2 > 0 ? hk[i] * (pd / r2 - T(2)) : T(0);
+      for (int a = 0; a < D; ++a) acc[a][l] += s * dx[a];
     }
-  });
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    for (int o = 0; o < NO; ++o)
-      for (int64_t e = (o * n + i0) * D; e < (o * n + i1) * D; ++e) {
-        T sum = 0;
-        for (int64_t w = 0; w < nw; ++w) sum += acc[w * stride + e];
-        out[o][e - o * n * D] = sum;
-      }
-  });
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < D; ++a) f[i * D + a] = acc[a][i - i0];
 }
 
 template <typename T, int D>
-void hourglass(ffi::ThreadPool& pool, const T* __restrict x, const T* __restrict F,
-               const int32_t* __restrict j, const T* __restrict X, const T* __restrict hg,
-               T* __restrict f, int64_t n, int64_t K) {
-  T* const out[1] = {f};
-  antisymmetric_sum<T, D, 1>(pool, j, n, K, out, [&](int64_t i, int64_t jj, int64_t k,
-                                                     T (&ti)[1][D], T (&tj)[1][D]) {
-    const T* Fi = F + i * D * D;
-    const T* Fj = F + jj * D * D;
-    T dx[D], Xij[D], r2 = 0, pd = 0;
-    for (int a = 0; a < D; ++a) {
-      dx[a] = x[jj * D + a] - x[i * D + a];
-      Xij[a] = X[jj * D + a] - X[i * D + a];
-      r2 += dx[a] * dx[a];
-    }
-    for (int a = 0; a < D; ++a) {
-      T pred = 0;
-      for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
-      pd += pred * dx[a];
-    }
-    const T s = r2 > 0 ? hg[k * n + i] * (pd / r2 - T(2)) : T(0);
-    for (int a = 0; a < D; ++a) {     // (j, i) has -X_ij, -dx and the same s
-      ti[0][a] = s * dx[a];
-      tj[0][a] = -s * dx[a];
-    }
-  });
-}
-
-template <typename T, int D>
-void viscosity(ffi::ThreadPool& pool, const T* __restrict x, const T* __restrict v,
-               const T* __restrict m, const int32_t* __restrict j, const T* __restrict dwdr, T h,
-               T* __restrict A, T* __restrict B, int64_t n, int64_t K) {
+void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
+                     const int32_t* __restrict j, const T* __restrict dwdr, T h,
+                     T* __restrict A, T* __restrict B, int64_t n, int64_t K, int64_t i0,
+                     int64_t i1) {
+  T accA[D][kBlock] = {}, accB[D][kBlock] = {};
   const T eps2 = T(0.01) * h * h;
-  T* const out[2] = {A, B};
-  antisymmetric_sum<T, D, 2>(pool, j, n, K, out, [&](int64_t i, int64_t jj, int64_t k,
-                                                     T (&ti)[2][D], T (&tj)[2][D]) {
-    T xij[D], r2 = 0, vr = 0;
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* wk = dwdr + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      T xij[D], r2 = 0, vr = 0;
+      for (int a = 0; a < D; ++a) {
+        xij[a] = x[i * D + a] - x[jj * D + a];
+        r2 += xij[a] * xij[a];
+        vr += (v[i * D + a] - v[jj * D + a]) * xij[a];
+      }
+      const bool on = (vr < 0) && (r2 > 0);
+      const T mu = h * vr / (r2 + eps2);
+      const T w = on ? m[jj] * wk[i] / std::sqrt(on ? r2 : T(1)) : T(0);
+      for (int a = 0; a < D; ++a) {
+        accA[a][l] += w * mu * xij[a];
+        accB[a][l] += w * mu * mu * xij[a];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
     for (int a = 0; a < D; ++a) {
-      xij[a] = x[i * D + a] - x[jj * D + a];
-      r2 += xij[a] * xij[a];
-      vr += (v[i * D + a] - v[jj * D + a]) * xij[a];
+      A[i * D + a] = accA[a][i - i0];
+      B[i * D + a] = accB[a][i - i0];
     }
-    const bool on = (vr < 0) && (r2 > 0);
-    const T mu = h * vr / (r2 + eps2);     // the same for (j, i): x_ji = -x_ij, v_ji = -v_ij
-    const T w = on ? dwdr[k * n + i] * mu / std::sqrt(on ? r2 : T(1)) : T(0);
-    for (int a = 0; a < D; ++a) {          // i gets m_j w x_ij (mu, mu^2), j gets m_i w x_ji (...)
-      const T t = w * xij[a];
-      ti[0][a] = m[jj] * t;
-      tj[0][a] = -m[i] * t;
-      ti[1][a] = m[jj] * t * mu;
-      tj[1][a] = -m[i] * t * mu;
-    }
-  });
 }
 
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
@@ -254,7 +225,9 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
-  by_dim(D, [&](auto d) { hourglass<T, d.value>(pool, px, pF, pj, pX, ph, pf, n, K); });
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
+  });
   return ffi::Error::Success();
 }
 
@@ -270,7 +243,11 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
-  by_dim(D, [&](auto d) { viscosity<T, d.value>(pool, px, pv, pm, pj, pw, T(h), pA, pB, n, K); });
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    });
+  });
   return ffi::Error::Success();
 }
 

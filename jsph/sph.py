@@ -53,9 +53,7 @@ def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
     - ``gsum`` (n, d)    sum_j g_ij                                                 [1/m]
     - ``hg``   (K, n) V_i V_j W_ij / |X_ij|^2, the hourglass pair weight              [m^(d-2)]
     - ``dwdr`` (K, n) dW/dr(|X_ij|), the viscosity pair slope                        [1/m^(d+1)]
-    all zero on empty slots. The list must be symmetric (j in row i <=> i in row j, as
-    `jsph.neighbors.build` makes it), and hg and dwdr are symmetric in the pair: the native
-    hourglass and viscosity loops visit each pair once and add it to both ends."""
+    all zero on empty slots."""
     nbr, mask = np.asarray(nbr), np.asarray(mask)
     n, K = nbr.shape
     jT = np.where(mask, nbr, np.arange(n, dtype=np.int32)[:, None]).astype(np.int32).T  # (K, n)
