@@ -23,6 +23,7 @@ sweep each member re-references on its own).
 from __future__ import annotations
 
 import argparse
+import pathlib
 import time
 
 import numpy as np
@@ -101,6 +102,37 @@ def fig8(base, sigmas, t_end):
     return rows
 
 
+def _failed(row) -> bool:
+    """A run that stopped with an error, or whose energy balance broke (more than 100 %: a run
+    from before the driver's energy guard): no outcome to compare."""
+    bal = (row.get("energy") or {}).get("balance_error")
+    return bool(row.get("error")) or (bal is not None and not abs(bal) <= 1.0)
+
+
+def agreement(rows3) -> dict:
+    """Stick/bounce agreement with the paper's Table 3 over the runs that finished."""
+    ok = [r for r in rows3 if r["G_c"] in GC and int(r["velocity"]) in VELOCITIES and not _failed(r)]
+    same = sum(bool(r["sticks"]) == (PAPER_TABLE3[VELOCITIES.index(int(r["velocity"])),
+                                                    GC.index(r["G_c"])] > 1) for r in ok)
+    return {"cells": len(ok), "same_stick_or_bounce": int(same),
+            "failed_cells": [[int(r["velocity"]), r["G_c"]] for r in rows3 if _failed(r)]}
+
+
+def replot(path):
+    """Table 3 heatmap and agreement again from a written paper_sphere*.json (no runs)."""
+    import json
+    path = pathlib.Path(path)
+    d = json.loads(path.read_text())
+    rows3 = d["table3"]
+    suffix = path.stem[len("paper_sphere"):]
+    vel = sorted({int(r["velocity"]) for r in rows3})
+    gcs = sorted({r["G_c"] for r in rows3})
+    d["agreement_with_paper"] = agreement(rows3)
+    d["figures"] = sorted(set(d.get("figures", [])) | set(plots(rows3, vel, gcs, [], {}, suffix)))
+    path.write_text(json.dumps(d, indent=2, default=float))
+    print(path, d["agreement_with_paper"])
+
+
 def plots(rows3, velocities, gcs, rows8, states, suffix):
     import matplotlib
     matplotlib.use("Agg")
@@ -108,13 +140,17 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
     paths = []
     if rows3:
         ours = np.full((len(velocities), len(gcs)), np.nan)
+        failed = np.zeros(ours.shape, bool)
         for r in rows3:
             i, j = velocities.index(int(r["velocity"])), gcs.index(r["G_c"])
-            ours[i, j] = 100.0 * (r["stuck_fraction"] or 0.0)
+            failed[i, j] = _failed(r)
+            ours[i, j] = np.nan if failed[i, j] else 100.0 * (r["stuck_fraction"] or 0.0)
         paper = PAPER_TABLE3[[VELOCITIES.index(v) for v in velocities]][:, [GC.index(g) for g in gcs]]
         fig, ax = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
+        cmap = plt.get_cmap("viridis").copy()
+        cmap.set_bad("lightgray")
         for a, data, title in ((ax[0], ours, "jsph"), (ax[1], paper, "Profizi et al. 2016, Table 3")):
-            im = a.imshow(data, origin="lower", cmap="viridis", vmin=0, vmax=60, aspect="auto")
+            im = a.imshow(data, origin="lower", cmap=cmap, vmin=0, vmax=60, aspect="auto")
             a.set_xticks(range(len(gcs)), [f"{g:g}" for g in gcs], rotation=45)
             a.set_yticks(range(len(velocities)), [str(v) for v in velocities])
             a.set_xlabel("G_c [J/m²]"); a.set_ylabel("impact velocity [m/s]"); a.set_title(title)
@@ -123,6 +159,8 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
                     if np.isfinite(data[i, j]):
                         a.text(j, i, f"{data[i, j]:.0f}", ha="center", va="center",
                                color="w" if data[i, j] < 30 else "k", fontsize=8)
+                    elif data is ours and failed[i, j]:
+                        a.text(j, i, "failed", ha="center", va="center", color="k", fontsize=8)
         fig.colorbar(im, ax=ax, label="% impactor nodes stuck at the end")
         p = RESULTS / f"paper_sphere_table3{suffix}.png"
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
@@ -168,7 +206,10 @@ def main(argv=None):
     ap.add_argument("--t-end", type=float, default=3.5e-7)
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
     ap.add_argument("--tag", default="", help="appended to the output file names")
+    ap.add_argument("--replot", metavar="JSON", help="redraw Table 3 from a written JSON, no runs")
     a = ap.parse_args(argv)
+    if a.replot:
+        return replot(a.replot)
     only = set(a.only or ("table3", "fig8", "shapes"))
     base = QUICK if a.quick else []
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
@@ -183,11 +224,7 @@ def main(argv=None):
     if "fig8" in only:
         rows8 = fig8(base, a.sigma_c, a.fig8_t_end)
     wall = time.perf_counter() - t0
-    agree = None
-    if "table3" in only and rows3:
-        pairs = [(r["sticks"], PAPER_TABLE3[VELOCITIES.index(int(r["velocity"])), GC.index(r["G_c"])] > 1)
-                 for r in rows3 if r["G_c"] in GC and int(r["velocity"]) in VELOCITIES]
-        agree = {"cells": len(pairs), "same_stick_or_bounce": int(sum(bool(a_) == b for a_, b in pairs))}
+    agree = agreement(rows3) if "table3" in only and rows3 else None
     paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
     out = write(f"paper_sphere{suffix}.json", {
         "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
