@@ -154,6 +154,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
         progress = sys.stderr.isatty()
     bar = _Progress(sim, progress, int(state.step), compile_seconds)
     guard = float(sim.scene.get("numerics.energy_guard", ENERGY_GUARD))
+    e0 = float(np.asarray(total_energy(records[0]))[0])      # the guard's reference energy
     energy_note = ""
     interrupted = False
     t_run = time.perf_counter()
@@ -179,7 +180,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
                     state = new_state
                 bar.update(int(state.step), float(state.t))
                 if guard > 0 and int(state.error) in (0, ERR_DISTORTION):
-                    diverged = _energy_divergence(records[0], rec, guard)
+                    diverged = _energy_divergence(e0, rec, guard)
                     if diverged is not None:
                         state, energy_note = _flag_energy(state, guard, *diverged)
                         break
@@ -221,14 +222,13 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
 ENERGY_GUARD = 1.0
 
 
-def _energy_divergence(first: dict, rec: dict, limit: float):
+def _energy_divergence(e0: float, rec: dict, limit: float):
     """The first record of the chunk `rec` whose energy balance error |E - E_0| / ref exceeds
     `limit`, with ref the larger of |E_0| and the largest kinetic + stored energy recorded in the
     chunk (so a scene that starts at rest is not flagged for its first joule). Returns (step,
     error, name and value of the largest non-conservative work) or None. Energy that a term
     creates shows up either as kinetic energy or as a work counter of the wrong size (e.g. an
     hourglass term "dissipating" more than the impact brought in); both break the balance."""
-    e0 = float(np.asarray(total_energy(first))[0])
     tot = np.asarray(total_energy(rec))
     if tot.size == 0:
         return None
