@@ -207,11 +207,13 @@ def main(argv=None):
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
     ap.add_argument("--tag", default="", help="appended to the output file names")
     ap.add_argument("--replot", metavar="JSON", help="redraw Table 3 from a written JSON, no runs")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene key for every run (repeatable), e.g. numerics.hourglass=0.3")
     a = ap.parse_args(argv)
     if a.replot:
         return replot(a.replot)
     only = set(a.only or ("table3", "fig8", "shapes"))
-    base = QUICK if a.quick else []
+    base = (QUICK if a.quick else []) + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
     t0 = time.perf_counter()
     rows3, states, rows8 = [], {}, []
@@ -228,6 +230,7 @@ def main(argv=None):
     paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
     out = write(f"paper_sphere{suffix}.json", {
         "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
+        "sets": list(a.sets),
         "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
         "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
         "agreement_with_paper": agree, "figures": paths})

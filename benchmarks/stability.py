@@ -61,6 +61,7 @@ def run_case(name, sets, t_end):
             "largest_interpenetration_over_spacing": -min(0.0, s.get("min_gap_over_spacing", 0.0)),
             "max_plastic_strain": s.get("max_plastic_strain"),
             "max_temperature": s.get("max_temperature"), "rereferences": s.get("rereferences", 0),
+            "min_reference_pair_over_spacing": s.get("min_reference_pair_over_spacing"),
             "rebound_velocity": s.get("rebound_velocity"), "sticks": s.get("sticks"),
             "stuck_fraction": s.get("stuck_fraction"),
             "any_nan": bool(not np.all(np.isfinite(np.asarray(r.state.x)))),
@@ -74,8 +75,10 @@ def main(argv=None):
     ap.add_argument("--cases", nargs="*", default=list(CASES), help=f"subset of {list(CASES)}")
     ap.add_argument("--t-end", type=float, default=3.5e-7)
     ap.add_argument("--out", default=None, help="JSON name under benchmarks/results/")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene key for every case (repeatable), e.g. numerics.hourglass=0.3")
     a = ap.parse_args(argv)
-    base = QUICK if a.quick else []
+    base = (QUICK if a.quick else []) + list(a.sets)
     rows = []
     for name in a.cases:
         row = run_case(name, base + CASES[name], a.t_end)
@@ -87,7 +90,7 @@ def main(argv=None):
               f"error={row.get('error')}", flush=True)
     out = a.out or ("stability_quick.json" if a.quick else "stability.json")
     path = write(out, {"resolution": "quick (5 µm)" if a.quick else "paper (2.5 µm)",
-                       "t_end": a.t_end, "cases": rows})
+                       "t_end": a.t_end, "sets": list(a.sets), "cases": rows})
     print(path)
 
 

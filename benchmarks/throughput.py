@@ -182,6 +182,8 @@ def bench_terms(spacing, warm, repeats):
             "deformation_gradient": (lambda mo, x: sph.deformation_gradient(mo, x), (state.x,)),
             "internal_force": (lambda mo, P: sph.internal_force(mo, P), (P,)),
             "hourglass": (lambda mo, x, F: sph.hourglass_force(mo, x, F, E, a_hg), (state.x, F)),
+            "hourglass_energy_form": (lambda mo, x, F: sph.hourglass_energy_force(mo, x, F, E, a_hg),
+                                      (state.x, F)),
             "viscosity": (lambda mo, x, v, m: sph.viscosity_force(
                 mo, x, v, m, params["material.rho"], 6000.0, 1.0, 2.0), (state.x, v_half, m)),
             "stress_update": (lambda mo, sub, F, v: plasticity.stress_update(

@@ -118,6 +118,9 @@ def overrides(case: str, spacing: float, t_end: float, precision: str, contact: 
             f"discretization.spacing={spacing!r}", f"run.t_end={t_end!r}",
             "geometry.gap=0.01",                          # contact from the first step on
             f"numerics.precision={precision}", f"run.record_every={record_every}",
+            # SMD's elastic hourglass force is Ganzenmüller's projected one (benchmarks/lammps/smd.py
+            # maps its coefficient), whatever jsph's default form
+            'numerics.hourglass_form="ganzenmuller"',
             "run.chunk=500"]
 
 

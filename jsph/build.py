@@ -208,7 +208,8 @@ def build_impact(flat: dict) -> Simulation:
     options = {"material": "johnson_cook" if plastic else "elastic",
                "eos": flat.get("material.eos", "linear"),
                "thermal_softening": flat.get("material.thermal_softening", True),
-               "kernels": flat.get("numerics.kernels", "auto")}
+               "kernels": flat.get("numerics.kernels", "auto"),
+               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller")}
     extra = {}
     param_defaults = {}
     if plastic:
@@ -281,8 +282,9 @@ def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dic
     if sim.model.option("material") == "johnson_cook":
         from . import plasticity
         out.update(plasticity.summarize(sim, params, state, series))
-    if "rereferences" in sim.info:
-        out["rereferences"] = sim.info["rereferences"]
+    for k in ("rereferences", "min_reference_pair_over_spacing"):
+        if k in sim.info:
+            out[k] = sim.info[k]
     # merged into the driver's summary["energy"] (kinetic, internal, plastic_dissipation, adhesion,
     # absorbed, balance_error ...)
     from .diagnostics import energy_parts

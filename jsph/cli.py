@@ -190,6 +190,8 @@ def _resume(args):
         if model_arrays is not None:    # the run had updated its reference configuration
             import dataclasses
             info = dict(sim.info, rereferences=int(ck_attrs.get("rereferences", 0)))
+            if "min_reference_pair_over_spacing" in ck_attrs:
+                info["min_reference_pair_over_spacing"] = float(ck_attrs["min_reference_pair_over_spacing"])
             sim = dataclasses.replace(sim, model=io.restore_model(sim.model, model_arrays), info=info)
         params = {k: jnp.asarray(v) for k, v in p.items()}
         if set(params) != set(sim.params):

@@ -491,9 +491,11 @@ class RunWriter:
 
     def checkpoint(self, state):
         n_ref = int(self.sim.info.get("rereferences", 0))
-        write_checkpoint(self.f, state, self.params,
-                         {"chunk": self.f.attrs["chunk"], "record_every": self.f.attrs["record_every"],
-                          "rereferences": n_ref},
+        attrs = {"chunk": self.f.attrs["chunk"], "record_every": self.f.attrs["record_every"],
+                 "rereferences": n_ref}
+        if "min_reference_pair_over_spacing" in self.sim.info:
+            attrs["min_reference_pair_over_spacing"] = float(self.sim.info["min_reference_pair_over_spacing"])
+        write_checkpoint(self.f, state, self.params, attrs,
                          model=self.sim.model if n_ref else None)
         self.last_checkpoint = int(state.step)
         self.f.flush()

@@ -40,12 +40,25 @@ ERR_LINK_OVERFLOW = 8    # adhesion link table full
 ERR_CONTACT_SOLVE = 16   # contact iterations did not converge
 ERR_DISTORTION = 32      # reference configuration too distorted (see plasticity)
 ERR_ENERGY = 64          # energy balance diverged (host check, numerics.energy_guard)
+ERR_REFERENCE = 128      # a reference update found a degenerate neighbourhood (host check)
 ERROR_NAMES = {ERR_NONFINITE: "non-finite value", ERR_DET_F: "det F <= 0 (inverted particle)",
                ERR_CONTACT_OVERFLOW: "contact candidate list overflow",
                ERR_LINK_OVERFLOW: "adhesion link table overflow",
                ERR_CONTACT_SOLVE: "contact solver did not converge",
                ERR_DISTORTION: "excessive distortion of the reference configuration",
-               ERR_ENERGY: "energy balance diverged"}
+               ERR_ENERGY: "energy balance diverged",
+               ERR_REFERENCE: "reference update failed: too few neighbours for the kernel-gradient "
+                              "correction (the particle has separated from its body)"}
+
+
+class SingularReference(ValueError):
+    """A particle's correction matrix B_i is singular (|det B_i| < 1e-8): it has too few
+    neighbours within 2h. `.particle` is its index."""
+
+    def __init__(self, particle: int, neighbours: int):
+        self.particle, self.neighbours = int(particle), int(neighbours)
+        super().__init__(f"particle {particle} has a singular kernel-gradient correction (too few "
+                         f"neighbours: {neighbours}); increase discretization.h_factor")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,9 +133,7 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
     so that the corrected gradient of any field f is grad f_i = sum_j (f_j - f_i) (x) L_i gw_ij,
     exact for linear fields (the "normalized formulation" of §2.1)."""
     n, dim = X.shape
-    # The cubic spline vanishes at 2h: a pair at exactly 2h contributes nothing, so cut just inside.
-    nl = neighbors.build(X, 2.0 * h * (1.0 - 1e-9), capacity=capacity, groups=body,
-                         what="SPH neighbour list (discretization.neighbor_capacity)")
+    nl = _reference_neighbors(X, body, h, capacity)
     Xp = np.concatenate([X, np.zeros((1, dim))])
     Vp = np.concatenate([volume, np.zeros(1)])
     d = X[:, None, :] - Xp[nl.idx]                               # X_i - X_j
@@ -135,10 +146,47 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
     det = np.linalg.det(B)
     if np.any(np.abs(det) < 1e-8):
         bad = int(np.argmin(np.abs(det)))
-        raise ValueError(f"particle {bad} has a singular kernel-gradient correction (too few "
-                         f"neighbours: {int(m[bad].sum())}); increase discretization.h_factor")
+        raise SingularReference(bad, int(m[bad].sum()))
     L = np.transpose(np.linalg.inv(B), (0, 2, 1))
     return nl, gw, L, gw.sum(axis=1), wref, dwdr
+
+
+def _reference_neighbors(X, body, h, capacity):
+    # The cubic spline vanishes at 2h: a pair at exactly 2h contributes nothing, so cut just inside.
+    return neighbors.build(np.asarray(X, np.float64), 2.0 * h * (1.0 - 1e-9), capacity=capacity,
+                           groups=np.asarray(body),
+                           what="SPH neighbour list (discretization.neighbor_capacity)")
+
+
+def reference_fields(X, volume, body, h: float, capacity, dtype, native: bool = False) -> dict:
+    """The Model fields that follow from a reference configuration (X, volume): nbr, nbr_mask,
+    gw, L, gw_sum, w_ref, dwdr_ref and pairs, as jnp arrays of `dtype` (the builder's and the
+    reference update's common path). The float64 data comes from `reference_arrays` +
+    `sph.pair_arrays` (numpy), or with native=True from the C++ loop `native.reference_data`
+    (same formulas, 1e-15 apart; tests/test_native.py), which falls back to numpy where the
+    library is unavailable. Raises NeighborOverflowError if `capacity` is too small."""
+    from . import native as native_mod
+    from .sph import pair_arrays      # sph imports this module
+    X = np.asarray(X, np.float64)
+    volume = np.asarray(volume, np.float64)
+    host = np.dtype(jnp.dtype(dtype))
+    # Cast on the host: a float64 array handed to jnp.asarray(..., float32) is copied at 8 bytes
+    # per entry and converted on the device.
+    f = lambda a: jnp.asarray(np.asarray(a, host))
+    data = None
+    if native:
+        nl = _reference_neighbors(X, body, h, capacity)
+        data = native_mod.reference_data(X, volume, nl.idx, h)
+    if data is None:
+        nl, gw, L, gws, wref, dwdr = reference_arrays(X, volume, np.asarray(body), h, capacity)
+        pairs = pair_arrays(X, nl.idx, nl.mask, gw, L, volume, wref, dwdr, dtype)
+        data = {"gw": gw, "L": L, "gw_sum": gws, "w_ref": wref, "dwdr_ref": dwdr}
+    else:
+        pairs = {k: f(data[k]) for k in ("g", "c", "gsum", "hg", "dwdr")}
+        pairs["j"] = jnp.asarray(data["j"])
+    out = {k: f(data[k]) for k in ("gw", "L", "gw_sum", "w_ref", "dwdr_ref")}
+    out.update(nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), pairs=pairs)
+    return out
 
 
 def with_capacity(model: Model, K: int) -> Model:
@@ -173,21 +221,24 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
     """Assemble a Model from a particle set. `fixed` is an (n,) bool mask of zero-displacement
     particles; `terms` the physics terms to switch on; `extra` per-term static arrays."""
     dtype = dtype or jnp.result_type(float)
-    if "sph" in terms:
-        nl, gw, L, gws, wref, dwdr = reference_arrays(ps.x, ps.volume, ps.body, h, capacity)
-    else:   # point-mass scenes: no SPH neighbours at all
-        d = ps.dim
-        nl = neighbors.NeighborList(idx=np.zeros((ps.n, 0), np.int32),
-                                    mask=np.zeros((ps.n, 0), bool), cutoff=0.0, max_count=0)
-        gw, wref, dwdr = np.zeros((ps.n, 0, d)), np.zeros((ps.n, 0)), np.zeros((ps.n, 0))
-        L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
     f = (lambda a: jnp.asarray(a, dtype=dtype))
     options = dict(options or {})
     if "sph" in terms or "contact" in terms:    # pair loops and contact solve: native or JAX
         from .native import resolve
         options["kernels"] = resolve(options.get("kernels", "auto"))
-    from .sph import pair_arrays     # sph imports this module: import here, at build time
-    pairs = pair_arrays(ps.x, nl.idx, nl.mask, gw, L, ps.volume, wref, dwdr, dtype)
+    if "sph" in terms:
+        ref = reference_fields(ps.x, ps.volume, ps.body, h, capacity, dtype,
+                               native=options.get("kernels") == "native")
+    else:   # point-mass scenes: no SPH neighbours at all
+        from .sph import pair_arrays     # sph imports this module: import here, at build time
+        d = ps.dim
+        nl = neighbors.NeighborList(idx=np.zeros((ps.n, 0), np.int32),
+                                    mask=np.zeros((ps.n, 0), bool), cutoff=0.0, max_count=0)
+        gw, wref, dwdr = np.zeros((ps.n, 0, d)), np.zeros((ps.n, 0)), np.zeros((ps.n, 0))
+        L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
+        ref = dict(nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), gw=f(gw), L=f(L),
+                   gw_sum=f(gws), w_ref=f(wref), dwdr_ref=f(dwdr),
+                   pairs=pair_arrays(ps.x, nl.idx, nl.mask, gw, L, ps.volume, wref, dwdr, dtype))
     fixed = np.zeros(ps.n, bool) if fixed is None else np.asarray(fixed, bool)
     return Model(
         dim=ps.dim, n=ps.n, h=float(h), spacing=float(ps.spacing),
@@ -195,9 +246,7 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
         options=tuple(sorted(options.items())),
         X=f(ps.x), volume=f(ps.volume), body=jnp.asarray(ps.body, jnp.int32),
         fixed=jnp.asarray(fixed), surface=jnp.asarray(ps.surface),
-        sets={k: jnp.asarray(v) for k, v in ps.sets.items()},
-        nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), gw=f(gw), L=f(L), gw_sum=f(gws),
-        w_ref=f(wref), dwdr_ref=f(dwdr), extra=extra or {}, pairs=pairs)
+        sets={k: jnp.asarray(v) for k, v in ps.sets.items()}, extra=extra or {}, **ref)
 
 
 def gather(a, idx):

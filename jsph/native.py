@@ -1,7 +1,9 @@
 """Native CPU loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph`, the
 contact solver sweeps of `jsph.contact` (`native_pairs.cc`) and the Johnson–Cook material-point
 update of `jsph.plasticity` (`native_material.cc`) as XLA FFI custom calls written in C++,
-compiled on first use into one library.
+compiled on first use into one library. The same library holds the host-side rebuild of the
+reference-configuration data (`native_reference.cc`, a plain C function called through ctypes by
+`reference_data`), used by the builder and by every reference update of a native model.
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
@@ -44,10 +46,11 @@ import numpy as np
 from .keys import KEYS
 
 _HERE = pathlib.Path(__file__).parent
-SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc")   # one library
+SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one library
+           _HERE / "native_reference.cc")
 HEADERS = (_HERE / "native_common.h",)
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
-OPS = ("grad", "force", "hourglass", "viscosity", "jacobi", "material")
+OPS = ("grad", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi", "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
@@ -108,21 +111,30 @@ def build() -> pathlib.Path:
 
 
 @functools.lru_cache(maxsize=None)
+def _library():
+    """(ctypes library, '') or (None, the reason why it cannot be built or loaded); once per
+    process."""
+    try:
+        return ctypes.cdll.LoadLibrary(str(build())), ""
+    except NativeUnavailable as e:
+        return None, str(e)
+    except OSError as e:
+        return None, f"loading the compiled library failed: {e}"
+
+
+@functools.lru_cache(maxsize=None)
 def _load() -> str:
     """Build, load and register the FFI targets once per process. Returns '' or the reason why
     the native loops are unavailable."""
     if jax.default_backend() != "cpu":
         return (f"the default JAX backend is {jax.default_backend()!r}, "
                 "the native loops are CPU-only")
-    try:
-        lib = ctypes.cdll.LoadLibrary(str(build()))
-    except NativeUnavailable as e:
-        return str(e)
-    except OSError as e:
-        return f"loading the compiled library failed: {e}"
+    lib, reason = _library()
+    if lib is None:
+        return reason
     for op in OPS:
         for sfx in ("F32", "F64"):
-            fn = getattr(lib, f"Jsph{op.capitalize()}{sfx}")
+            fn = getattr(lib, f"Jsph{''.join(w.capitalize() for w in op.split('_'))}{sfx}")
             jax.ffi.register_ffi_target(f"jsph_{op}_{sfx.lower()}", jax.ffi.pycapsule(fn),
                                         platform="cpu")
     return ""
@@ -197,3 +209,35 @@ def kernel(model, op: str, pure, out_shapes, **attrs):
     if model.option("kernels", "jax") == "native":
         return wrap(op, bound, out_shapes, **attrs)
     return bound
+
+
+def reference_data(X, volume, idx, h: float):
+    """The float64 reference data of `model.reference_arrays` + `sph.pair_arrays` from the C++
+    loop of `native_reference.cc` (host threads, numpy in and out), or None where the library is
+    unavailable. X (n, d), volume (n,), idx (n, K) int32 with the sentinel n in empty slots.
+    Returns a dict with gw (n, K, d), L (n, d, d), gw_sum (n, d), w_ref, dwdr_ref (n, K), and
+    the slot-major j (K, n) int32, g, c (K, n, d), gsum (n, d), hg, dwdr (K, n). Raises
+    model.SingularReference (a ValueError) naming the particle whose correction is singular."""
+    lib, _ = _library()
+    if lib is None:
+        return None
+    X = np.ascontiguousarray(X, np.float64)
+    vol = np.ascontiguousarray(volume, np.float64)
+    idx = np.ascontiguousarray(idx, np.int32)
+    n, d = X.shape
+    K = idx.shape[1]
+    out = {"gw": (n, K, d), "L": (n, d, d), "gw_sum": (n, d), "w_ref": (n, K), "dwdr_ref": (n, K),
+           "j": (K, n), "g": (K, n, d), "c": (K, n, d), "gsum": (n, d), "hg": (K, n),
+           "dwdr": (K, n)}
+    out = {k: np.empty(shape, np.int32 if k == "j" else np.float64) for k, shape in out.items()}
+    fn = lib.jsph_reference
+    fn.restype = ctypes.c_int64
+    ptr = lambda a: a.ctypes.data_as(ctypes.c_void_p)
+    bad = fn(ctypes.c_int64(n), ctypes.c_int64(K), ctypes.c_int64(d), ctypes.c_double(h),
+             ptr(X), ptr(vol), ptr(idx), *(ptr(out[k]) for k in (
+                 "gw", "L", "gw_sum", "w_ref", "dwdr_ref", "j", "g", "c", "gsum", "hg", "dwdr")),
+             ctypes.c_int64(os.cpu_count() or 1))
+    if bad >= 0:
+        from .model import SingularReference
+        raise SingularReference(bad, int((idx[bad] < n).sum()))
+    return out

@@ -15,6 +15,8 @@
 //   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
 //   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i,
 //                   X_ij = X_j - X_i from the reference positions (cheaper than reading it)
+//   jsph_hourglass_energy  s_i = sum_k hg_ki delta_ki,  Pi_i = sum_k hg_ki delta_ki (x) X_ij,
+//                   delta = 1/2 (F_i + F_j) X_ij - x_ij (the energy-form hourglass control)
 //   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.contact._jacobi): on
@@ -133,6 +135,37 @@ void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t
 }
 
 template <typename T, int D>
+void hourglass_energy_block(const T* __restrict x, const T* __restrict F,
+                            const int32_t* __restrict j, const T* __restrict X,
+                            const T* __restrict hg, T* __restrict s, T* __restrict Pi, int64_t n,
+                            int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {}, accP[D * D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T Xij[D];
+      for (int b = 0; b < D; ++b) Xij[b] = X[jj * D + b] - X[i * D + b];
+      for (int a = 0; a < D; ++a) {
+        T pred = 0;
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
+        const T w = hk[i] * (T(0.5) * pred - (x[jj * D + a] - x[i * D + a]));
+        acc[a][l] += w;
+        for (int b = 0; b < D; ++b) accP[a * D + b][l] += w * Xij[b];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    for (int a = 0; a < D; ++a) s[i * D + a] = acc[a][i - i0];
+    for (int c = 0; c < D * D; ++c) Pi[i * D * D + c] = accP[c][i - i0];
+  }
+}
+
+template <typename T, int D>
 void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
                      const int32_t* __restrict j, const T* __restrict dwdr, T h,
                      T* __restrict A, T* __restrict B, int64_t n, int64_t K, int64_t i0,
@@ -227,6 +260,26 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   T* pf = f->typed_data();
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                               ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
+                               ffi::ResultBuffer<DT> s, ffi::ResultBuffer<DT> Pi) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = X.typed_data(),
+          *ph = hg.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *ps = s->typed_data(), *pP = Pi->typed_data();
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
+    });
   });
   return ffi::Error::Success();
 }
@@ -348,6 +401,16 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergy##SUFFIX, HourglassEnergyImpl<DT>,        \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                    \
                                 ffi::Ffi::Bind()                                              \

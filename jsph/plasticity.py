@@ -368,8 +368,10 @@ def rereference(model: Model, state: State):
     kernel gradients and the correction L rebuilt within the same support 2h (same capacity when it
     fits, else the smallest that does: the caller recompiles), F <- I, P <- sigma (F = I, J = 1
     relative to the new reference); sigma, p, T, e_int, w_p carry over. Clears ERR_DISTORTION.
-    Raises ValueError (naming the particle) if a rebuilt neighbourhood is degenerate."""
-    from .model import reference_arrays
+    Raises model.SingularReference (a ValueError naming the particle) if a rebuilt neighbourhood
+    is degenerate. With the option kernels = 'native' the data is rebuilt by the C++ loop
+    (`native.reference_data`), else by numpy."""
+    from .model import reference_fields
     from .neighbors import NeighborOverflowError
     dtype = model.X.dtype
     sub = state.terms["sph"]
@@ -377,16 +379,12 @@ def rereference(model: Model, state: State):
     detF = np.linalg.det(np.asarray(sub["F"], np.float64))
     vol = np.asarray(model.volume, np.float64) * detF
     body = np.asarray(model.body)
+    native = model.option("kernels") == "native"     # the C++ rebuild (native.reference_data)
     try:
-        nl, gw, L, gws, wref, dwdr = reference_arrays(x, vol, body, model.h, model.capacity)
+        changes = reference_fields(x, vol, body, model.h, model.capacity, dtype, native)
     except NeighborOverflowError:
-        nl, gw, L, gws, wref, dwdr = reference_arrays(x, vol, body, model.h, None)
-    f = lambda a: jnp.asarray(a, dtype)
-    changes = dict(X=f(x), volume=f(vol), nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask),
-                   gw=f(gw), L=f(L), gw_sum=f(gws), w_ref=f(wref), dwdr_ref=f(dwdr))
-    if getattr(model, "pairs", None) is not None:     # the pair-loop layout of jsph.sph
-        from .sph import pair_arrays
-        changes["pairs"] = pair_arrays(x, nl.idx, nl.mask, gw, L, vol, wref, dwdr, dtype)
+        changes = reference_fields(x, vol, body, model.h, None, dtype, native)
+    changes.update(X=jnp.asarray(x, dtype), volume=jnp.asarray(vol, dtype))
     new_model = dataclasses.replace(model, **changes)
     d = model.dim
     eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (model.n, d, d))
@@ -399,9 +397,39 @@ def rereference(model: Model, state: State):
     return new_model, new_state
 
 
+def min_pair_distance(x, idx, mask) -> float:
+    """Smallest distance [m] between neighbours of the list (idx, mask) at positions x (host).
+
+    Why it is watched: the hourglass pair weight V_i V_j W_ij / |X_ij|^2 grows as the inverse square
+    of a reference pair's length. At 1000 m/s on the paper's grid with numerics.hourglass = 0.1,
+    neighbours at the sphere's pole closed to 0.01-0.002 spacings over 10-11 reference updates,
+    the weight grew 10^4-10^6 fold and the hourglass term blew up (benchmarks/hourglass.py)."""
+    x = np.asarray(x, np.float64)
+    idx, mask = np.asarray(idx), np.asarray(mask)
+    if not mask.any():
+        return float("inf")
+    r2 = min(np.sum((x[idx[mask[:, k], k]] - x[mask[:, k]]) ** 2, axis=-1).min(initial=np.inf)
+             for k in range(idx.shape[1]))        # slot by slot: no (n, K, d) array
+    return float(np.sqrt(r2))
+
+
 def rereference_simulation(sim, params, state: State):
-    """Driver hook: (new Simulation, new State) after a reference update (see `rereference`)."""
-    model, state = rereference(sim.model, state)
+    """Driver hook: (new Simulation, new State) after a reference update (see `rereference`).
+    sim.info keeps the count and the smallest neighbour distance of any reference so far.
+
+    If the current configuration has a particle with too few neighbours for the correction (a
+    fragment that left its body), the run cannot go on from it: the Simulation is returned
+    unchanged and the state keeps ERR_DISTORTION plus ERR_REFERENCE with that particle, so the
+    driver (and each member of a sweep) stops there with a message naming it."""
+    from .model import ERR_REFERENCE, SingularReference
+    try:
+        model, state = rereference(sim.model, state)
+    except SingularReference as e:
+        return sim, state.replace(error=jnp.asarray(int(state.error) | ERR_REFERENCE, jnp.int32),
+                                  err_step=state.step, err_index=jnp.asarray(e.particle, jnp.int32))
     info = dict(sim.info)
     info["rereferences"] = info.get("rereferences", 0) + 1
+    closest = min_pair_distance(model.X, model.nbr, model.nbr_mask) / model.spacing
+    info["min_reference_pair_over_spacing"] = min(
+        info.get("min_reference_pair_over_spacing", closest), closest)
     return dataclasses.replace(sim, model=model, info=info), state

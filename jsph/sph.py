@@ -158,6 +158,26 @@ def _hourglass_sum(x, F, j, X, hg):
     return jnp.stack(f, axis=-1)
 
 
+def _hourglass_energy_sums(x, F, j, X, hg):
+    """(s, Pi) = (sum_k hg_ki delta_ki, sum_k hg_ki delta_ki (x) X_ij), (n, d) and (n, d, d), with
+    the pair's error delta_ij = 1/2 (F_i + F_j) X_ij - x_ij, x_ij = x_j - x_i, X_ij = X_j - X_i
+    (see `hourglass_energy_force`). One row gather per slot, as `_hourglass_sum`."""
+    n, d = x.shape
+    xFX = jnp.concatenate([x, F.reshape(n, d * d), X], axis=1)
+    xi, Fi, Xi = _cols(x, 0, d), F.reshape(n, d * d), _cols(X, 0, d)
+
+    def slot(k):
+        row = xFX[j[k]]
+        Xk = [row[..., d + d * d + b] - Xi[b] for b in range(d)]
+        dl = [0.5 * _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], Xk)
+              - (row[..., a] - xi[a]) for a in range(d)]
+        w = [hg[k] * dl[a] for a in range(d)]
+        return tuple(w), tuple(w[a] * Xk[b] for a in range(d) for b in range(d))
+    z = lambda m: tuple(jnp.zeros(n, x.dtype) for _ in range(m))
+    s, Pi = _slot_sum(slot, j.shape[0], (z(d), z(d * d)))
+    return jnp.stack(s, axis=-1), jnp.stack(Pi, axis=-1).reshape(n, d, d)
+
+
 def _viscosity_sums(x, v, m, j, dwdr, *, h):
     """(A, B) = sum_k [v_ij.x_ij < 0] m_j dwdr_ki (mu, mu^2) x^_ij, (n, d) each, with
     mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2), x_ij = x_i - x_j, v_ij = v_i - v_j. Pi_ij is linear
@@ -220,6 +240,49 @@ def hourglass_force(model: Model, x, F, E, alpha):
     hourglass = native.kernel(model, "hourglass", _hourglass_sum, shapes)
     f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
     return -(0.5 * alpha * E) * f
+
+
+def _hourglass_energy_terms(model: Model, x, F):
+    pr = model.pairs
+    n, d = x.shape
+    shapes = lambda x, F, j, X, hg: (_like(x), jax.ShapeDtypeStruct((n, d, d), x.dtype))
+    sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums, shapes)
+    return sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
+
+
+def hourglass_energy_force(model: Model, x, F, E, alpha):
+    """Energy-consistent hourglass control (option hourglass_form = 'energy'): the force is minus
+    the gradient of the hourglass energy
+
+        E_hg = alpha E / 4 sum_i sum_j hg_ij |delta_ij|^2,   delta_ij = 1/2 (F_i + F_j) X_ij - x_ij
+
+    (hg_ij = V_i V_j W_ij / |X_ij|^2, the weight of `hourglass_force`; each pair is counted from
+    both ends, delta_ji = -delta_ij). Differentiating through x_ij gives the pair forces
+    -alpha E sum_j hg_ij delta_ij (Ganzenmüller's force without the projection on x^); through
+    F_i = F(x) it gives an hourglass stress dE_hg/dF_i = alpha E / 2 sum_j hg_ij delta_ij (x) X_ij,
+    whose nodal forces are those of `internal_force` with P = that / V_i. Zero for any affine
+    motion (delta = 0: the corrected gradient is exact there); E_hg is invariant under rigid
+    motions (delta -> R delta), so linear and angular momentum are conserved although the pair
+    part is not central; and conservative: the hourglass term can store and return energy but not create it (up to the
+    integrator's O(dt^2) error), which the projected force of `hourglass_force` (not the gradient
+    of anything) can. tests/test_sph.py checks this force against jax.grad of `hourglass_energy`
+    and the O(dt^2) energy error of a free block. Cost: one more internal-force pass and a
+    (d + d^2)-wide pair accumulation per step."""
+    s, Pi = _hourglass_energy_terms(model, x, F)
+    vol = model.volume.astype(x.dtype)
+    return -(alpha * E) * s + internal_force(model, (0.5 * alpha * E) * Pi / vol[:, None, None])
+
+
+def hourglass_energy(model: Model, x, E, alpha):
+    """E_hg [J] of `hourglass_energy_force` at positions x (F from x)."""
+    pr = model.pairs
+    F = deformation_gradient(model, x)
+    X = model.X.astype(x.dtype)
+    j = pr["j"]
+    dX = X[j] - X[None]                                           # (K, n, d)
+    Fm = 0.5 * (F[None] + F[j])                                   # (K, n, d, d)
+    delta = jnp.einsum("kiab,kib->kia", Fm, dX) - (x[j] - x[None])
+    return 0.25 * alpha * E * jnp.sum(pr["hg"] * jnp.sum(delta * delta, axis=-1))
 
 
 def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):

@@ -85,9 +85,17 @@ def sph_internal(model: Model, params, state: State, v_half, m):
 
 
 def hourglass(model: Model, params, state: State, v_half, m):
+    """Hourglass control, in the form the option 'hourglass_form' names: Ganzenmüller's projected
+    pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`).
+    Either way its work is booked as a non-conservative term's. For the energy form the exact
+    work is minus the hourglass energy stored at the time (a reference update resets delta to zero
+    and so releases that part as dissipation); the booked value differs from it by the
+    bookkeeping's time-discretisation error, which on the paper's sphere at 100 m/s came out
+    positive (+9.8e-10 J, benchmarks/hourglass.py)."""
     F = state.terms["sph"]["F"]
-    return sph.hourglass_force(model, state.x, F, params["material.E"],
-                               params["numerics.hourglass"]), state
+    force = (sph.hourglass_energy_force if model.option("hourglass_form") == "energy"
+             else sph.hourglass_force)
+    return force(model, state.x, F, params["material.E"], params["numerics.hourglass"]), state
 
 
 def viscosity(model: Model, params, state: State, v_half, m):

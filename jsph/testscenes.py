@@ -46,7 +46,8 @@ def _common(flat):
 
 def _finish(flat, ps, h, dtype, fixed, velocity_fn, info, kind):
     terms = sph_terms(flat)
-    options = {"material": "elastic", "kernels": flat.get("numerics.kernels", "auto")}
+    options = {"material": "elastic", "kernels": flat.get("numerics.kernels", "auto"),
+               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller")}
     model = build_model(ps, h, terms, impactor=0, fixed=fixed, options=options,
                         capacity=flat.get("discretization.neighbor_capacity", 0) or None,
                         dtype=dtype)

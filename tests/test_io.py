@@ -243,6 +243,13 @@ def test_checkpoint_carries_a_rereferenced_model(tmp_path):
     w.close()
     attrs, st, params, model = io.read_checkpoint(tmp_path / "r.h5")
     assert attrs["rereferences"] == 1 and model is not None
+    # the closest pair of the new reference, against scipy's all-pairs distances within each body
+    from scipy.spatial.distance import pdist
+    x, body = np.asarray(new_state.x, np.float64), np.asarray(sim.model.body)
+    closest = min(pdist(x[body == b]).min() for b in np.unique(body)) / sim.model.spacing
+    assert 0.3 < closest < 0.9                   # the stretch above brought neighbours closer
+    np.testing.assert_allclose(new_sim.info["min_reference_pair_over_spacing"], closest, rtol=1e-6)
+    np.testing.assert_allclose(attrs["min_reference_pair_over_spacing"], closest, rtol=1e-6)
     restored = io.restore_model(sim.model, model)          # template: the scene's model
     for (p, a), (_, b) in zip(io.state_paths(new_sim.model), io.state_paths(restored)):
         assert a.dtype == b.dtype and np.array_equal(a, b), p

@@ -50,6 +50,7 @@ def _terms(model, x, v, m, P):
     F = sph.deformation_gradient(model, x)
     return {"F": F, "force": sph.internal_force(model, P),
             "hourglass": sph.hourglass_force(model, x, F, 7e10, 1.0),
+            "hourglass_energy": sph.hourglass_energy_force(model, x, F, 7e10, 1.0),
             "viscosity": sph.viscosity_force(model, x, v, m, 2700.0, 6000.0, 1.0, 2.0)}
 
 
@@ -72,6 +73,43 @@ def test_native_equals_jax(dim, dtype, tol):
         assert err < tol, (k, err)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_native_reference_data_equals_numpy(dim):
+    """The C++ reference update (native.reference_data, used at every reference-configuration
+    update) gives the float64 arrays of the numpy `reference_arrays` + `sph.pair_arrays` to
+    round-off, on a perturbed lattice with free surfaces (incomplete neighbourhoods) and two
+    bodies; a particle with a singular correction matrix is named as the numpy path names it."""
+    from jsph.model import reference_arrays
+    s = 1e-3
+    ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], s, "hcp")
+    rng = np.random.default_rng(3)
+    X = ps.x + 0.15 * s * rng.standard_normal(ps.x.shape)
+    body = (X[:, 0] > X[:, 0].mean()).astype(np.int32)          # two bodies: no pairs across
+    vol = ps.volume * (1.0 + 0.2 * rng.random(ps.n))
+    h = 1.2 * s
+    nl, gw, L, gws, wref, dwdr = reference_arrays(X, vol, body, h, None)
+    ref = {"gw": gw, "L": L, "gw_sum": gws, "w_ref": wref, "dwdr_ref": dwdr,
+           **sph.pair_arrays(X, nl.idx, nl.mask, gw, L, vol, wref, dwdr, jnp.float64)}
+    got = native.reference_data(X, vol, nl.idx, h)
+    assert set(got) == set(ref)
+    assert np.array_equal(got["j"], np.asarray(ref["j"]))
+    for k in ref:
+        a = np.asarray(ref[k])
+        assert got[k].shape == a.shape and np.max(np.abs(a)) > 0, k
+        err = np.max(np.abs(got[k] - a)) / np.max(np.abs(a))
+        assert err < 1e-13, (k, err)
+    # two far particles of their own body: one neighbour each, B_i of rank 1
+    far = X.max(axis=0) + 10 * s
+    X2 = np.concatenate([X, far[None], (far + 0.5 * s)[None]])
+    vol2, body2 = np.concatenate([vol, vol[:2]]), np.concatenate([body, [2, 2]]).astype(np.int32)
+    far_ones = rf"particle ({ps.n}|{ps.n + 1}) has a singular .* \(too few neighbours: 1\)"
+    with pytest.raises(ValueError, match=far_ones):
+        reference_arrays(X2, vol2, body2, h, None)
+    nl2 = jsph.neighbors.build(X2, 2.0 * h * (1 - 1e-9), groups=body2)
+    with pytest.raises(ValueError, match=far_ones):
+        native.reference_data(X2, vol2, nl2.idx, h)
+
+
 def test_native_derivatives_equal_jax():
     """jvp and vjp of all four terms through the native ops equal those of the pure-JAX loops (the
     native ops take their derivative rule from the pure functions), float64."""
@@ -81,7 +119,8 @@ def test_native_derivatives_equal_jax():
 
     def total(model, x, v, m, P):
         r = _terms(model, x, v, m, P)
-        return r["force"] + r["hourglass"] + r["viscosity"] + r["F"].sum(axis=-1)
+        return (r["force"] + r["hourglass"] + r["hourglass_energy"] + r["viscosity"]
+                + r["F"].sum(axis=-1))
 
     ja = jax.jvp(lambda *p: total(a, *p), args, tangents)[1]
     jb = jax.jvp(lambda *p: total(b, *p), args, tangents)[1]

@@ -76,19 +76,24 @@ def test_rigid_rotation_zero_stress_and_energy(dim):
     fscale = E * ps.volume[0] / ps.spacing
     assert float(jnp.max(jnp.abs(f))) < 1e-8 * fscale
     assert float(jnp.max(jnp.abs(fh))) < 1e-8 * fscale
+    fe = sph.hourglass_energy_force(model, x, F, E, 0.1)
+    assert float(jnp.max(jnp.abs(fe))) < 1e-8 * fscale
+    assert float(sph.hourglass_energy(model, x, E, 0.1)) < 1e-16 * E * float(model.volume.sum())
     # a 1 % stretch on top of the rotation is not rigid: the same checks see it
     P2, psi2 = elastic.svk_stress(F @ jnp.diag(jnp.asarray([1.01] + [1.0] * (dim - 1))), lam, mu)
     assert float(jnp.max(jnp.abs(P2))) > 1e-3 * E
 
 
-def test_momentum_conserved_1000_steps():
+@pytest.mark.parametrize("form", ["ganzenmuller", "energy"])
+def test_momentum_conserved_1000_steps(form):
     """Isolated free body, random velocities (net linear and angular momentum non-zero), SPH +
-    hourglass + viscosity, float64: linear and angular momentum constant to round-off over 1000
-    velocity-Verlet steps (all pair forces are equal, opposite and central, or derived from a
-    frame-invariant energy)."""
+    hourglass (either form) + viscosity, float64: linear and angular momentum constant to
+    round-off over 1000 velocity-Verlet steps (all pair forces are equal, opposite and central,
+    or derived from a frame-invariant energy)."""
     s = 1e-3
     ps = geometry.box((6e-3, 5e-3, 4e-3), s, "hcp")
-    model = build_model(ps, 1.2 * s, ("sph", "hourglass", "viscosity"), dtype=jnp.float64)
+    model = build_model(ps, 1.2 * s, ("sph", "hourglass", "viscosity"),
+                        options={"hourglass_form": form}, dtype=jnp.float64)
     c = math.sqrt(70e9 / 2700.0)
     params = {k: jnp.asarray(v, jnp.float64) for k, v in {
         "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0, "numerics.hourglass": 0.1,
@@ -113,6 +118,60 @@ def test_momentum_conserved_1000_steps():
     # the body did deform (the test is not trivially at rest)
     assert float(jnp.max(jnp.abs(end.terms["sph"]["F"] - jnp.eye(3)))) > 1e-7
     assert int(end.error) == 0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_energy_hourglass_force_is_minus_the_energy_gradient(dim):
+    """hourglass_form = 'energy': the force of the pair loops (the x_ij part and the hourglass
+    stress pushed through the internal-force operator) equals minus jax.grad of the hourglass
+    energy written directly over (K, n) arrays, on a non-affine configuration (float64)."""
+    ps, model = _block(dim, terms=("sph", "hourglass"), size=(6e-3, 5e-3, 4e-3)[:dim])
+    rng = np.random.default_rng(7)
+    A = np.eye(dim) + 0.05 * rng.normal(size=(dim, dim))
+    x = jnp.asarray(ps.x @ A.T + 0.03 * ps.spacing * rng.normal(size=ps.x.shape))
+    E, alpha = 70e9, 0.3
+    F = sph.deformation_gradient(model, x)
+    f = sph.hourglass_energy_force(model, x, F, E, alpha)
+    g = -jax.grad(lambda y: sph.hourglass_energy(model, y, E, alpha))(x)
+    scale = float(jnp.max(jnp.abs(g)))
+    assert scale > 1e-6 * E * ps.volume[0] / ps.spacing        # the perturbation is felt
+    assert float(jnp.max(jnp.abs(f - g))) < 1e-10 * scale
+    np.testing.assert_allclose(np.asarray(f.sum(axis=0)), 0.0, atol=1e-12 * scale * ps.n)
+
+
+def test_energy_hourglass_conserves_energy():
+    """A free elastic block with random velocities, SPH + energy-form hourglass (alpha = 1, no
+    viscosity), float64, over the same simulated time at dt and dt/2 (dt = 0.2 x the stability
+    limit): the deviation of kinetic + strain + hourglass energy from its start is below 2 % of
+    the kinetic energy and falls by more than 3x when dt is halved (velocity Verlet's O(dt^2) for
+    a conservative force; a force that creates energy leaves a drift that does not converge)."""
+    s = 1e-3
+    ps = geometry.box((5e-3, 4e-3, 4e-3), s, "hcp")
+    model = build_model(ps, 1.2 * s, ("sph", "hourglass"), options={"hourglass_form": "energy"},
+                        dtype=jnp.float64)
+    c = math.sqrt(70e9 / 2700.0)
+    rng = np.random.default_rng(1)
+    v0 = jnp.asarray(rng.normal(size=ps.x.shape))
+    m = 2700.0 * model.volume
+    devs = []
+    for dt, n in ((0.2 * s / c, 1000), (0.1 * s / c, 2000)):
+        params = {k: jnp.asarray(v, jnp.float64) for k, v in {
+            "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0,
+            "numerics.hourglass": 1.0, "run.dt": dt}.items()}
+        st = initial_state(model, params, v0)
+
+        def energies(pr, st):
+            kin = 0.5 * jnp.sum(m[:, None] * st.v ** 2)
+            return (kin, jnp.sum(st.terms["sph"]["strain_energy"]),
+                    sph.hourglass_energy(model, st.x, 70e9, 1.0))
+        end, (kin, strain, hg) = jax.jit(lambda pr, st: rollout(
+            make_step(model), pr, st, n, observe=energies))(params, st)
+        k0 = float(0.5 * jnp.sum(m[:, None] * v0 ** 2))
+        assert float(jnp.max(hg)) > 1e-2 * k0               # the hourglass term does store energy
+        assert int(end.error) == 0
+        e0 = float(hg[0] + strain[0] + kin[0])
+        devs.append(float(jnp.max(jnp.abs(kin + strain + hg - e0))) / k0)
+    assert devs[0] < 0.02 and devs[1] < devs[0] / 3.0, devs
 
 
 def _reference_forces(model, x, v, P, F, E, alpha, mass, rho, c0, a, b):

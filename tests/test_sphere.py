@@ -152,3 +152,26 @@ def test_unstable_run_stops_with_error_naming_step_particle_quantity():
     # frozen just after the failing step (err_step counts from 0, state.step after it)
     assert 0 <= step < sim.n_steps - 1 and int(res.state.step) == step + 1
     assert len(res.series["t"]) >= 1 and np.all(np.isfinite(res.series["kinetic"][:-1]))
+
+
+def test_reference_update_with_an_isolated_particle_stops_and_names_it():
+    """A particle that has left its body (no neighbour within 2h) makes the correction matrix of
+    a reference update singular: the hook does not raise, the state carries ERR_REFERENCE with
+    that particle (so a driver run or a sweep member stops there with a message), and the
+    Simulation is unchanged."""
+    from jsph.model import ERR_DISTORTION, ERR_REFERENCE
+    sim = jsph.build(jsph.load_scene("disc2d", ["discretization.spacing=5e-6",
+                                                "adhesion.enabled=false", "contact.enabled=false"]))
+    shapes = jax.eval_shape(sim.init, sim.params)
+    state = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    F = jnp.broadcast_to(jnp.eye(2, dtype=state.x.dtype), state.terms["sph"]["F"].shape)
+    lone = 7
+    x = sim.model.X.at[lone].add(jnp.asarray([0.0, 1e-3], sim.model.X.dtype))   # 200 spacings up
+    state = state.replace(x=x, error=jnp.asarray(ERR_DISTORTION, jnp.int32),
+                          terms={**state.terms, "sph": {**state.terms["sph"], "F": F}})
+    new_sim, new_state = sim.rereference(sim, sim.params, state)
+    assert new_sim is sim
+    assert int(new_state.error) == ERR_DISTORTION | ERR_REFERENCE
+    assert int(new_state.err_index) == lone
+    msg = driver.describe_error(new_sim, new_state)
+    assert f"at particle {lone}" in msg and "separated from its body" in msg
