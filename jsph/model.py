@@ -132,8 +132,13 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
 
     so that the corrected gradient of any field f is grad f_i = sum_j (f_j - f_i) (x) L_i gw_ij,
     exact for linear fields (the "normalized formulation" of §2.1)."""
-    n, dim = X.shape
     nl = _reference_neighbors(X, body, h, capacity)
+    return (nl, *_kernel_data(X, volume, nl, h))
+
+
+def _kernel_data(X, volume, nl, h):
+    """(gw, L, gw_sum, w_ref, dwdr) of `reference_arrays` for a given neighbour list (numpy)."""
+    n, dim = X.shape
     Xp = np.concatenate([X, np.zeros((1, dim))])
     Vp = np.concatenate([volume, np.zeros(1)])
     d = X[:, None, :] - Xp[nl.idx]                               # X_i - X_j
@@ -148,7 +153,13 @@ def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: flo
         bad = int(np.argmin(np.abs(det)))
         raise SingularReference(bad, int(m[bad].sum()))
     L = np.transpose(np.linalg.inv(B), (0, 2, 1))
-    return nl, gw, L, gw.sum(axis=1), wref, dwdr
+    return gw, L, gw.sum(axis=1), wref, dwdr
+
+
+def host_cast(a, dtype):
+    """jnp array of `dtype` from host data, cast on the host: a float64 array handed to
+    jnp.asarray(..., float32) is copied at 8 bytes per entry and converted on the device."""
+    return jnp.asarray(np.asarray(a, np.dtype(jnp.dtype(dtype))))
 
 
 def _reference_neighbors(X, body, h, capacity):
@@ -169,16 +180,11 @@ def reference_fields(X, volume, body, h: float, capacity, dtype, native: bool = 
     from .sph import pair_arrays      # sph imports this module
     X = np.asarray(X, np.float64)
     volume = np.asarray(volume, np.float64)
-    host = np.dtype(jnp.dtype(dtype))
-    # Cast on the host: a float64 array handed to jnp.asarray(..., float32) is copied at 8 bytes
-    # per entry and converted on the device.
-    f = lambda a: jnp.asarray(np.asarray(a, host))
-    data = None
-    if native:
-        nl = _reference_neighbors(X, body, h, capacity)
-        data = native_mod.reference_data(X, volume, nl.idx, h)
+    f = lambda a: host_cast(a, dtype)
+    nl = _reference_neighbors(X, body, h, capacity)
+    data = native_mod.reference_data(X, volume, nl.idx, h) if native else None
     if data is None:
-        nl, gw, L, gws, wref, dwdr = reference_arrays(X, volume, np.asarray(body), h, capacity)
+        gw, L, gws, wref, dwdr = _kernel_data(X, volume, nl, h)
         pairs = pair_arrays(X, nl.idx, nl.mask, gw, L, volume, wref, dwdr, dtype)
         data = {"gw": gw, "L": L, "gw_sum": gws, "w_ref": wref, "dwdr_ref": dwdr}
     else:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import native
-from .model import Model
+from .model import Model, host_cast
 
 
 UNROLL = 4      # slots per loop iteration: amortises the loop overhead, keeps code size small
@@ -67,10 +67,7 @@ def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
     vol = np.asarray(volume, np.float64)
     X = np.asarray(X, np.float64)
     R2 = np.where(maskT, np.sum((X[jT] - X[None]) ** 2, axis=-1), 1.0)
-    host = np.dtype(jnp.dtype(dtype))
-    # Cast on the host: a float64 array handed to jnp.asarray(..., float32) is copied at 8 bytes
-    # per entry and converted on the device.
-    f = lambda a: jnp.asarray(np.asarray(a, host))
+    f = lambda a: host_cast(a, dtype)
     return {"j": jnp.asarray(np.ascontiguousarray(jT)), "g": f(g), "c": f(c),
             "gsum": f(g.sum(axis=0)),
             "hg": f(np.where(maskT, vol[None, :] * vol[jT] * np.asarray(w_ref).T / R2, 0.0)),
