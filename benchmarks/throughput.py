@@ -5,6 +5,7 @@ stability limit of the scheme.
     python benchmarks/throughput.py --impact [--change "what changed"]   # JC + contact case only
     python benchmarks/throughput.py --kernels jax ...      # the pure-JAX pair loops (default auto)
     python benchmarks/throughput.py --terms                # per-term profile, both implementations
+    python benchmarks/throughput.py --rereference          # one reference update, numpy vs native
 
 Johnson-Cook + contact case (`--impact`, issue 7 item 3): the full sphere scene (Johnson-Cook,
 contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rollout brings it to
@@ -212,6 +213,34 @@ def bench_terms(spacing, warm, repeats):
             "load_average": os.getloadavg()}
 
 
+def bench_rereference(repeats: int):
+    """One reference-configuration update (plasticity.rereference) of the paper's sphere, the
+    numpy rebuild against the native one (native_reference.cc), alternating; positions perturbed
+    by 5 % of the spacing so the neighbourhoods are not the lattice's."""
+    import dataclasses
+    from jsph import plasticity
+    sim = jsph.build(jsph.load_scene("sphere", []))
+    state = jax.jit(sim.init)(sim.params)
+    rng = np.random.default_rng(0)
+    dx = 0.05 * sim.model.spacing * rng.standard_normal(state.x.shape)
+    state = state.replace(x=state.x + jnp.asarray(dx, state.x.dtype))
+    models = {"native": dataclasses.replace(sim.model, options=tuple(sorted(
+                  {**dict(sim.model.options), "kernels": "native"}.items()))),
+              "numpy": dataclasses.replace(sim.model, options=tuple(sorted(
+                  {**dict(sim.model.options), "kernels": "jax"}.items())))}
+    times = {k: [] for k in models}
+    for _ in range(repeats + 1):                 # the first round warms both paths up
+        for name, model in models.items():
+            t0 = time.perf_counter()
+            new, _ = plasticity.rereference(model, state)
+            jax.block_until_ready(new.pairs)
+            times[name].append(time.perf_counter() - t0)
+    return {"case": "sphere at 2.5 um, one reference update, perturbed positions",
+            "particles": sim.model.n, "capacity": sim.model.capacity, "unit": "wall seconds",
+            "seconds": {k: v[1:] for k, v in times.items()}, "warm_up_seconds":
+            {k: v[0] for k, v in times.items()}, "load_average": os.getloadavg()}
+
+
 def record_history(entry: dict, change: str):
     """Append one figure to benchmarks/results/throughput_history.json (a list)."""
     import json
@@ -311,7 +340,14 @@ def main(argv=None):
                     help="only the per-term profile of the impact step, both implementations")
     ap.add_argument("--kernels", default="auto", choices=("auto", "native", "jax"),
                     help="numerics.kernels of every case (SPH pair loops)")
+    ap.add_argument("--rereference", action="store_true",
+                    help="only the reference update, numpy against native -> rereference.json")
     a = ap.parse_args(argv)
+    if a.rereference:
+        r = bench_rereference(max(a.repeats, 4))
+        print({k: [round(t, 3) for t in v] for k, v in r["seconds"].items()})
+        print(f"wrote {_common.write('rereference.json', r)}")
+        return
     if a.terms:
         r = bench_terms(a.impact_spacing, 60, max(a.repeats, 5))
         print(f"wrote {_common.write('step_terms.json', r)}")
