@@ -223,36 +223,50 @@ ENERGY_GUARD = 1.0
 
 
 def _energy_divergence(e0: float, rec: dict, limit: float):
-    """The first record of the chunk `rec` whose energy balance error |E - E_0| / ref exceeds
-    `limit`, with ref the larger of |E_0| and the largest kinetic + stored energy recorded in the
-    chunk (so a scene that starts at rest is not flagged for its first joule). Returns (step,
-    error, name and value of the largest non-conservative work) or None. Energy that a term
-    creates shows up either as kinetic energy or as a work counter of the wrong size (e.g. an
-    hourglass term "dissipating" more than the impact brought in); both break the balance."""
+    """The first record of the chunk `rec` where energy went wrong, or None. Two tests, each
+    against `limit` (numerics.energy_guard):
+
+    - the balance: |E - E_0| / ref, with E = kinetic + stored - sum of works and ref the larger
+      of |E_0| and the largest kinetic + stored energy recorded in the chunk (so a scene that
+      starts at rest is not flagged for its first joule). This sees an integration error of the
+      terms whose energy is stored (the stress, the plastic work, adhesion);
+    - energy creation: sum of works / |E_0| (ref if E_0 = 0). The works are booked with the
+      exact kick identity (jsph.step), so a term that feeds energy in keeps the balance closed
+      but books positive work: the non-conservative terms of an impact (hourglass, viscosity,
+      contact, absorbing boundary) can only take energy out, so net work above E_0 means a term
+      created it (a spring integrated above its stability limit, a runaway hourglass term).
+
+    Returns (step, value, which test, name and value of the largest work, E_0)."""
     tot = np.asarray(total_energy(rec))
     if tot.size == 0:
         return None
     stored = np.asarray(rec["kinetic"]).sum(-1) + np.asarray(rec["internal"]).sum(-1)
     ref = max(abs(e0), float(np.max(np.abs(stored))), 1e-300)
     err = np.abs(tot - e0) / ref
-    bad = np.flatnonzero(~(err <= limit))             # NaN counts as exceeded
-    if bad.size == 0:
+    works = {name: np.asarray(v) for name, v in rec["work"].items()}
+    created = sum(works.values(), np.zeros_like(tot)) / (abs(e0) if e0 != 0 else ref)
+    bad = ~(err <= limit) | ~(created <= limit)         # NaN counts as exceeded
+    if not bad.any():
         return None
-    k = int(bad[0])
-    works = {name: float(np.asarray(v)[k]) for name, v in rec["work"].items()}
-    term = max(works, key=lambda n: abs(works[n])) if works else None
-    return int(np.asarray(rec["step"])[k]), float(err[k]), term, works.get(term), e0
+    k = int(np.flatnonzero(bad)[0])
+    test, value = ("balance", float(err[k])) if not err[k] <= limit else ("created", float(created[k]))
+    at_k = {name: float(v[k]) for name, v in works.items()}
+    size = (lambda n: at_k[n]) if test == "created" else (lambda n: abs(at_k[n]))
+    term = max(at_k, key=size) if at_k else None      # for creation: the largest positive work
+    return int(np.asarray(rec["step"])[k]), value, test, term, at_k.get(term), e0
 
 
-def _flag_energy(state: State, limit, step, err, term, work, e0):
+def _flag_energy(state: State, limit, step, value, test, term, work, e0):
     """ERR_ENERGY on the state (step of the offending record, the fastest particle), and the
-    message's tail: the balance error and the largest work term."""
+    message's tail: which test failed, by how much, and the largest work term."""
     speed = np.linalg.norm(np.asarray(state.v, np.float64), axis=1)
     state = state.replace(error=jnp.asarray(int(state.error) | ERR_ENERGY, jnp.int32),
                           err_step=jnp.asarray(step, jnp.int32),
                           err_index=jnp.asarray(int(np.nanargmax(speed)), jnp.int32))
-    note = (f"; |E - E_0| / E_ref = {err:.3g} > numerics.energy_guard = {limit:g} (the particle "
-            f"named is the fastest)")
+    what = ("|E - E_0| / E_ref" if test == "balance" else
+            "energy created: net work of the non-conservative terms / |E_0|")
+    note = (f"; {what} = {value:.3g} > numerics.energy_guard = {limit:g} (the particle named is "
+            f"the fastest)")
     if term is not None:
         note += (f"; largest non-conservative work: {term} = {work:.4g} J against an initial "
                  f"energy of {e0:.4g} J")

@@ -13,9 +13,21 @@ turn on are never called, so they never enter the traced program (tests inspect 
 Nothing raises inside the step: failures set bits of `state.error` (see `model.ERR_*`) together
 with the first failing step and particle, and the host driver turns them into messages.
 
-Work bookkeeping: every non-conservative force term k adds dt/2 f_k^{n+1}.(v^{n+1/2} + v^{n+1})
-to `state.work[k]` (J, work done on the system), so that kinetic + stored energies - sum of works
-is constant up to the time-discretisation error.
+Work bookkeeping (`state.work[k]`, J, work done on the system by each non-conservative term k),
+chosen so that kinetic + stored energies - sum of works is constant up to the O(dt^2) error of
+the scheme. The kick identity K^{n+1/2} - K^{n-1/2} = (dt f^n + J) . (v^{n-1/2} + v^{n+1/2})/2
+is exact, so force f_k^n is booked with the mean of the two half-step velocities around it
+(contact impulses J are booked the same way, jsph.contact), and a record at step n+1, whose
+kinetic energy is K(v^{n+1}), also holds the last half kick dt/4 f_k^{n+1}.(v^{n+1/2} + v^{n+1}).
+In recursive form, with f_k^n kept in state.terms["booked_force"] and v^{n-1/2} = v^n - dt/2 a^n:
+
+    W_k^{n+1} = W_k^n + dt/2 f_k^n.(v^{n+1/2} - dt/4 a^n) + dt/4 f_k^{n+1}.(v^{n+1/2} + v^{n+1})
+
+(the first step's increment is then exactly the first half kick's). A particle held at rest
+(v^{n+-1/2} = 0) books nothing. Booking f_k^{n+1}.(v^{n+1/2} + v^{n+1}) dt/2 alone, as jsph did
+up to December 2026, is off by -dt^2/4 f_k.a per step, a first-order error in total: on the
+paper's sphere at 100 m/s with the stiff energy-form hourglass term it booked +9.8e-10 J where
+the stored hourglass energy says -3.5e-9 J, and halving dt halved the gap.
 """
 from __future__ import annotations
 
@@ -89,9 +101,8 @@ def hourglass(model: Model, params, state: State, v_half, m):
     pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`).
     Either way its work is booked as a non-conservative term's. For the energy form the exact
     work is minus the hourglass energy stored at the time (a reference update resets delta to zero
-    and so releases that part as dissipation); the booked value differs from it by the
-    bookkeeping's time-discretisation error, which on the paper's sphere at 100 m/s came out
-    positive (+9.8e-10 J, benchmarks/hourglass.py)."""
+    and so releases that part as dissipation): on the paper's sphere at 100 m/s the booked work is
+    -3.529e-9 J against a stored 3.530e-9 J (tests/test_sph.py checks the O(dt^2) agreement)."""
     F = state.terms["sph"]["F"]
     force = (sph.hourglass_energy_force if model.option("hourglass_form") == "energy"
              else sph.hourglass_force)
@@ -154,11 +165,15 @@ def make_step(model: Model):
             a = _constrain(model, f_total / m[:, None])
             v = _constrain(model, v_half + 0.5 * dt * a)
         with jax.named_scope("bookkeeping"):
-            work = dict(state.work)
+            work, booked = dict(state.work), dict(state.terms["booked_force"])
+            v_back = v_half - 0.25 * dt * state.a          # (v^{n-1/2} + v^{n+1/2}) / 2
             for name, f in forces.items():
                 if name not in CONSERVATIVE:
-                    work[name] = work[name] + 0.5 * dt * jnp.sum(f * (v_half + v))
-            state = state.replace(v=v, a=a, t=state.t + dt, step=state.step + 1, work=work)
+                    work[name] = (work[name] + 0.5 * dt * jnp.sum(booked[name] * v_back)
+                                  + 0.25 * dt * jnp.sum(f * (v_half + v)))
+                    booked[name] = f
+            state = state.replace(v=v, a=a, t=state.t + dt, step=state.step + 1, work=work,
+                                  terms={**state.terms, "booked_force": booked})
             bad = ~(jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1))
             state = flag_error(state, ERR_NONFINITE, bad)
         return state
@@ -192,12 +207,17 @@ def initial_state(model: Model, params, velocity) -> State:
                   terms=terms, work=work)
     # a^0 from the forces at the reference configuration (zero for stress-free bodies, not for
     # pre-loaded ones); the work counters are not advanced by this evaluation.
+    # f_k^0 of each booked term starts the work recursion (see the module docstring).
     m = masses(model, params)
     f_total = jnp.zeros_like(model.X)
+    booked = {}
     for name, term in force_terms(model):
         f, state = term(model, params, state, state.v, m)
         f_total = f_total + f
-    return state.replace(a=_constrain(model, f_total / m[:, None]))
+        if name not in CONSERVATIVE:
+            booked[name] = f
+    return state.replace(a=_constrain(model, f_total / m[:, None]),
+                         terms={**state.terms, "booked_force": booked})
 
 
 def rollout(step, params, state: State, n_steps: int, observe=None, checkpoint: bool = False):

@@ -174,6 +174,35 @@ def test_energy_hourglass_conserves_energy():
     assert devs[0] < 0.02 and devs[1] < devs[0] / 3.0, devs
 
 
+def test_booked_work_converges_as_dt_squared():
+    """The work the step books for a force term (state.work, jsph.step's bookkeeping) against the
+    closed-form energy change of that force: the energy-form hourglass force is minus the
+    gradient of E_hg (checked above), so its exact work from rest is -E_hg(x). Free elastic
+    block, random velocities, alpha = 1, float64, the same simulated time at dt and dt/2: the
+    gap |W + E_hg| at the end is below 2 % of the kinetic energy (the bound of the energy test
+    above) and falls by more than 3x when dt is halved: second order. (The rule jsph used
+    before, dt/2 f^{n+1}.(v^{n+1/2} + v^{n+1}), is first order: 165 % and 82 % here.)"""
+    s = 1e-3
+    ps = geometry.box((5e-3, 4e-3, 4e-3), s, "hcp")
+    model = build_model(ps, 1.2 * s, ("sph", "hourglass"), options={"hourglass_form": "energy"},
+                        dtype=jnp.float64)
+    c = math.sqrt(70e9 / 2700.0)
+    v0 = jnp.asarray(np.random.default_rng(2).normal(size=ps.x.shape))
+    gaps = []
+    for dt, n in ((0.2 * s / c, 600), (0.1 * s / c, 1200)):
+        params = {k: jnp.asarray(v, jnp.float64) for k, v in {
+            "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0,
+            "numerics.hourglass": 1.0, "run.dt": dt}.items()}
+        st = initial_state(model, params, v0)
+        end, hg = jax.jit(lambda pr, st: rollout(
+            make_step(model), pr, st, n,
+            observe=lambda pr, s: sph.hourglass_energy(model, s.x, 70e9, 1.0)))(params, st)
+        k0 = float(0.5 * jnp.sum(2700.0 * model.volume[:, None] * v0 ** 2))
+        assert float(jnp.max(hg)) > 1e-2 * k0 and int(end.error) == 0
+        gaps.append(abs(float(end.work["hourglass"]) + float(hg[-1])) / k0)
+    assert gaps[0] < 0.02 and gaps[1] < gaps[0] / 3.0, gaps
+
+
 def _reference_forces(model, x, v, P, F, E, alpha, mass, rho, c0, a, b):
     """The formulas of jsph.sph written directly over (n, K) arrays with the model's reference
     arrays (model.gw, model.L, model.nbr): the pair loops must give the same numbers."""

@@ -188,17 +188,23 @@ def test_rebound_gradient_in_G_c(mode):
 
 
 def test_diverging_energy_stops_the_run():
-    """The central-difference spring integration above its stability limit (dt = 0.2 > 2/omega =
-    0.16) gains energy every step without any NaN: the energy guard stops it within a few steps
-    and names the cause; with the guard off the same run goes on past that point."""
+    """The central-difference spring integration above its stability limit (spring on m = 2,
+    k = 400: omega = 14.1, dt = 0.2 > 2/omega = 0.141; amplitude x 3.7 per step) gains energy
+    every step without any NaN: the energy guard stops it within a few steps and names the
+    cause (net work of the spring above the initial energy); with the guard off the same run
+    goes on past that point, until the contact solver fails at step 3 (chunks of 2 steps, so
+    the guard looks before that). (Until December 2026 this test used k = 100, whose dt limit is
+    0.283: that run is stable, and the guard stopped it only because the first-order work
+    bookkeeping of that time drifted.)"""
     import jsph
     from jsph import driver
-    sets = ["spring.k=100.0", "run.dt=0.2", "run.force_dt=true", "run.t_end=40", "run.chunk=10",
+    sets = ["spring.k=400.0", "run.dt=0.2", "run.force_dt=true", "run.t_end=40", "run.chunk=2",
             "contact.fixed_iterations=true"]
     with pytest.raises(driver.SimulationError) as exc:
         driver.run(jsph.build(jsph.load_scene("two-mass", sets)), progress=False)
     msg = str(exc.value)
     assert "energy balance diverged" in msg and "numerics.energy_guard = 1" in msg
+    assert "energy created" in msg
     assert "largest non-conservative work: spring" in msg
     res = exc.value.result
     assert res.summary["error"] == msg and int(res.state.step) <= 10
