@@ -17,8 +17,11 @@ Cases (name: velocity, G_C, scene keys):
     v1000_energy0.1 / 0.3, v100_energy0.1 / 0.3
                            the same with numerics.hourglass_form = "energy" (the conservative
                            hourglass force, sph.hourglass_energy_force)
+    v100_hg0.1_5um, v100_energy0.1_5um, v100_hg0.1_3.5um, v100_energy0.1_3.5um
+                           the two alpha = 0.1 forms at 100 m/s on coarser grids (the same
+                           75 x 75 x 33.4 µm block): does their rebound gap close with the grid?
 
-    python benchmarks/hourglass.py                  # all cases, about 15 min on 2 cores
+    python benchmarks/hourglass.py                  # all cases, about 45 min on 2 cores
     python benchmarks/hourglass.py --cases v100_hg0.3
 """
 from __future__ import annotations
@@ -43,6 +46,11 @@ CASES = {
     "v1000_hg1": (1000, 0.05, ["numerics.hourglass=1.0"]),
     "v100_hg0.1": (100, 0.02, []),
     "v100_hg0.3": (100, 0.02, ["numerics.hourglass=0.3"]),
+    # does the 100 m/s rebound of the two forms converge with the grid? (5 and 3.5 µm; 2.5 above)
+    "v100_hg0.1_5um": (100, 0.02, ["discretization.spacing=5e-6"]),
+    "v100_energy0.1_5um": (100, 0.02, [ENERGY, "discretization.spacing=5e-6"]),
+    "v100_hg0.1_3.5um": (100, 0.02, ["discretization.spacing=3.5e-6"]),
+    "v100_energy0.1_3.5um": (100, 0.02, [ENERGY, "discretization.spacing=3.5e-6"]),
 }
 
 
@@ -95,7 +103,8 @@ def main(argv=None):
               f"rebound={row['rebound_velocity']:.2f} closest pair="
               f"{min(u['min_pair_over_spacing'] for u in row['reference_updates']):.2e} spacing "
               f"{row['runtime_seconds']:.0f} s", flush=True)
-        path = write(a.out, {"resolution": "paper (2.5 µm)", "t_end": 3.5e-7, "cases": rows})
+        path = write(a.out, {"resolution": "paper (2.5 µm) unless a case sets discretization.spacing",
+                             "t_end": 3.5e-7, "cases": rows})
     print(path)
 
 

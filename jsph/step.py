@@ -166,7 +166,8 @@ def make_step(model: Model):
             v = _constrain(model, v_half + 0.5 * dt * a)
         with jax.named_scope("bookkeeping"):
             work, booked = dict(state.work), dict(state.terms["booked_force"])
-            v_back = v_half - 0.25 * dt * state.a          # (v^{n-1/2} + v^{n+1/2}) / 2
+            # f^n's full kick minus the half kick the last record already booked for it
+            v_back = v_half - 0.25 * dt * state.a
             for name, f in forces.items():
                 if name not in CONSERVATIVE:
                     work[name] = (work[name] + 0.5 * dt * jnp.sum(booked[name] * v_back)
