@@ -139,34 +139,42 @@ def test_energy_hourglass_force_is_minus_the_energy_gradient(dim):
     np.testing.assert_allclose(np.asarray(f.sum(axis=0)), 0.0, atol=1e-12 * scale * ps.n)
 
 
+def _energy_form_block(seed, steps):
+    """A free 5 x 4 x 4 mm HCP block, SPH + energy-form hourglass (alpha = 1, no viscosity),
+    float64, random velocities: (model, v0, kinetic energy, [(params, steps)] at dt = 0.2 x the
+    stability limit and at dt/2 with twice the steps, the same simulated time)."""
+    s = 1e-3
+    ps = geometry.box((5e-3, 4e-3, 4e-3), s, "hcp")
+    model = build_model(ps, 1.2 * s, ("sph", "hourglass"), options={"hourglass_form": "energy"},
+                        dtype=jnp.float64)
+    c = math.sqrt(70e9 / 2700.0)
+    v0 = jnp.asarray(np.random.default_rng(seed).normal(size=ps.x.shape))
+    k0 = float(0.5 * jnp.sum(2700.0 * model.volume[:, None] * v0 ** 2))
+    runs = [({k: jnp.asarray(v, jnp.float64) for k, v in {
+        "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0,
+        "numerics.hourglass": 1.0, "run.dt": dt}.items()}, n)
+        for dt, n in ((0.2 * s / c, steps), (0.1 * s / c, 2 * steps))]
+    return model, v0, k0, runs
+
+
 def test_energy_hourglass_conserves_energy():
     """A free elastic block with random velocities, SPH + energy-form hourglass (alpha = 1, no
     viscosity), float64, over the same simulated time at dt and dt/2 (dt = 0.2 x the stability
     limit): the deviation of kinetic + strain + hourglass energy from its start is below 2 % of
     the kinetic energy and falls by more than 3x when dt is halved (velocity Verlet's O(dt^2) for
     a conservative force; a force that creates energy leaves a drift that does not converge)."""
-    s = 1e-3
-    ps = geometry.box((5e-3, 4e-3, 4e-3), s, "hcp")
-    model = build_model(ps, 1.2 * s, ("sph", "hourglass"), options={"hourglass_form": "energy"},
-                        dtype=jnp.float64)
-    c = math.sqrt(70e9 / 2700.0)
-    rng = np.random.default_rng(1)
-    v0 = jnp.asarray(rng.normal(size=ps.x.shape))
+    model, v0, k0, runs = _energy_form_block(1, 1000)
     m = 2700.0 * model.volume
-    devs = []
-    for dt, n in ((0.2 * s / c, 1000), (0.1 * s / c, 2000)):
-        params = {k: jnp.asarray(v, jnp.float64) for k, v in {
-            "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0,
-            "numerics.hourglass": 1.0, "run.dt": dt}.items()}
-        st = initial_state(model, params, v0)
 
-        def energies(pr, st):
-            kin = 0.5 * jnp.sum(m[:, None] * st.v ** 2)
-            return (kin, jnp.sum(st.terms["sph"]["strain_energy"]),
-                    sph.hourglass_energy(model, st.x, 70e9, 1.0))
+    def energies(pr, st):
+        kin = 0.5 * jnp.sum(m[:, None] * st.v ** 2)
+        return (kin, jnp.sum(st.terms["sph"]["strain_energy"]),
+                sph.hourglass_energy(model, st.x, 70e9, 1.0))
+    devs = []
+    for params, n in runs:
+        st = initial_state(model, params, v0)
         end, (kin, strain, hg) = jax.jit(lambda pr, st: rollout(
             make_step(model), pr, st, n, observe=energies))(params, st)
-        k0 = float(0.5 * jnp.sum(m[:, None] * v0 ** 2))
         assert float(jnp.max(hg)) > 1e-2 * k0               # the hourglass term does store energy
         assert int(end.error) == 0
         e0 = float(hg[0] + strain[0] + kin[0])
@@ -182,22 +190,13 @@ def test_booked_work_converges_as_dt_squared():
     gap |W + E_hg| at the end is below 2 % of the kinetic energy (the bound of the energy test
     above) and falls by more than 3x when dt is halved: second order. (The rule jsph used
     before, dt/2 f^{n+1}.(v^{n+1/2} + v^{n+1}), is first order: 165 % and 82 % here.)"""
-    s = 1e-3
-    ps = geometry.box((5e-3, 4e-3, 4e-3), s, "hcp")
-    model = build_model(ps, 1.2 * s, ("sph", "hourglass"), options={"hourglass_form": "energy"},
-                        dtype=jnp.float64)
-    c = math.sqrt(70e9 / 2700.0)
-    v0 = jnp.asarray(np.random.default_rng(2).normal(size=ps.x.shape))
+    model, v0, k0, runs = _energy_form_block(2, 600)
     gaps = []
-    for dt, n in ((0.2 * s / c, 600), (0.1 * s / c, 1200)):
-        params = {k: jnp.asarray(v, jnp.float64) for k, v in {
-            "material.E": 70e9, "material.nu": 0.3, "material.rho": 2700.0,
-            "numerics.hourglass": 1.0, "run.dt": dt}.items()}
+    for params, n in runs:
         st = initial_state(model, params, v0)
         end, hg = jax.jit(lambda pr, st: rollout(
             make_step(model), pr, st, n,
             observe=lambda pr, s: sph.hourglass_energy(model, s.x, 70e9, 1.0)))(params, st)
-        k0 = float(0.5 * jnp.sum(2700.0 * model.volume[:, None] * v0 ** 2))
         assert float(jnp.max(hg)) > 1e-2 * k0 and int(end.error) == 0
         gaps.append(abs(float(end.work["hourglass"]) + float(hg[-1])) / k0)
     assert gaps[0] < 0.02 and gaps[1] < gaps[0] / 3.0, gaps
