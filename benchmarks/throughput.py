@@ -217,17 +217,15 @@ def bench_rereference(repeats: int):
     """One reference-configuration update (plasticity.rereference) of the paper's sphere, the
     numpy rebuild against the native one (native_reference.cc), alternating; positions perturbed
     by 5 % of the spacing so the neighbourhoods are not the lattice's."""
-    import dataclasses
     from jsph import plasticity
+    from jsph.model import with_option
     sim = jsph.build(jsph.load_scene("sphere", []))
     state = jax.jit(sim.init)(sim.params)
     rng = np.random.default_rng(0)
     dx = 0.05 * sim.model.spacing * rng.standard_normal(state.x.shape)
     state = state.replace(x=state.x + jnp.asarray(dx, state.x.dtype))
-    models = {"native": dataclasses.replace(sim.model, options=tuple(sorted(
-                  {**dict(sim.model.options), "kernels": "native"}.items()))),
-              "numpy": dataclasses.replace(sim.model, options=tuple(sorted(
-                  {**dict(sim.model.options), "kernels": "jax"}.items())))}
+    models = {"native": with_option(sim.model, "kernels", "native"),
+              "numpy": with_option(sim.model, "kernels", "jax")}
     times = {k: [] for k in models}
     for _ in range(repeats + 1):                 # the first round warms both paths up
         for name, model in models.items():

@@ -195,6 +195,13 @@ def reference_fields(X, volume, body, h: float, capacity, dtype, native: bool = 
     return out
 
 
+def with_option(model: Model, key: str, value) -> Model:
+    """The same model with one static option set (options are part of the compile key, so the
+    step is traced anew), e.g. with_option(model, "kernels", "native")."""
+    return dataclasses.replace(model, options=tuple(sorted({**dict(model.options),
+                                                            key: value}.items())))
+
+
 def with_capacity(model: Model, K: int) -> Model:
     """The same model with K >= model.capacity neighbour slots: the new slots are empty (sentinel
     n / the particle itself in the pair loops, zero weights), so every sum is unchanged. Used to

@@ -3,7 +3,6 @@ pair loops of jsph.sph (which test_sph checks against a direct (n, K) evaluation
 and material-point update of jsph.plasticity (which test_plasticity checks against Eq. (9) and
 closed forms), the same derivatives (forward and reverse), batching under vmap, a whole impact
 step by step, and a clear fallback or error where no compiler is available."""
-import dataclasses
 import json
 import os
 import shutil
@@ -20,7 +19,7 @@ import jax.numpy as jnp
 import jsph
 from jsph import geometry, native, sph
 from jsph.driver import simulate
-from jsph.model import build_model
+from jsph.model import build_model, with_option
 
 pytestmark = pytest.mark.skipif(
     not any(shutil.which(c) for c in ("g++", "c++", "clang++")) and "JSPH_CXX" not in os.environ,
@@ -31,7 +30,7 @@ def _models(dim, dtype):
     ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], 1e-3, "hcp")
     terms = ("sph", "hourglass", "viscosity")
     a = build_model(ps, 1.2e-3, terms, options={"kernels": "jax"}, dtype=dtype)
-    b = dataclasses.replace(a, options=tuple(sorted({**dict(a.options), "kernels": "native"}.items())))
+    b = with_option(a, "kernels", "native")
     return ps, a, b
 
 
