@@ -48,7 +48,7 @@ from .keys import KEYS
 _HERE = pathlib.Path(__file__).parent
 SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one library
            _HERE / "native_reference.cc")
-HEADERS = (_HERE / "native_common.h",)
+HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 OPS = ("grad", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi", "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")

@@ -28,6 +28,7 @@
 #include <vector>
 
 #include "native_common.h"
+#include "native_simd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -200,6 +201,199 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
     }
 }
 
+#if defined(__AVX512F__)
+// The same four loops for float32 in 3-D with packed neighbour rows (native_simd.h): per slot,
+// 16 particles i at a time, their 16 neighbour rows loaded and transposed. Same formulas and
+// accumulation order as the portable loops above.
+namespace simd = jsph::simd;
+
+// Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14).
+inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
+                           int64_t i0, int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    float v[15];
+    for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
+    for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
+    simd::pack_row(p, i, v, 15);
+  }
+}
+
+void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j,
+                       const float* __restrict hg, float* __restrict f, int64_t n, int64_t K,
+                       int64_t i0, int64_t i1) {
+  alignas(64) float acc[3][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.f);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const float* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; i += simd::W) {
+      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
+      __m512 r[simd::W];
+      simd::neighbour_cols(p.rows, jk + i, m, r);
+      __m512 dx[3], Xij[3], r2 = zero, pd = zero;
+      for (int a = 0; a < 3; ++a) {
+        dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));
+        Xij[a] = _mm512_sub_ps(r[12 + a], simd::col(p, 12 + a, i));
+        r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
+      }
+      for (int a = 0; a < 3; ++a) {
+        __m512 pred = zero;
+        for (int b = 0; b < 3; ++b)
+          pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
+                                 Xij[b], pred);
+        pd = _mm512_fmadd_ps(pred, dx[a], pd);
+      }
+      const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
+      const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
+      const __m512 s = _mm512_maskz_mul_ps(ok, h,
+                                           _mm512_sub_ps(_mm512_maskz_div_ps(ok, pd, r2), two));
+      for (int a = 0; a < 3; ++a)
+        _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(s, dx[a], _mm512_load_ps(acc[a] + l)));
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
+}
+
+void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j,
+                              const float* __restrict hg, float* __restrict s,
+                              float* __restrict Pi, int64_t n, int64_t K, int64_t i0,
+                              int64_t i1) {
+  alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  const __m512 zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const float* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; i += simd::W) {
+      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
+      __m512 r[simd::W];
+      simd::neighbour_cols(p.rows, jk + i, m, r);
+      const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
+      __m512 Xij[3];
+      for (int b = 0; b < 3; ++b) Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
+      for (int a = 0; a < 3; ++a) {
+        __m512 pred = zero;
+        for (int b = 0; b < 3; ++b)
+          pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
+                                 Xij[b], pred);
+        const __m512 dxa = _mm512_sub_ps(r[a], simd::col(p, a, i));
+        const __m512 w = _mm512_mul_ps(h, _mm512_fmsub_ps(half, pred, dxa));
+        _mm512_store_ps(acc[a] + l, _mm512_add_ps(_mm512_load_ps(acc[a] + l), w));
+        for (int b = 0; b < 3; ++b)
+          _mm512_store_ps(accP[a * 3 + b] + l,
+                          _mm512_fmadd_ps(w, Xij[b], _mm512_load_ps(accP[a * 3 + b] + l)));
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
+    for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
+  }
+}
+
+// Row layout of the force loop: P (0-8); no columns (the own term is P_i gsum_i).
+void force_block16(const simd::Packed& p, const float* __restrict P,
+                   const int32_t* __restrict j, const float* __restrict c,
+                   const float* __restrict gsum, const float* __restrict vol,
+                   float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  alignas(64) float acc[3][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const float* ck = c + k * n * 3;
+    for (int64_t i = i0; i < i1; i += simd::W) {
+      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
+      __m512 r[simd::W], cc[3];
+      simd::neighbour_cols(p.rows, jk + i, m, r);
+      simd::deinterleave3(ck + i * 3, m, cc);
+      for (int a = 0; a < 3; ++a) {
+        __m512 sa = _mm512_load_ps(acc[a] + l);
+        for (int b = 0; b < 3; ++b) sa = _mm512_fmadd_ps(r[a * 3 + b], cc[b], sa);
+        _mm512_store_ps(acc[a] + l, sa);
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    const float* Pi = P + i * 9;
+    for (int a = 0; a < 3; ++a) {
+      float own = 0;
+      for (int b = 0; b < 3; ++b) own += Pi[a * 3 + b] * gsum[i * 3 + b];
+      f[i * 3 + a] = vol[i] * (own + acc[a][i - i0]);
+    }
+  }
+}
+
+// Row layout of the viscosity loop: x (0-2), v (3-5), m (6).
+inline void pack_viscosity(const simd::Packed& p, const float* x, const float* v, const float* m,
+                           int64_t i0, int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    float r[7];
+    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a];
+    r[6] = m[i];
+    simd::pack_row(p, i, r, 7);
+  }
+}
+
+void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j,
+                       const float* __restrict dwdr, float h, float* __restrict A,
+                       float* __restrict B, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
+  const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
+               eps2 = _mm512_set1_ps(0.01f * h * h);
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const float* wk = dwdr + k * n;
+    for (int64_t i = i0; i < i1; i += simd::W) {
+      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
+      __m512 r[simd::W];
+      simd::neighbour_cols(p.rows, jk + i, m, r);
+      __m512 xij[3], r2 = zero, vr = zero;
+      for (int a = 0; a < 3; ++a) {
+        xij[a] = _mm512_sub_ps(simd::col(p, a, i), r[a]);
+        r2 = _mm512_fmadd_ps(xij[a], xij[a], r2);
+        vr = _mm512_fmadd_ps(_mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]), xij[a], vr);
+      }
+      const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
+                           _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
+      const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
+      const __m512 w = _mm512_maskz_div_ps(
+          on, _mm512_mul_ps(r[6], _mm512_maskz_loadu_ps(simd::lanes(m), wk + i)),
+          _mm512_sqrt_ps(r2));
+      const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
+      for (int a = 0; a < 3; ++a) {
+        _mm512_store_ps(accA[a] + l, _mm512_fmadd_ps(wm, xij[a], _mm512_load_ps(accA[a] + l)));
+        _mm512_store_ps(accB[a] + l, _mm512_fmadd_ps(wmm, xij[a], _mm512_load_ps(accB[a] + l)));
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < 3; ++a) {
+      A[i * 3 + a] = accA[a][i - i0];
+      B[i * 3 + a] = accB[a][i - i0];
+    }
+}
+
+// Pack in parallel blocks, then run `body` over the blocks. Returns false if the buffer cannot
+// be allocated.
+template <class Pack, class Body>
+bool packed_blocks(ffi::ThreadPool& pool, int64_t n, bool with_cols, Pack&& pack, Body&& body) {
+  simd::Packed p;
+  if (!simd::packed(n, with_cols, p)) return false;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(p, i0, i1); });
+  simd::zero_tail(p, n);
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(p, i0, i1); });
+  return true;
+}
+
+
+ffi::Error OutOfMemory() {
+  return ffi::Error(ffi::ErrorCode::kResourceExhausted, "jsph: no memory for the packed rows");
+}
+#endif
+
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
 ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
                 int64_t& K, int& D) {
@@ -240,6 +434,21 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
           *pv = vol.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
+#if defined(__AVX512F__)
+  if constexpr (DT == ffi::F32) {
+    if (D == 3) {
+      const bool ok = packed_blocks(
+          pool, n, false,
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            for (int64_t i = i0; i < i1; ++i) simd::pack_row(p, i, pP + i * 9, 9);
+          },
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            force_block16(p, pP, pj, pc, ps, pv, pf, n, K, i0, i1);
+          });
+      return ok ? ffi::Error::Success() : OutOfMemory();
+    }
+  }
+#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
   });
@@ -258,6 +467,21 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
+#if defined(__AVX512F__)
+  if constexpr (DT == ffi::F32) {
+    if (D == 3) {
+      const bool ok = packed_blocks(
+          pool, n, true,
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            pack_hourglass(p, px, pF, pX, i0, i1);
+          },
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            hourglass_block16(p, pj, ph, pf, n, K, i0, i1);
+          });
+      return ok ? ffi::Error::Success() : OutOfMemory();
+    }
+  }
+#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
   });
@@ -276,6 +500,21 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T *ps = s->typed_data(), *pP = Pi->typed_data();
+#if defined(__AVX512F__)
+  if constexpr (DT == ffi::F32) {
+    if (D == 3) {
+      const bool ok = packed_blocks(
+          pool, n, true,
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            pack_hourglass(p, px, pF, pX, i0, i1);
+          },
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            hourglass_energy_block16(p, pj, ph, ps, pP, n, K, i0, i1);
+          });
+      return ok ? ffi::Error::Success() : OutOfMemory();
+    }
+  }
+#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
@@ -296,6 +535,21 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
+#if defined(__AVX512F__)
+  if constexpr (DT == ffi::F32) {
+    if (D == 3) {
+      const bool ok = packed_blocks(
+          pool, n, true,
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            pack_viscosity(p, px, pv, pm, i0, i1);
+          },
+          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+            viscosity_block16(p, pj, pw, T(h), pA, pB, n, K, i0, i1);
+          });
+      return ok ? ffi::Error::Success() : OutOfMemory();
+    }
+  }
+#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);

@@ -26,8 +26,8 @@ pytestmark = pytest.mark.skipif(
     reason="no C++ compiler on this machine (the native loops fall back to JAX; see test_fallback)")
 
 
-def _models(dim, dtype):
-    ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], 1e-3, "hcp")
+def _models(dim, dtype, size=(6e-3, 5e-3, 4e-3)):
+    ps = geometry.box(size[:dim], 1e-3, "hcp")
     terms = ("sph", "hourglass", "viscosity")
     a = build_model(ps, 1.2e-3, terms, options={"kernels": "jax"}, dtype=dtype)
     b = with_option(a, "kernels", "native")
@@ -70,6 +70,21 @@ def test_native_equals_jax(dim, dtype, tol):
         assert scale > 0
         err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
         assert err < tol, (k, err)
+
+
+def test_native_packed_rows_equal_jax():
+    """float32 in 3-D, where an AVX-512 build runs the packed-row loops of native_simd.h: 876
+    particles, so several blocks of 256 (split over threads) and a last block whose final group of
+    16 lanes is partly empty (876 = 3 * 256 + 6 * 16 + 12)."""
+    _, a, b = _models(3, jnp.float32, size=(12e-3, 9e-3, 7e-3))
+    assert a.n == 876
+    args = _fields(a, seed=1)
+    ra, rb = jax.jit(_terms)(a, *args), jax.jit(_terms)(b, *args)
+    for k in ra:
+        scale = float(jnp.max(jnp.abs(ra[k])))
+        assert scale > 0
+        err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
+        assert err < 2e-5, (k, err)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

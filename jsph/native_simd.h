@@ -1,0 +1,139 @@
+// AVX-512 row gathers for the float32, 3-D pair loops of native_pairs.cc.
+//
+// Why: the portable loops of native_pairs.cc vectorise over 16 particles i of one neighbour slot
+// and read each neighbour value with a hardware gather, one instruction per value and ~1.3
+// cycles per gathered float on this machine (2-core Xeon, model 167): the hourglass term reads
+// 15 values per pair and spent ~75 % of its time in gathers. Here the values a loop reads of
+// particle j are packed once per call into one 64-byte row (one cache line), 16 neighbour rows
+// are read with 16 plain loads and turned into 16 component vectors by an in-register transpose
+// (64 shuffles), and the particle's own values come from a packed column copy (one contiguous
+// load each). Measured on the paper's sphere (17,007 particles, one thread, per call): hourglass
+// 7.6 -> 2.2 ms, energy-form hourglass 8.9 -> 2.3, internal force 3.5 -> 1.8, viscosity
+// 5.3 -> 1.9 ms; same results to the last bit except the force (order of additions, 1e-7).
+//
+// Compiled only where the compiler targets AVX-512 (-march=native on such a CPU); elsewhere and
+// for float64 or 2-D the portable loops run.
+#pragma once
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+
+#include <cstdint>
+#include <cstdlib>
+
+namespace jsph::simd {
+
+constexpr int W = 16;   // floats per packed row = lanes per vector
+
+// r[a] = row a of a 16 x 16 float tile in, r[c] = column c out.
+inline void transpose16(__m512 r[16]) {
+  __m512 t[16];
+  for (int i = 0; i < 8; ++i) {             // interleave pairs of rows
+    t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+    t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+  }
+  for (int i = 0; i < 4; ++i) {             // 4 x 4 blocks inside each 128-bit lane
+    r[4 * i + 0] = _mm512_shuffle_ps(t[4 * i + 0], t[4 * i + 2], 0x44);
+    r[4 * i + 1] = _mm512_shuffle_ps(t[4 * i + 0], t[4 * i + 2], 0xEE);
+    r[4 * i + 2] = _mm512_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0x44);
+    r[4 * i + 3] = _mm512_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0xEE);
+  }
+  for (int i = 0; i < 4; ++i) {             // then the 128-bit lanes themselves
+    t[i] = _mm512_shuffle_f32x4(r[i], r[4 + i], 0x88);
+    t[4 + i] = _mm512_shuffle_f32x4(r[i], r[4 + i], 0xDD);
+    t[8 + i] = _mm512_shuffle_f32x4(r[8 + i], r[12 + i], 0x88);
+    t[12 + i] = _mm512_shuffle_f32x4(r[8 + i], r[12 + i], 0xDD);
+  }
+  for (int i = 0; i < 4; ++i) {
+    r[i] = _mm512_shuffle_f32x4(t[i], t[8 + i], 0x88);
+    r[8 + i] = _mm512_shuffle_f32x4(t[i], t[8 + i], 0xDD);
+    r[4 + i] = _mm512_shuffle_f32x4(t[4 + i], t[12 + i], 0x88);
+    r[12 + i] = _mm512_shuffle_f32x4(t[4 + i], t[12 + i], 0xDD);
+  }
+}
+
+// The first m lanes on (m <= 16).
+inline __mmask16 lanes(int64_t m) {
+  return m >= W ? __mmask16(0xFFFF) : m <= 0 ? __mmask16(0) : __mmask16((1u << m) - 1);
+}
+
+// c[a] = component a of the packed rows (n, 16) of the neighbours jk[0..m-1]; lanes >= m repeat
+// jk[0] (a valid row; their results are never stored).
+inline void neighbour_cols(const float* __restrict rows, const int32_t* __restrict jk, int64_t m,
+                           __m512 c[16]) {
+  for (int a = 0; a < W; ++a) c[a] = _mm512_load_ps(rows + int64_t(jk[a < m ? a : 0]) * W);
+  transpose16(c);
+}
+
+// out[q] = component q of the m <= 16 consecutive 3-vectors at p (AoS), zero in lanes >= m.
+// Masked loads: nothing past the m vectors is read.
+inline void deinterleave3(const float* __restrict p, int64_t m, __m512 out[3]) {
+  alignas(64) static const int32_t lo[3][16] = {     // elements 3l + q below 32, from (a, b)
+      {0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0},
+      {1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0},
+      {2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0}};
+  alignas(64) static const int32_t hi[3][16] = {     // keep those lanes, the rest from c
+      {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29},
+      {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30},
+      {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31}};
+  const int64_t e = 3 * m;
+  const __m512 a = _mm512_maskz_loadu_ps(lanes(e), p);
+  const __m512 b = _mm512_maskz_loadu_ps(lanes(e - 16), p + 16);
+  const __m512 c = _mm512_maskz_loadu_ps(lanes(e - 32), p + 32);
+  for (int q = 0; q < 3; ++q) {
+    const __m512 t = _mm512_permutex2var_ps(a, _mm512_load_si512(lo[q]), b);
+    out[q] = _mm512_permutex2var_ps(t, _mm512_load_si512(hi[q]), c);
+  }
+}
+
+// The packed copy of one call: rows (n, 16) and columns (16, stride), stride = n rounded up to
+// 16 plus 16, so a 16-lane load at any i < n stays inside (the tail is zero). It lives in the
+// calling thread's buffer, grown and never shrunk (no allocation per step); the call packs it,
+// then its blocks (on any pool thread) read it, and the call returns only after they finish.
+struct Packed {
+  float* rows;
+  float* cols;
+  int64_t stride;
+};
+
+inline bool packed(int64_t n, bool with_cols, Packed& p) {
+  struct Buf {
+    float* ptr = nullptr;
+    int64_t cap = 0;
+    ~Buf() { std::free(ptr); }
+  };
+  thread_local Buf buf;
+  p.stride = (n + W - 1) / W * W + W;
+  const int64_t need = n * W + (with_cols ? W * p.stride : 0);
+  if (buf.cap < need) {
+    std::free(buf.ptr);
+    buf.ptr = static_cast<float*>(std::aligned_alloc(64, size_t(need) * sizeof(float)));
+    buf.cap = buf.ptr ? need : 0;
+    if (!buf.ptr) return false;
+  }
+  p.rows = buf.ptr;
+  p.cols = with_cols ? buf.ptr + n * W : nullptr;
+  return true;
+}
+
+// Row i of the packed copy from `values` (count floats) and its column entries when kept.
+inline void pack_row(const Packed& p, int64_t i, const float* values, int count) {
+  float* r = p.rows + i * W;
+  for (int a = 0; a < W; ++a) r[a] = a < count ? values[a] : 0.f;
+  if (p.cols)
+    for (int a = 0; a < W; ++a) p.cols[a * p.stride + i] = r[a];
+}
+
+// Zero the column tail [n, stride) so the last block's spare lanes read finite numbers.
+inline void zero_tail(const Packed& p, int64_t n) {
+  if (p.cols)
+    for (int a = 0; a < W; ++a)
+      for (int64_t i = n; i < p.stride; ++i) p.cols[a * p.stride + i] = 0.f;
+}
+
+inline __m512 col(const Packed& p, int a, int64_t i) {
+  return _mm512_load_ps(p.cols + a * p.stride + i);
+}
+
+}  // namespace jsph::simd
+#endif
