@@ -7,7 +7,9 @@ reference-configuration data (`native_reference.cc`, a plain C function called t
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
-once and split the particles into blocks over XLA's intra-op thread pool. The material update is
+once and split the particles into blocks over XLA's intra-op thread pool (and, where the compiler
+targets AVX-512, the float32 3-D loops read neighbour values from packed 64-byte rows instead of
+one gather per value: `native_simd.h`, `benchmarks/pair_loops.py`). The material update is
 ~40 small XLA kernels over (n, 3, 3) arrays plus 24 fixed Newton iterations on every particle;
 natively it is one pass per particle with a converged exit. Per-call figures (2-core Xeon,
 17,007 particles, float32, pure-JAX -> native) are in results/step_terms.json

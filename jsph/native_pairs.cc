@@ -19,6 +19,8 @@
 //                   delta = 1/2 (F_i + F_j) X_ij - x_ij (the energy-form hourglass control)
 //   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
+//   (float32 in 3-D on an AVX-512 build: force, hourglass, hourglass_energy and viscosity read
+//   the neighbours' values from packed 64-byte rows, see native_simd.h and the *_block16 loops)
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.contact._jacobi): on
 //                   the compacted list of engaged constraints, until the relative residual is
 //                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
@@ -204,7 +206,8 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
 #if defined(__AVX512F__)
 // The same four loops for float32 in 3-D with packed neighbour rows (native_simd.h): per slot,
 // 16 particles i at a time, their 16 neighbour rows loaded and transposed. Same formulas and
-// accumulation order as the portable loops above.
+// order of additions as the portable loops above, except that the force adds its three products
+// straight into the accumulator (results differ from the portable loop by ~1e-7 relative).
 namespace simd = jsph::simd;
 
 // Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14).

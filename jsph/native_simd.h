@@ -1,15 +1,18 @@
 // AVX-512 row gathers for the float32, 3-D pair loops of native_pairs.cc.
 //
-// Why: the portable loops of native_pairs.cc vectorise over 16 particles i of one neighbour slot
-// and read each neighbour value with a hardware gather, one instruction per value and ~1.3
-// cycles per gathered float on this machine (2-core Xeon, model 167): the hourglass term reads
-// 15 values per pair and spent ~75 % of its time in gathers. Here the values a loop reads of
+// Why: the portable loops of native_pairs.cc vectorise over the particles i of one neighbour slot
+// (8 lanes as gcc compiles them here) and read each neighbour value with a hardware gather. Their
+// single-thread times on the paper's sphere grow with the number of values read per pair, about
+// 0.3-0.4 ns per value per pair (deformation gradient 3 values, force 9, hourglass 15: 1.5, 3.5 and
+// 7.6 ms), so the gathers, not the arithmetic, set their cost. Here the values a loop reads of
 // particle j are packed once per call into one 64-byte row (one cache line), 16 neighbour rows
 // are read with 16 plain loads and turned into 16 component vectors by an in-register transpose
 // (64 shuffles), and the particle's own values come from a packed column copy (one contiguous
-// load each). Measured on the paper's sphere (17,007 particles, one thread, per call): hourglass
-// 7.6 -> 2.2 ms, energy-form hourglass 8.9 -> 2.3, internal force 3.5 -> 1.8, viscosity
-// 5.3 -> 1.9 ms; same results to the last bit except the force (order of additions, 1e-7).
+// load each). Measured on the paper's sphere during the 500 m/s impact (17,007 particles, two
+// threads, medians of 150 interleaved calls, benchmarks/pair_loops.py -> results/pair_loops.json,
+// packing included): internal force 2.17 -> 1.78 ms, hourglass 4.01 -> 1.61, energy-form
+// hourglass 4.09 -> 1.61, viscosity 2.37 -> 1.85 ms; the same results to the last bit except the
+// force (order of additions, 2e-7 relative).
 //
 // Compiled only where the compiler targets AVX-512 (-march=native on such a CPU); elsewhere and
 // for float64 or 2-D the portable loops run.
