@@ -4,6 +4,7 @@
     python benchmarks/paper_sphere.py --quick              # 5 µm spacing, 40x40x20 µm block
     python benchmarks/paper_sphere.py --quick --only table3 --velocities 300 600 900 --gc 0.02 0.05
     python benchmarks/paper_sphere.py --sweep              # Table 3 as vmapped sweeps (jsph.sweep)
+    python benchmarks/paper_sphere.py --combine A.json B.json --tag all   # one Table 3, no runs
 
 Outputs under benchmarks/results/ (suffix _quick with --quick):
 - paper_sphere.json: every run's summary fields (stuck fractions, sticks, rebound velocity, maxima of
@@ -133,6 +134,33 @@ def replot(path):
     print(path, d["agreement_with_paper"])
 
 
+def combine(paths, tag):
+    """One Table 3 from the columns of several written paper_sphere*.json (no runs): each cell
+    from the last file that has it (so a rerun listed later replaces the first run), with the
+    file it came from in the row's "source". Writes paper_sphere_<tag>.json and its heatmap."""
+    import json
+    cells = {}
+    for path in map(pathlib.Path, paths):
+        d = json.loads(path.read_text())
+        if d.get("resolution") != "paper (2.5 µm)" or d.get("sets"):
+            raise SystemExit(f"{path}: not a default paper-resolution run (resolution "
+                             f"{d.get('resolution')!r}, sets {d.get('sets')!r}); not combined")
+        for r in d["table3"]:
+            cells[(int(r["velocity"]), r["G_c"])] = {**r, "source": path.name}
+    rows3 = [cells[k] for k in sorted(cells)]
+    vel = sorted({v for v, _ in cells})
+    gcs = sorted({g for _, g in cells})
+    suffix = f"_{tag}"
+    out = write(f"paper_sphere{suffix}.json", {
+        "resolution": "paper (2.5 µm)", "sets": [], "combined_from": [pathlib.Path(p).name
+                                                                     for p in paths],
+        "table3": rows3, "table3_seconds": sum(r.get("runtime_seconds") or 0.0 for r in rows3),
+        "fig8": [], "paper_table3": {"velocities": VELOCITIES, "G_c": GC,
+                                     "percent": PAPER_TABLE3.tolist()},
+        "agreement_with_paper": agreement(rows3), "figures": plots(rows3, vel, gcs, [], {}, suffix)})
+    print(out, agreement(rows3))
+
+
 def plots(rows3, velocities, gcs, rows8, states, suffix):
     import matplotlib
     matplotlib.use("Agg")
@@ -207,11 +235,15 @@ def main(argv=None):
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
     ap.add_argument("--tag", default="", help="appended to the output file names")
     ap.add_argument("--replot", metavar="JSON", help="redraw Table 3 from a written JSON, no runs")
+    ap.add_argument("--combine", metavar="JSON", nargs="+",
+                    help="one Table 3 from several written JSONs (later files win), named by --tag")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="scene key for every run (repeatable), e.g. numerics.hourglass=0.3")
     a = ap.parse_args(argv)
     if a.replot:
         return replot(a.replot)
+    if a.combine:
+        return combine(a.combine, a.tag or "combined")
     only = set(a.only or ("table3", "fig8", "shapes"))
     base = (QUICK if a.quick else []) + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
