@@ -210,6 +210,24 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
 // straight into the accumulator (results differ from the portable loop by ~1e-7 relative).
 namespace simd = jsph::simd;
 
+// The skeleton the four packed loops share: for each used slot k and each group of up to 16
+// particles i..i+m-1 of the block (offset l in the block's accumulators), the neighbours' packed
+// rows as 16 component vectors r, handed to body(k, i, l, m, r).
+template <class Body>
+inline void for_each_group16(const simd::Packed& p, const int32_t* __restrict j, int64_t n,
+                             int64_t K, int64_t i0, int64_t i1, Body&& body) {
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    for (int64_t i = i0; i < i1; i += simd::W) {
+      const int64_t m = std::min<int64_t>(simd::W, i1 - i);
+      __m512 r[simd::W];
+      simd::neighbour_cols(p.rows, jk + i, m, r);
+      body(k, i, i - i0, m, r);
+    }
+  }
+}
+
 // Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14).
 inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
                            int64_t i0, int64_t i1) {
@@ -225,36 +243,30 @@ void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j,
                        const float* __restrict hg, float* __restrict f, int64_t n, int64_t K,
                        int64_t i0, int64_t i1) {
   alignas(64) float acc[3][kBlock] = {};
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
   const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.f);
-  for (int64_t k = 0; k < Kb; ++k) {
-    const int32_t* jk = j + k * n;
+  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                         const __m512* r) {
     const float* hk = hg + k * n;
-    for (int64_t i = i0; i < i1; i += simd::W) {
-      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
-      __m512 r[simd::W];
-      simd::neighbour_cols(p.rows, jk + i, m, r);
-      __m512 dx[3], Xij[3], r2 = zero, pd = zero;
-      for (int a = 0; a < 3; ++a) {
-        dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));
-        Xij[a] = _mm512_sub_ps(r[12 + a], simd::col(p, 12 + a, i));
-        r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
-      }
-      for (int a = 0; a < 3; ++a) {
-        __m512 pred = zero;
-        for (int b = 0; b < 3; ++b)
-          pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
-                                 Xij[b], pred);
-        pd = _mm512_fmadd_ps(pred, dx[a], pd);
-      }
-      const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
-      const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
-      const __m512 s = _mm512_maskz_mul_ps(ok, h,
-                                           _mm512_sub_ps(_mm512_maskz_div_ps(ok, pd, r2), two));
-      for (int a = 0; a < 3; ++a)
-        _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(s, dx[a], _mm512_load_ps(acc[a] + l)));
+    __m512 dx[3], Xij[3], r2 = zero, pd = zero;
+    for (int a = 0; a < 3; ++a) {
+      dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));
+      Xij[a] = _mm512_sub_ps(r[12 + a], simd::col(p, 12 + a, i));
+      r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
     }
-  }
+    for (int a = 0; a < 3; ++a) {
+      __m512 pred = zero;
+      for (int b = 0; b < 3; ++b)
+        pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
+                               Xij[b], pred);
+      pd = _mm512_fmadd_ps(pred, dx[a], pd);
+    }
+    const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
+    const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
+    const __m512 s = _mm512_maskz_mul_ps(ok, h,
+                                         _mm512_sub_ps(_mm512_maskz_div_ps(ok, pd, r2), two));
+    for (int a = 0; a < 3; ++a)
+      _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(s, dx[a], _mm512_load_ps(acc[a] + l)));
+  });
   for (int64_t i = i0; i < i1; ++i)
     for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
 }
@@ -264,32 +276,25 @@ void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j
                               float* __restrict Pi, int64_t n, int64_t K, int64_t i0,
                               int64_t i1) {
   alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
   const __m512 zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f);
-  for (int64_t k = 0; k < Kb; ++k) {
-    const int32_t* jk = j + k * n;
-    const float* hk = hg + k * n;
-    for (int64_t i = i0; i < i1; i += simd::W) {
-      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
-      __m512 r[simd::W];
-      simd::neighbour_cols(p.rows, jk + i, m, r);
-      const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
-      __m512 Xij[3];
-      for (int b = 0; b < 3; ++b) Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
-      for (int a = 0; a < 3; ++a) {
-        __m512 pred = zero;
-        for (int b = 0; b < 3; ++b)
-          pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
-                                 Xij[b], pred);
-        const __m512 dxa = _mm512_sub_ps(r[a], simd::col(p, a, i));
-        const __m512 w = _mm512_mul_ps(h, _mm512_fmsub_ps(half, pred, dxa));
-        _mm512_store_ps(acc[a] + l, _mm512_add_ps(_mm512_load_ps(acc[a] + l), w));
-        for (int b = 0; b < 3; ++b)
-          _mm512_store_ps(accP[a * 3 + b] + l,
-                          _mm512_fmadd_ps(w, Xij[b], _mm512_load_ps(accP[a * 3 + b] + l)));
-      }
+  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                         const __m512* r) {
+    const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hg + k * n + i);
+    __m512 Xij[3];
+    for (int b = 0; b < 3; ++b) Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
+    for (int a = 0; a < 3; ++a) {
+      __m512 pred = zero;
+      for (int b = 0; b < 3; ++b)
+        pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
+                               Xij[b], pred);
+      const __m512 dxa = _mm512_sub_ps(r[a], simd::col(p, a, i));
+      const __m512 w = _mm512_mul_ps(h, _mm512_fmsub_ps(half, pred, dxa));
+      _mm512_store_ps(acc[a] + l, _mm512_add_ps(_mm512_load_ps(acc[a] + l), w));
+      for (int b = 0; b < 3; ++b)
+        _mm512_store_ps(accP[a * 3 + b] + l,
+                        _mm512_fmadd_ps(w, Xij[b], _mm512_load_ps(accP[a * 3 + b] + l)));
     }
-  }
+  });
   for (int64_t i = i0; i < i1; ++i) {
     for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
     for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
@@ -302,22 +307,16 @@ void force_block16(const simd::Packed& p, const float* __restrict P,
                    const float* __restrict gsum, const float* __restrict vol,
                    float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
   alignas(64) float acc[3][kBlock] = {};
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
-  for (int64_t k = 0; k < Kb; ++k) {
-    const int32_t* jk = j + k * n;
-    const float* ck = c + k * n * 3;
-    for (int64_t i = i0; i < i1; i += simd::W) {
-      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
-      __m512 r[simd::W], cc[3];
-      simd::neighbour_cols(p.rows, jk + i, m, r);
-      simd::deinterleave3(ck + i * 3, m, cc);
-      for (int a = 0; a < 3; ++a) {
-        __m512 sa = _mm512_load_ps(acc[a] + l);
-        for (int b = 0; b < 3; ++b) sa = _mm512_fmadd_ps(r[a * 3 + b], cc[b], sa);
-        _mm512_store_ps(acc[a] + l, sa);
-      }
+  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                         const __m512* r) {
+    __m512 cc[3];
+    simd::deinterleave3(c + (k * n + i) * 3, m, cc);
+    for (int a = 0; a < 3; ++a) {
+      __m512 sa = _mm512_load_ps(acc[a] + l);
+      for (int b = 0; b < 3; ++b) sa = _mm512_fmadd_ps(r[a * 3 + b], cc[b], sa);
+      _mm512_store_ps(acc[a] + l, sa);
     }
-  }
+  });
   for (int64_t i = i0; i < i1; ++i) {
     const float* Pi = P + i * 9;
     for (int a = 0; a < 3; ++a) {
@@ -345,33 +344,26 @@ void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j,
   alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
   const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
                eps2 = _mm512_set1_ps(0.01f * h * h);
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
-  for (int64_t k = 0; k < Kb; ++k) {
-    const int32_t* jk = j + k * n;
-    const float* wk = dwdr + k * n;
-    for (int64_t i = i0; i < i1; i += simd::W) {
-      const int64_t l = i - i0, m = std::min<int64_t>(simd::W, i1 - i);
-      __m512 r[simd::W];
-      simd::neighbour_cols(p.rows, jk + i, m, r);
-      __m512 xij[3], r2 = zero, vr = zero;
-      for (int a = 0; a < 3; ++a) {
-        xij[a] = _mm512_sub_ps(simd::col(p, a, i), r[a]);
-        r2 = _mm512_fmadd_ps(xij[a], xij[a], r2);
-        vr = _mm512_fmadd_ps(_mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]), xij[a], vr);
-      }
-      const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
-                           _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
-      const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
-      const __m512 w = _mm512_maskz_div_ps(
-          on, _mm512_mul_ps(r[6], _mm512_maskz_loadu_ps(simd::lanes(m), wk + i)),
-          _mm512_sqrt_ps(r2));
-      const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
-      for (int a = 0; a < 3; ++a) {
-        _mm512_store_ps(accA[a] + l, _mm512_fmadd_ps(wm, xij[a], _mm512_load_ps(accA[a] + l)));
-        _mm512_store_ps(accB[a] + l, _mm512_fmadd_ps(wmm, xij[a], _mm512_load_ps(accB[a] + l)));
-      }
+  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                         const __m512* r) {
+    __m512 xij[3], r2 = zero, vr = zero;
+    for (int a = 0; a < 3; ++a) {
+      xij[a] = _mm512_sub_ps(simd::col(p, a, i), r[a]);
+      r2 = _mm512_fmadd_ps(xij[a], xij[a], r2);
+      vr = _mm512_fmadd_ps(_mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]), xij[a], vr);
     }
-  }
+    const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
+                         _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
+    const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
+    const __m512 w = _mm512_maskz_div_ps(
+        on, _mm512_mul_ps(r[6], _mm512_maskz_loadu_ps(simd::lanes(m), dwdr + k * n + i)),
+        _mm512_sqrt_ps(r2));
+    const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
+    for (int a = 0; a < 3; ++a) {
+      _mm512_store_ps(accA[a] + l, _mm512_fmadd_ps(wm, xij[a], _mm512_load_ps(accA[a] + l)));
+      _mm512_store_ps(accB[a] + l, _mm512_fmadd_ps(wmm, xij[a], _mm512_load_ps(accB[a] + l)));
+    }
+  });
   for (int64_t i = i0; i < i1; ++i)
     for (int a = 0; a < 3; ++a) {
       A[i * 3 + a] = accA[a][i - i0];

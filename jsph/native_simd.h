@@ -10,8 +10,8 @@
 // (64 shuffles), and the particle's own values come from a packed column copy (one contiguous
 // load each). Measured on the paper's sphere during the 500 m/s impact (17,007 particles, two
 // threads, medians of 150 interleaved calls, benchmarks/pair_loops.py -> results/pair_loops.json,
-// packing included): internal force 2.17 -> 1.78 ms, hourglass 4.01 -> 1.61, energy-form
-// hourglass 4.09 -> 1.61, viscosity 2.37 -> 1.85 ms; the same results to the last bit except the
+// packing included): internal force 2.26 -> 1.89 ms, hourglass 4.71 -> 1.87, energy-form
+// hourglass 5.16 -> 1.88, viscosity 2.37 -> 1.98 ms; the same results to the last bit except the
 // force (order of additions, 2e-7 relative).
 //
 // Compiled only where the compiler targets AVX-512 (-march=native on such a CPU); elsewhere and
