@@ -54,7 +54,7 @@ def impact_state(spacing, warm):
     out = {k: np.ascontiguousarray(np.asarray(a, np.int32 if k == "j" else np.float32))
            for k, a in arrays.items()}
     out["shape"] = np.array(out["j"].shape[::-1], np.int64)       # (n, K)
-    return out, sim
+    return out
 
 
 def main(argv=None):
@@ -65,7 +65,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="pair_loops.json")
     a = ap.parse_args(argv)
-    arrays, sim = impact_state(a.spacing, a.warm)
+    arrays = impact_state(a.spacing, a.warm)
     cxx = native._compiler()
     with tempfile.TemporaryDirectory() as tmp:
         for k, v in arrays.items():
@@ -74,7 +74,10 @@ def main(argv=None):
         flags = [f for f in native.FLAGS if f not in ("-shared", "-fPIC")]
         cmd = [cxx, *flags, "-pthread", "-I", jax.ffi.include_dir(), str(HERE / "pair_loops.cc"),
                "-o", exe]
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
+        built = subprocess.run(cmd, capture_output=True, text=True)
+        if built.returncode != 0:
+            raise SystemExit(f"pair_loops: compiling the harness failed ({' '.join(cmd)}):\n"
+                             f"{built.stderr[-2000:]}")
         load0 = os.getloadavg()
         res = subprocess.run([exe, tmp, str(a.reps), str(a.threads)], check=True,
                              capture_output=True, text=True)

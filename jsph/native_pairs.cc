@@ -27,6 +27,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <optional>
 #include <vector>
 
 #include "native_common.h"
@@ -371,21 +372,26 @@ void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j,
     }
 }
 
-// Pack in parallel blocks, then run `body` over the blocks. Returns false if the buffer cannot
-// be allocated.
-template <class Pack, class Body>
-bool packed_blocks(ffi::ThreadPool& pool, int64_t n, bool with_cols, Pack&& pack, Body&& body) {
-  simd::Packed p;
-  if (!simd::packed(n, with_cols, p)) return false;
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(p, i0, i1); });
-  simd::zero_tail(p, n);
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(p, i0, i1); });
-  return true;
-}
-
-
-ffi::Error OutOfMemory() {
-  return ffi::Error(ffi::ErrorCode::kResourceExhausted, "jsph: no memory for the packed rows");
+// The packed loop where it applies (float32 in 3-D): pack(p, i0, i1) in parallel blocks, then
+// body(p, i0, i1) over the blocks, and the call's status; nothing where it does not apply (the
+// caller then runs the portable loop). pack and body take `const auto& p`, so their bodies are
+// compiled for float32 only.
+template <ffi::DataType DT, class Pack, class Body>
+std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, bool with_cols,
+                                      Pack&& pack, Body&& body) {
+  if constexpr (DT == ffi::F32) {
+    if (D == 3) {
+      simd::Packed p;
+      if (!simd::packed(n, with_cols, p))
+        return ffi::Error(ffi::ErrorCode::kResourceExhausted,
+                          "jsph: no memory for the packed rows");
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(p, i0, i1); });
+      simd::zero_tail(p, n);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(p, i0, i1); });
+      return ffi::Error::Success();
+    }
+  }
+  return std::nullopt;
 }
 #endif
 
@@ -430,19 +436,15 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
 #if defined(__AVX512F__)
-  if constexpr (DT == ffi::F32) {
-    if (D == 3) {
-      const bool ok = packed_blocks(
-          pool, n, false,
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+  if (auto e = packed_call<DT>(
+          pool, n, D, false,
+          [&](const auto& p, int64_t i0, int64_t i1) {
             for (int64_t i = i0; i < i1; ++i) simd::pack_row(p, i, pP + i * 9, 9);
           },
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+          [&](const auto& p, int64_t i0, int64_t i1) {
             force_block16(p, pP, pj, pc, ps, pv, pf, n, K, i0, i1);
-          });
-      return ok ? ffi::Error::Success() : OutOfMemory();
-    }
-  }
+          }))
+    return *e;
 #endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
@@ -463,19 +465,13 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
 #if defined(__AVX512F__)
-  if constexpr (DT == ffi::F32) {
-    if (D == 3) {
-      const bool ok = packed_blocks(
-          pool, n, true,
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, i0, i1);
-          },
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](const auto& p, int64_t i0, int64_t i1) { pack_hourglass(p, px, pF, pX, i0, i1); },
+          [&](const auto& p, int64_t i0, int64_t i1) {
             hourglass_block16(p, pj, ph, pf, n, K, i0, i1);
-          });
-      return ok ? ffi::Error::Success() : OutOfMemory();
-    }
-  }
+          }))
+    return *e;
 #endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
@@ -496,19 +492,13 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
   const int32_t* pj = j.typed_data();
   T *ps = s->typed_data(), *pP = Pi->typed_data();
 #if defined(__AVX512F__)
-  if constexpr (DT == ffi::F32) {
-    if (D == 3) {
-      const bool ok = packed_blocks(
-          pool, n, true,
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, i0, i1);
-          },
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](const auto& p, int64_t i0, int64_t i1) { pack_hourglass(p, px, pF, pX, i0, i1); },
+          [&](const auto& p, int64_t i0, int64_t i1) {
             hourglass_energy_block16(p, pj, ph, ps, pP, n, K, i0, i1);
-          });
-      return ok ? ffi::Error::Success() : OutOfMemory();
-    }
-  }
+          }))
+    return *e;
 #endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
@@ -531,19 +521,13 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
 #if defined(__AVX512F__)
-  if constexpr (DT == ffi::F32) {
-    if (D == 3) {
-      const bool ok = packed_blocks(
-          pool, n, true,
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
-            pack_viscosity(p, px, pv, pm, i0, i1);
-          },
-          [&](const simd::Packed& p, int64_t i0, int64_t i1) {
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](const auto& p, int64_t i0, int64_t i1) { pack_viscosity(p, px, pv, pm, i0, i1); },
+          [&](const auto& p, int64_t i0, int64_t i1) {
             viscosity_block16(p, pj, pw, T(h), pA, pB, n, K, i0, i1);
-          });
-      return ok ? ffi::Error::Success() : OutOfMemory();
-    }
-  }
+          }))
+    return *e;
 #endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
