@@ -20,6 +20,9 @@ Cases (name: velocity, G_C, scene keys):
     v100_hg0.1_5um, v100_energy0.1_5um, v100_hg0.1_3.5um, v100_energy0.1_3.5um
                            the two alpha = 0.1 forms at 100 m/s on coarser grids (the same
                            75 x 75 x 33.4 µm block): does their rebound gap close with the grid?
+    v100_hg0.1_1.25um, v100_energy0.1_1.25um
+                           the same on a finer grid (about 136,000 particles), stopped once the
+                           particle has left the substrate
 
     python benchmarks/hourglass.py                  # all cases, about 45 min on 2 cores
     python benchmarks/hourglass.py --cases v100_hg0.3
@@ -34,6 +37,7 @@ import numpy as np
 from _common import write
 
 ENERGY = 'numerics.hourglass_form="energy"'
+SEPARATE = ["run.stop_when_separated=true", "run.chunk=250"]
 CASES = {
     "v1000_energy0.1": (1000, 0.05, [ENERGY]),
     "v1000_energy0.3": (1000, 0.05, [ENERGY, "numerics.hourglass=0.3"]),
@@ -51,6 +55,10 @@ CASES = {
     "v100_energy0.1_5um": (100, 0.02, [ENERGY, "discretization.spacing=5e-6"]),
     "v100_hg0.1_3.5um": (100, 0.02, ["discretization.spacing=3.5e-6"]),
     "v100_energy0.1_3.5um": (100, 0.02, [ENERGY, "discretization.spacing=3.5e-6"]),
+    # and on a finer one (1.25 µm, about 8x the particles): stopped once the particle has left
+    # the substrate (run.stop_when_separated), which leaves its rebound velocity as it is
+    "v100_hg0.1_1.25um": (100, 0.02, ["discretization.spacing=1.25e-6", *SEPARATE]),
+    "v100_energy0.1_1.25um": (100, 0.02, [ENERGY, "discretization.spacing=1.25e-6", *SEPARATE]),
 }
 
 
@@ -86,6 +94,7 @@ def run_case(name):
             "rebound_velocity": s["rebound_velocity"], "sticks": s.get("sticks"),
             "max_plastic_strain": s["max_plastic_strain"], "max_temperature": s["max_temperature"],
             "rereferences": s.get("rereferences", 0), "reference_updates": updates,
+            "particles": s["particles"], "separated_at": s.get("separated_at"),
             "runtime_seconds": time.perf_counter() - t0}
 
 

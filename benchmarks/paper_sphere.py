@@ -20,10 +20,17 @@ percentage is the share of the impactor's nodes still in an active link at the e
 it exceeds 1 %. Sequential runs use the host driver, `--sweep` vmaps each G_c row over the
 velocities (one compile, `jsph.sweep`); both with the reference-configuration update (in the
 sweep each member re-references on its own).
+
+Sequential runs stop once the particle has flown off the substrate (`run.stop_when_separated`:
+no contact impulse and no link for a whole chunk of 250 steps, the gap grown over it and above a
+quarter spacing), recorded as `separated_at`: from then on the particle is a free body, so its
+rebound velocity and stuck fraction are those of the full 0.35 µs. `--full-length` runs every
+case to the end.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import time
 
@@ -45,7 +52,7 @@ QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e
 KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stuck_nodes_max",
         "rebound_velocity", "max_plastic_strain", "max_temperature", "max_von_mises",
         "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
-        "adhesion_energy_consumed")
+        "adhesion_energy_consumed", "separated_at", "simulated_time")
 
 
 def _row(s):
@@ -62,7 +69,53 @@ def run_one(sets):
     return r
 
 
-def table3(base, velocities, gcs, use_sweep, t_end, keep_states):
+def _pin(cores):
+    """Pool initializer: this worker runs on one core of its own (the parent hands them out), so
+    that its XLA thread pool and the native loops use that core alone."""
+    os.sched_setaffinity(0, {cores.get()})
+
+
+def _cell(task):
+    label, sets = task
+    t0 = time.perf_counter()
+    r = run_one(sets)
+    return {**label, **_row(r.summary), "runtime_seconds": time.perf_counter() - t0,
+            "core": sorted(os.sched_getaffinity(0))}
+
+
+def run_cells(tasks, jobs):
+    """Rows of _cell(task) in task order. jobs > 1: that many worker processes, each pinned to
+    one core and running whole cases one after another (on this 2-core machine two one-core runs
+    side by side do more per second than one run over two cores: its threads meet at hundreds of
+    barriers per step). Largest velocity first, so the long runs do not end up last."""
+    if jobs <= 1:
+        return [_report(_cell(t)) for t in tasks]
+    import multiprocessing as mp
+    ctx = mp.get_context("spawn")              # no fork after JAX has started threads
+    cores = ctx.Manager().Queue()
+    for c in sorted(os.sched_getaffinity(0))[:jobs]:
+        cores.put(c)
+    order = sorted(range(len(tasks)), key=lambda k: -tasks[k][0].get("velocity", 0))
+    rows = [None] * len(tasks)
+    with ctx.Pool(jobs, initializer=_pin, initargs=(cores,), maxtasksperchild=None) as pool:
+        for k, row in zip(order, pool.imap(_cell, [tasks[k] for k in order])):
+            rows[k] = _report(row)
+    return rows
+
+
+def _report(row):
+    if "sigma_c" in row:
+        print(f"sigma_c={row['sigma_c'] / 1e6:.0f} MPa absorbing={row['absorbing']}: rebound/impact "
+              f"{row['rebound_velocity'] / 20.0:.3f} error={row['error']}", flush=True)
+    else:
+        print(f"v={row['velocity']} G_c={row['G_c']}: stuck {100 * (row['stuck_fraction'] or 0):.1f}% "
+              f"sticks={row['sticks']} p_max={row['max_plastic_strain']} T_max={row['max_temperature']} "
+              f"balance={(row['energy'] or {}).get('balance_error')} error={row['error']} "
+              f"{row['runtime_seconds']:.0f} s", flush=True)
+    return row
+
+
+def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1):
     rows, states = [], {}
     if use_sweep:
         import jsph
@@ -73,33 +126,32 @@ def table3(base, velocities, gcs, use_sweep, t_end, keep_states):
             for run in res.runs:
                 rows.append({"velocity": run["impact.velocity"], "G_c": gc, **_row(run)})
         return rows, states
-    for v in velocities:
-        for gc in gcs:
-            t0 = time.perf_counter()
-            r = run_one(base + [f"impact.velocity={v}", f"adhesion.G_c={gc}", f"run.t_end={t_end}"])
-            row = {"velocity": v, "G_c": gc, **_row(r.summary), "runtime_seconds": time.perf_counter() - t0}
-            rows.append(row)
-            print(f"v={v} G_c={gc}: stuck {100 * (row['stuck_fraction'] or 0):.1f}% sticks={row['sticks']} "
-                  f"p_max={row['max_plastic_strain']} T_max={row['max_temperature']} "
-                  f"balance={(row['energy'] or {}).get('balance_error')} error={row['error']}", flush=True)
-            if v in keep_states and gc == 0.02:
-                states[v] = r
-    return rows, states
+    sets = lambda v, gc: base + [f"impact.velocity={v}", f"adhesion.G_c={gc}", f"run.t_end={t_end}"]
+    cells = [(v, gc) for v in velocities for gc in gcs]
+    kept = [(v, gc) for v, gc in cells if v in keep_states and gc == 0.02]
+    # the cases whose deformed shape is drawn run here, so that their final state is at hand
+    pooled = run_cells([({"velocity": v, "G_c": gc}, sets(v, gc)) for v, gc in cells
+                        if (v, gc) not in kept], jobs)
+    done = {(r["velocity"], r["G_c"]): r for r in pooled}
+    for v, gc in kept:
+        t0 = time.perf_counter()
+        r = run_one(sets(v, gc))
+        done[(v, gc)] = _report({"velocity": v, "G_c": gc, **_row(r.summary),
+                                 "runtime_seconds": time.perf_counter() - t0})
+        states[v] = r
+    return [done[c] for c in cells], states
 
 
-def fig8(base, sigmas, t_end):
-    rows = []
-    for absorbing in (False, True):
-        for sc in sigmas:
-            sets = base + ["impact.velocity=20", "material.A=148.4e9", "material.B=345.5e9",
-                           f"adhesion.sigma_c={sc}", f"run.t_end={t_end}",
-                           f"boundary.absorbing={'true' if absorbing else 'false'}",
-                           f'boundary.base="{"free" if absorbing else "fixed"}"']
-            r = run_one(sets)
-            rows.append({"sigma_c": sc, "absorbing": absorbing, **_row(r.summary),
-                         "rebound_over_impact": r.summary["rebound_velocity"] / 20.0})
-            print(f"sigma_c={sc / 1e6:.0f} MPa absorbing={absorbing}: rebound/impact "
-                  f"{rows[-1]['rebound_over_impact']:.3f} error={r.summary['error']}", flush=True)
+def fig8(base, sigmas, t_end, jobs=1):
+    tasks = [({"sigma_c": sc, "absorbing": absorbing},
+              base + ["impact.velocity=20", "material.A=148.4e9", "material.B=345.5e9",
+                      f"adhesion.sigma_c={sc}", f"run.t_end={t_end}",
+                      f"boundary.absorbing={'true' if absorbing else 'false'}",
+                      f'boundary.base="{"free" if absorbing else "fixed"}"'])
+             for absorbing in (False, True) for sc in sigmas]
+    rows = run_cells(tasks, jobs)
+    for row in rows:
+        row["rebound_over_impact"] = row["rebound_velocity"] / 20.0
     return rows
 
 
@@ -237,6 +289,10 @@ def main(argv=None):
     ap.add_argument("--replot", metavar="JSON", help="redraw Table 3 from a written JSON, no runs")
     ap.add_argument("--combine", metavar="JSON", nargs="+",
                     help="one Table 3 from several written JSONs (later files win), named by --tag")
+    ap.add_argument("--full-length", action="store_true",
+                    help="run every case to --t-end (default: stop once the particle has left the substrate)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes, one core each (2 on this machine: see run_cells)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="scene key for every run (repeatable), e.g. numerics.hourglass=0.3")
     a = ap.parse_args(argv)
@@ -245,7 +301,8 @@ def main(argv=None):
     if a.combine:
         return combine(a.combine, a.tag or "combined")
     only = set(a.only or ("table3", "fig8", "shapes"))
-    base = (QUICK if a.quick else []) + list(a.sets)
+    stop = [] if a.full_length or a.sweep else ["run.stop_when_separated=true", "run.chunk=250"]
+    base = (QUICK if a.quick else []) + stop + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
     t0 = time.perf_counter()
     rows3, states, rows8 = [], {}, []
@@ -253,16 +310,16 @@ def main(argv=None):
         vel = a.velocities if "table3" in only else [300, 600, 700]
         gcs = a.gc if "table3" in only else [0.02]
         rows3, states = table3(base, vel, gcs, a.sweep, a.t_end,
-                               keep_states=(300, 600, 700) if "shapes" in only else ())
+                               keep_states=(300, 600, 700) if "shapes" in only else (), jobs=a.jobs)
     t3 = time.perf_counter() - t0
     if "fig8" in only:
-        rows8 = fig8(base, a.sigma_c, a.fig8_t_end)
+        rows8 = fig8(base, a.sigma_c, a.fig8_t_end, a.jobs)
     wall = time.perf_counter() - t0
     agree = agreement(rows3) if "table3" in only and rows3 else None
     paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
     out = write(f"paper_sphere{suffix}.json", {
         "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
-        "sets": list(a.sets),
+        "sets": list(a.sets), "stop_when_separated": bool(stop), "jobs": a.jobs,
         "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
         "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
         "agreement_with_paper": agree, "figures": paths})

@@ -24,7 +24,7 @@ import numpy as np
 
 from .build import Simulation
 from .diagnostics import make_observe, total_energy
-from .model import ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, State
+from .model import ERR_CONTACT_SOLVE, ERR_DET_F, ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, State
 from .step import make_step, rollout
 
 
@@ -68,6 +68,30 @@ def make_advance(sim: Simulation, chunk: int, every: int = 1):
     return advance
 
 
+# Compiled chunks by (chunk, every, pytree structure and abstract values of the arguments). The
+# chunk is a function of the Model's static fields (in its pytree structure) and of the shapes of
+# its arguments only, so runs of one scene at other Params values (a Table 3 column, the CLI's
+# batch) and reference updates that keep the neighbour capacity share one executable instead of
+# compiling again (about 6 s on the paper's sphere). A few entries: each holds an executable.
+_COMPILED: dict = {}
+_COMPILED_MAX = 4
+
+
+def compiled_advance(sim: Simulation, chunk: int, every: int, params, state, n_end):
+    """The AOT-compiled `make_advance(sim, chunk, every)` for these arguments, from the cache when
+    an earlier run compiled the same program."""
+    args = (sim.model, params, state, n_end)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (chunk, every, tree, tuple(jax.typeof(a) for a in leaves))
+    hit = _COMPILED.pop(key, None)
+    if hit is None:
+        hit = jax.jit(make_advance(sim, chunk, every)).lower(*args).compile()
+    _COMPILED[key] = hit                      # most recently used last
+    while len(_COMPILED) > _COMPILED_MAX:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    return hit
+
+
 def simulate(sim: Simulation, params=None, n_steps: int | None = None, checkpoint=False):
     """Pure rollout from sim.init(params): returns (final state, per-step observations)."""
     params = sim.params if params is None else params
@@ -93,6 +117,13 @@ def describe_error(sim: Simulation, state: State) -> str:
     hint = ""
     if code & 1:
         hint = "; the run went unstable: lower run.cfl / run.dt or raise numerics.visc_alpha"
+    if (code & (ERR_DET_F | ERR_CONTACT_SOLVE) and sim.model.option("rereference", False)
+            and sim.model.option("hourglass_form", "ganzenmuller") == "ganzenmuller"):
+        # The failure mode of the paper's sphere at 900-1000 m/s (README, "Why 900-1000 m/s
+        # fails"): reference pairs collapse at the first-contact pole under the projected
+        # hourglass force; the conservative form keeps them apart and finishes those runs.
+        hint += ('; at large distortion (impacts of 900 m/s and more on the paper\'s grid) '
+                 'numerics.hourglass_form = "energy" keeps reference pairs apart')
     if sim.model.has("contact") and code & (4 | 8):     # ERR_CONTACT_OVERFLOW | ERR_LINK_OVERFLOW
         from . import contact
         hint += "; " + contact.describe_overflow(sim.model, state)
@@ -138,12 +169,11 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     every = every or sim.scene.get("run.record_every", 1)
     chunk = chunk or sim.scene.get("run.chunk", 500)
     chunk = max(every, (chunk // every) * every)
-    advance = jax.jit(make_advance(sim, chunk, every))
     t0 = time.perf_counter()
     # Compiled: the first force evaluation of a plastic model is slow op by op.
     state = jax.jit(sim.init)(params) if state is None else state
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
-    compiled = advance.lower(sim.model, params, state, n_end).compile()
+    compiled = compiled_advance(sim, chunk, every, params, state, n_end)
     compile_seconds = time.perf_counter() - t0
     obs0 = jax.device_get(make_observe(sim.model)(params, state))
     obs0["step"] = np.asarray(state.step)
@@ -157,6 +187,8 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     e0 = float(np.asarray(total_energy(records[0]))[0])      # the guard's reference energy
     energy_note = ""
     interrupted = False
+    separation_gap = _separation_gap(sim)
+    separated_at, touched = None, False
     t_run = time.perf_counter()
     start_step = int(state.step)
     with _graceful_sigint(handle_sigint) as stop:
@@ -184,6 +216,11 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
                     if diverged is not None:
                         state, energy_note = _flag_energy(state, guard, *diverged)
                         break
+                if separation_gap is not None:
+                    if touched and int(state.error) == 0 and _separated(rec, separation_gap):
+                        separated_at = float(state.t)
+                        break
+                    touched = touched or bool(np.any(rec["contacts"]) or np.any(rec["links"]))
                 if getattr(sim, "rereference", None) is not None and int(state.error) == ERR_DISTORTION:
                     # Reference-configuration update (issue 4, plasticity.rereference_simulation):
                     # the chunk froze at the step whose distortion passed the threshold; the host
@@ -195,7 +232,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
                     if on_model is not None:
                         on_model(sim)
                     if not _same_shapes(old_model, sim.model):
-                        compiled = advance.lower(sim.model, params, state, n_end).compile()
+                        compiled = compiled_advance(sim, chunk, every, params, state, n_end)
             else:
                 interrupted = stop is not None and stop.requested and int(state.step) < sim.n_steps
         except KeyboardInterrupt:
@@ -208,6 +245,8 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     summary = make_summary(sim, params, state, series, wall, compile_seconds,
                            int(state.step) - start_step)
     summary["interrupted"] = interrupted
+    if separation_gap is not None:
+        summary["separated_at"] = separated_at
     result = Result(sim, state, series, summary, interrupted)
     if int(state.error) != 0:
         msg = describe_error(sim, state) + energy_note
@@ -215,6 +254,29 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
         if throw:
             raise SimulationError(msg, result)
     return result
+
+
+def _separation_gap(sim: Simulation):
+    """The gap [m] above which run.stop_when_separated may stop, or None where it is off or the
+    scene has no contact between bodies."""
+    if not sim.scene.get("run.stop_when_separated", False) or not sim.model.has("contact"):
+        return None
+    return float(sim.scene.get("run.separation_gap", 0.25)) * sim.model.spacing
+
+
+def _separated(rec: dict, gap: float) -> bool:
+    """True when a chunk's records show bodies that have flown apart (the driver asks only after
+    they have touched): no contact impulse and no adhesion link at any recorded step, and the
+    smallest gap between listed pairs grown over the chunk and above `gap` (or no pair listed at
+    all: inf). From then on no force acts between the bodies, so the impactor's momentum (the
+    rebound velocity) is fixed and no link can form: stopping changes none of the outcomes. `gap`
+    keeps a margin against the spring-back of the crater and the particle's own vibration (tens
+    of nm at these speeds, against 0.25 of a 2.5 µm spacing by default)."""
+    g = np.asarray(rec["min_gap"])
+    if len(g) < 2:
+        return False
+    quiet = not np.any(np.asarray(rec["contacts"])) and not np.any(np.asarray(rec["links"]))
+    return bool(quiet and g[-1] > gap and (g[-1] > g[0] or np.isinf(g[-1])))
 
 
 # numerics.energy_guard default: a balance error of 100 % (accurate impacts close to ~1 %, a blown-up

@@ -175,3 +175,44 @@ def test_reference_update_with_an_isolated_particle_stops_and_names_it():
     assert int(new_state.err_index) == lone
     msg = driver.describe_error(new_sim, new_state)
     assert f"at particle {lone}" in msg and "separated from its body" in msg
+
+
+def test_stop_when_separated_keeps_the_outcome():
+    """run.stop_when_separated ends a bouncing impact once the particle has flown off. The claim
+    it rests on is checked on the full run: after the stop time no contact impulse or link
+    acts again and the impactor's momentum stays constant (a free body); the stopped run's
+    rebound velocity and stuck fraction are then those of the full run."""
+    full = coarse_run("impact.velocity=100", "run.t_end=3.5e-7", "run.chunk=100")
+    stop = coarse_run("impact.velocity=100", "run.t_end=3.5e-7", "run.chunk=100",
+                      "run.stop_when_separated=true")
+    s, f = stop.summary, full.summary
+    assert f.get("separated_at") is None and s["error"] is None
+    t_sep = s["separated_at"]
+    assert t_sep is not None and s["simulated_time"] == t_sep < 0.8 * f["simulated_time"]
+    t = np.asarray(full.series["t"])
+    after = t >= t_sep * (1 - 1e-9)
+    assert np.any(np.asarray(full.series["contacts"])[~after]), "the bodies touched before"
+    assert not np.any(np.asarray(full.series["contacts"])[after])
+    assert not np.any(np.asarray(full.series["links"])[after])
+    vz = np.asarray(full.series["com_velocity"])[after, full.sim.model.impactor, 2]
+    assert vz[0] > 0.0 and np.ptp(vz) < 1e-6 * abs(vz[0]), (vz.min(), vz.max())
+    assert s["rebound_velocity"] == pytest.approx(f["rebound_velocity"], rel=1e-6)
+    assert s["sticks"] == f["sticks"] and s["stuck_fraction"] == f["stuck_fraction"] == 0.0
+
+
+def test_compiled_chunk_is_shared_across_params_and_keyed_on_the_model():
+    """A second run of one scene at another velocity reuses the first run's compiled chunk (same
+    Model structure and argument shapes) and gives what a fresh compile gives; a static option
+    that changes the step (the hourglass form) compiles anew."""
+    driver._COMPILED.clear()
+    sets = ("run.t_end=2e-8", "run.chunk=50")
+    coarse_run("impact.velocity=100", *sets)
+    assert len(driver._COMPILED) == 1
+    shared = coarse_run("impact.velocity=500", *sets)
+    assert len(driver._COMPILED) == 1
+    driver._COMPILED.clear()
+    fresh = coarse_run("impact.velocity=500", *sets)
+    for k in ("rebound_velocity", "max_plastic_strain", "max_temperature"):
+        assert shared.summary[k] == fresh.summary[k], k
+    coarse_run("impact.velocity=500", *sets, 'numerics.hourglass_form="energy"')
+    assert len(driver._COMPILED) == 2
