@@ -83,13 +83,19 @@ def _cell(task):
             "core": sorted(os.sched_getaffinity(0))}
 
 
-def run_cells(tasks, jobs):
+def run_cells(tasks, jobs, on_row=None):
     """Rows of _cell(task) in task order. jobs > 1: that many worker processes, each pinned to
     one core and running whole cases one after another (on this 2-core machine two one-core runs
     side by side do more per second than one run over two cores: its threads meet at hundreds of
-    barriers per step). Largest velocity first, so the long runs do not end up last."""
+    barriers per step). Largest velocity first, so the long runs do not end up last.
+    on_row(rows done so far) after every case: a partial file survives a run cut short."""
+    on_row = on_row or (lambda rows: None)
     if jobs <= 1:
-        return [_report(_cell(t)) for t in tasks]
+        rows = []
+        for t in tasks:
+            rows.append(_report(_cell(t)))
+            on_row(rows)
+        return rows
     import multiprocessing as mp
     ctx = mp.get_context("spawn")              # no fork after JAX has started threads
     cores = ctx.Manager().Queue()
@@ -100,6 +106,7 @@ def run_cells(tasks, jobs):
     with ctx.Pool(jobs, initializer=_pin, initargs=(cores,), maxtasksperchild=None) as pool:
         for k, row in zip(order, pool.imap(_cell, [tasks[k] for k in order])):
             rows[k] = _report(row)
+            on_row([r for r in rows if r is not None])
     return rows
 
 
@@ -115,7 +122,7 @@ def _report(row):
     return row
 
 
-def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1):
+def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1, on_row=None):
     rows, states = [], {}
     if use_sweep:
         import jsph
@@ -131,7 +138,7 @@ def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1):
     kept = [(v, gc) for v, gc in cells if v in keep_states and gc == 0.02]
     # the cases whose deformed shape is drawn run here, so that their final state is at hand
     pooled = run_cells([({"velocity": v, "G_c": gc}, sets(v, gc)) for v, gc in cells
-                        if (v, gc) not in kept], jobs)
+                        if (v, gc) not in kept], jobs, on_row)
     done = {(r["velocity"], r["G_c"]): r for r in pooled}
     for v, gc in kept:
         t0 = time.perf_counter()
@@ -304,13 +311,15 @@ def main(argv=None):
     stop = [] if a.full_length or a.sweep else ["run.stop_when_separated=true", "run.chunk=250"]
     base = (QUICK if a.quick else []) + stop + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
+    partial = f"paper_sphere{suffix}_partial.json"     # rows so far, removed once the full file is out
     t0 = time.perf_counter()
     rows3, states, rows8 = [], {}, []
     if "table3" in only or "shapes" in only:
         vel = a.velocities if "table3" in only else [300, 600, 700]
         gcs = a.gc if "table3" in only else [0.02]
         rows3, states = table3(base, vel, gcs, a.sweep, a.t_end,
-                               keep_states=(300, 600, 700) if "shapes" in only else (), jobs=a.jobs)
+                               keep_states=(300, 600, 700) if "shapes" in only else (), jobs=a.jobs,
+                               on_row=lambda rows: write(partial, {"sets": list(a.sets), "table3_partial": rows}))
     t3 = time.perf_counter() - t0
     if "fig8" in only:
         rows8 = fig8(base, a.sigma_c, a.fig8_t_end, a.jobs)
@@ -323,6 +332,7 @@ def main(argv=None):
         "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
         "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
         "agreement_with_paper": agree, "figures": paths})
+    (RESULTS / partial).unlink(missing_ok=True)
     print(out, paths)
 
 
