@@ -21,7 +21,7 @@ Cases (name: velocity, G_C, scene keys):
                            the two alpha = 0.1 forms at 100 m/s on coarser grids (the same
                            75 x 75 x 33.4 µm block): does their rebound gap close with the grid?
     v100_hg0.1_1.25um, v100_energy0.1_1.25um
-                           the same on a finer grid (about 136,000 particles), stopped once the
+                           the same on a finer grid (141,243 particles), stopped once the
                            particle has left the substrate
 
     python benchmarks/hourglass.py                  # all cases, about 45 min on 2 cores

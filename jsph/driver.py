@@ -70,9 +70,9 @@ def make_advance(sim: Simulation, chunk: int, every: int = 1):
 
 # Compiled chunks by (chunk, every, pytree structure and abstract values of the arguments). The
 # chunk is a function of the Model's static fields (in its pytree structure) and of the shapes of
-# its arguments only, so runs of one scene at other Params values (a Table 3 column, the CLI's
-# batch) and reference updates that keep the neighbour capacity share one executable instead of
-# compiling again (about 6 s on the paper's sphere). A few entries: each holds an executable.
+# its arguments only, so runs of one scene at other Params values (a Table 3 column run case by
+# case) and reference updates that keep the neighbour capacity share one executable instead of
+# compiling again (6-8 s on the paper's sphere). A few entries: each holds an executable.
 _COMPILED: dict = {}
 _COMPILED_MAX = 4
 

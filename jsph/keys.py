@@ -151,7 +151,7 @@ KEYS: dict[str, Key] = {
     "run.force_dt": Key(bool, "", "accept a run.dt above the stability limit"),
     "run.chunk": Key(int, "steps", "steps per compiled chunk of the host driver", lo=1),
     "run.record_every": Key(int, "steps", "time-series sampling interval", lo=1),
-    "run.stop_when_separated": Key(bool, "", "contact scenes: stop before run.t_end once the bodies have flown apart (no contact impulse and no adhesion link in a whole chunk, the smallest gap grown over it and above run.separation_gap): the impactor is then a free body and its rebound velocity, stuck fraction and damage cannot change"),
+    "run.stop_when_separated": Key(bool, "", "contact scenes: stop before run.t_end once the bodies have flown apart (no contact impulse and no adhesion link in a whole chunk, the smallest gap grown over it and above run.separation_gap): the impactor is then a free body whose rebound velocity and stuck fraction cannot change"),
     "run.separation_gap": Key(float, "spacings", "smallest gap between the bodies (over the spacing) above which run.stop_when_separated may stop", **NONNEG),
 }
 
