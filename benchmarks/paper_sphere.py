@@ -75,12 +75,16 @@ def _pin(cores):
     os.sched_setaffinity(0, {cores.get()})
 
 
-def _cell(task):
-    label, sets = task
+def _run(label, sets):
+    """One case: (its row for the JSON, the driver's Result)."""
     t0 = time.perf_counter()
     r = run_one(sets)
     return {**label, **_row(r.summary), "runtime_seconds": time.perf_counter() - t0,
-            "core": sorted(os.sched_getaffinity(0))}
+            "core": sorted(os.sched_getaffinity(0))}, r
+
+
+def _cell(task):
+    return _run(*task)[0]          # what a worker sends back: the row, not the Result
 
 
 def run_cells(tasks, jobs, on_row=None):
@@ -141,11 +145,8 @@ def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1, on_row=
                         if (v, gc) not in kept], jobs, on_row)
     done = {(r["velocity"], r["G_c"]): r for r in pooled}
     for v, gc in kept:
-        t0 = time.perf_counter()
-        r = run_one(sets(v, gc))
-        done[(v, gc)] = _report({"velocity": v, "G_c": gc, **_row(r.summary),
-                                 "runtime_seconds": time.perf_counter() - t0})
-        states[v] = r
+        row, states[v] = _run({"velocity": v, "G_c": gc}, sets(v, gc))
+        done[(v, gc)] = _report(row)
     return [done[c] for c in cells], states
 
 

@@ -275,7 +275,7 @@ def _separated(rec: dict, gap: float) -> bool:
     g = np.asarray(rec["min_gap"])
     if len(g) < 2:
         return False
-    quiet = not np.any(np.asarray(rec["contacts"])) and not np.any(np.asarray(rec["links"]))
+    quiet = not np.any(rec["contacts"]) and not np.any(rec["links"])
     return bool(quiet and g[-1] > gap and (g[-1] > g[0] or np.isinf(g[-1])))
 
 
