@@ -38,6 +38,9 @@ class Simulation:
     # e.g. another impact velocity or E) would use; a sweep gives each member this dt. None: the
     # builder's dt does not depend on Params (run.dt fixed).
     time_step: Callable | None = None
+    # (model, params) -> State, the same as init but with the model as an argument (no arrays
+    # baked in as constants), so that `driver.compiled_init` compiles it once per structure.
+    init_model: Callable | None = None
 
     @property
     def dtype(self):
@@ -235,12 +238,9 @@ def build_impact(flat: dict) -> Simulation:
     dt, limit = impact_dt(flat, spacing)
     params = make_params({**param_defaults, **flat, "run.dt": dt}, dtype)
     n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
-    axis = np.eye(dim)[-1]
-    is_imp = jnp.asarray(ps.body == 0)
 
     def init(p) -> State:
-        v = jnp.where(is_imp[:, None], -p["impact.velocity"] * jnp.asarray(axis, dtype), 0.0)
-        return initial_state(model, p, v)
+        return impact_initial_state(model, p)
 
     info = {"dt_limit": limit, "c_L": c_l, "c_bar": c_bar, "bodies": {
         "impactor": int((ps.body == 0).sum()), "target": int((ps.body == 1).sum())},
@@ -249,7 +249,16 @@ def build_impact(flat: dict) -> Simulation:
     if rereference:
         from .plasticity import rereference_simulation as rr
     return Simulation(flat, model, params, n_steps, init, summarize_impact, info, rr,
-                      time_step=lambda f: impact_dt(f, spacing)[0])
+                      time_step=lambda f: impact_dt(f, spacing)[0], init_model=impact_initial_state)
+
+
+def impact_initial_state(model: Model, p) -> State:
+    """An impact scene at t = 0: the impactor (body 0) moving at impact.velocity along -z (the last
+    axis), everything else at rest. A function of the model rather than a closure over it, so the
+    driver compiles it once for all runs of the same structure (`driver.compiled_init`)."""
+    axis = jnp.zeros(model.dim, model.X.dtype).at[-1].set(1.0)
+    v = jnp.where((model.body == 0)[:, None], -p["impact.velocity"] * axis, 0.0)
+    return initial_state(model, p, v)
 
 
 JC_KEYS = ("A", "B", "N", "C", "pdot0", "M", "T0", "T_melt", "cp", "taylor_quinney")

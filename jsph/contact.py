@@ -278,8 +278,9 @@ def initial_substate(model: Model, params) -> dict:
     xs = model.X[surf]
     cand, need_rows, need_cells = build_candidates(model, xs)
     link_j = np.full((nr, kl), ns, np.int32)
-    links0 = np.asarray(model.extra.get("contact_links0", np.zeros((0, 2), np.int32)))
-    if len(links0):
+    links0 = model.extra.get("contact_links0", np.zeros((0, 2), np.int32))
+    if links0.shape[0]:     # host data (point-mass scenes, whose init closes over the model)
+        links0 = np.asarray(links0)
         pos = {int(p): k for k, p in enumerate(np.asarray(surf))}
         fill = np.zeros(nr, int)
         for a, b in links0:

@@ -74,22 +74,39 @@ def make_advance(sim: Simulation, chunk: int, every: int = 1):
 # case) and reference updates that keep the neighbour capacity share one executable instead of
 # compiling again (6-8 s on the paper's sphere). A few entries: each holds an executable.
 _COMPILED: dict = {}
-_COMPILED_MAX = 4
+_COMPILED_MAX = 8
+
+
+def _cached(key, args, make):
+    """The AOT-compiled make() for these arguments, keyed on key plus their tree structure and
+    abstract values; at most _COMPILED_MAX programs are kept, least recently used dropped first."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (*key, tree, tuple(jax.typeof(a) for a in leaves))
+    hit = _COMPILED.pop(key, None)
+    if hit is None:
+        hit = jax.jit(make()).lower(*args).compile()
+    _COMPILED[key] = hit                      # most recently used last
+    while len(_COMPILED) > _COMPILED_MAX:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    return hit
 
 
 def compiled_advance(sim: Simulation, chunk: int, every: int, params, state, n_end):
     """The AOT-compiled `make_advance(sim, chunk, every)` for these arguments, from the cache when
     an earlier run compiled the same program."""
-    args = (sim.model, params, state, n_end)
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    key = (chunk, every, tree, tuple(jax.typeof(a) for a in leaves))
-    hit = _COMPILED.pop(key, None)
-    if hit is None:
-        hit = jax.jit(make_advance(sim, chunk, every)).lower(*args).compile()
-    _COMPILED[key] = hit                      # most recently used last
-    while len(_COMPILED) > _COMPILED_MAX:
-        _COMPILED.pop(next(iter(_COMPILED)))
-    return hit
+    return _cached(("advance", chunk, every), (sim.model, params, state, n_end),
+                   lambda: make_advance(sim, chunk, every))
+
+
+def compiled_init(sim: Simulation, params) -> State:
+    """sim.init(params), compiled (the first force evaluation of a plastic model is slow op by
+    op). With the scene's `init_model` (the model an argument) the program is compiled once for
+    all runs of the same structure, as `compiled_advance` is: 2.2 s of each later run of the
+    paper's sphere."""
+    if sim.init_model is None:
+        return jax.jit(sim.init)(params)
+    return _cached(("init", sim.init_model), (sim.model, params), lambda: sim.init_model)(
+        sim.model, params)
 
 
 def simulate(sim: Simulation, params=None, n_steps: int | None = None, checkpoint=False):
@@ -170,8 +187,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     chunk = chunk or sim.scene.get("run.chunk", 500)
     chunk = max(every, (chunk // every) * every)
     t0 = time.perf_counter()
-    # Compiled: the first force evaluation of a plastic model is slow op by op.
-    state = jax.jit(sim.init)(params) if state is None else state
+    state = compiled_init(sim, params) if state is None else state
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
     compiled = compiled_advance(sim, chunk, every, params, state, n_end)
     compile_seconds = time.perf_counter() - t0

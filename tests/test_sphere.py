@@ -201,18 +201,24 @@ def test_stop_when_separated_keeps_the_outcome():
 
 
 def test_compiled_chunk_is_shared_across_params_and_keyed_on_the_model():
-    """A second run of one scene at another velocity reuses the first run's compiled chunk (same
-    Model structure and argument shapes) and gives what a fresh compile gives; a static option
-    that changes the step (the hourglass form) compiles anew."""
+    """A second run of one scene at another velocity reuses the first run's compiled chunk and
+    initial state (same Model structure and argument shapes) and gives what a fresh compile
+    gives; a static option that changes the step (the hourglass form) compiles both anew. The
+    shared initial state is the scene's own sim.init."""
+    kinds = lambda: sorted(k[0] for k in driver._COMPILED)
     driver._COMPILED.clear()
     sets = ("run.t_end=2e-8", "run.chunk=50")
     coarse_run("impact.velocity=100", *sets)
-    assert len(driver._COMPILED) == 1
+    assert kinds() == ["advance", "init"]
     shared = coarse_run("impact.velocity=500", *sets)
-    assert len(driver._COMPILED) == 1
+    assert kinds() == ["advance", "init"]
+    sim = jsph.build(jsph.load_scene("sphere", COARSE + ["impact.velocity=300", *sets]))
+    for a, b in zip(jax.tree_util.tree_leaves(driver.compiled_init(sim, sim.params)),
+                    jax.tree_util.tree_leaves(jax.jit(sim.init)(sim.params))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     driver._COMPILED.clear()
     fresh = coarse_run("impact.velocity=500", *sets)
     for k in ("rebound_velocity", "max_plastic_strain", "max_temperature"):
         assert shared.summary[k] == fresh.summary[k], k
     coarse_run("impact.velocity=500", *sets, 'numerics.hourglass_form="energy"')
-    assert len(driver._COMPILED) == 2
+    assert kinds() == ["advance", "advance", "init", "init"]
