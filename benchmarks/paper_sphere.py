@@ -22,10 +22,10 @@ velocities (one compile, `jsph.sweep`); both with the reference-configuration up
 sweep each member re-references on its own).
 
 Sequential runs stop once the particle has flown off the substrate (`run.stop_when_separated`:
-no contact impulse and no link for a whole chunk of 250 steps, the gap grown over it and above a
-quarter spacing), recorded as `separated_at`: from then on the particle is a free body, so its
-rebound velocity and stuck fraction are those of the full 0.35 µs. `--full-length` runs every
-case to the end.
+no contact impulse and no link for a whole chunk of 250 steps at CFL 0.2, the same simulated time
+at another --cfl, the gap grown over it and above a quarter spacing), recorded as `separated_at`:
+from then on the particle is a free body, so its rebound velocity and stuck fraction are those of
+the full 0.35 µs. `--full-length` runs every case to the end.
 """
 from __future__ import annotations
 
@@ -53,6 +53,16 @@ KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stu
         "rebound_velocity", "max_plastic_strain", "max_temperature", "max_von_mises",
         "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
         "adhesion_energy_consumed", "separated_at", "simulated_time")
+
+
+DEFAULT_CFL = 0.2      # run.cfl of the sphere scene
+
+
+def chunk_for(cfl: float) -> int:
+    """Steps per chunk of the early stop: 250 at CFL 0.2 (about 19 ns at the paper's grid), the
+    same simulated time at another factor, so that the separation criterion's window does not
+    shrink or grow with the step."""
+    return max(50, round(250 * DEFAULT_CFL / cfl))
 
 
 def _row(s):
@@ -303,14 +313,20 @@ def main(argv=None):
                     help="worker processes, one core each (2 on this machine: see run_cells)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="scene key for every run (repeatable), e.g. numerics.hourglass=0.3")
+    ap.add_argument("--cfl", type=float, default=None,
+                    help="run.cfl of every run (scene default 0.2; benchmarks/time_step.py "
+                         "measures what a larger factor changes); the early-stop chunk keeps its "
+                         "simulated time")
     a = ap.parse_args(argv)
     if a.replot:
         return replot(a.replot)
     if a.combine:
         return combine(a.combine, a.tag or "combined")
     only = set(a.only or ("table3", "fig8", "shapes"))
-    stop = [] if a.full_length or a.sweep else ["run.stop_when_separated=true", "run.chunk=250"]
-    base = (QUICK if a.quick else []) + stop + list(a.sets)
+    cfl = [] if a.cfl is None else [f"run.cfl={a.cfl}"]
+    stop = ([] if a.full_length or a.sweep else
+            ["run.stop_when_separated=true", f"run.chunk={chunk_for(a.cfl or DEFAULT_CFL)}"])
+    base = (QUICK if a.quick else []) + stop + cfl + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
     partial = f"paper_sphere{suffix}_partial.json"     # rows so far, removed once the full file is out
     t0 = time.perf_counter()
@@ -329,7 +345,7 @@ def main(argv=None):
     paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
     out = write(f"paper_sphere{suffix}.json", {
         "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
-        "sets": list(a.sets), "stop_when_separated": bool(stop), "jobs": a.jobs,
+        "sets": list(a.sets), "cfl": a.cfl or DEFAULT_CFL, "stop_when_separated": bool(stop), "jobs": a.jobs,
         "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
         "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
         "agreement_with_paper": agree, "figures": paths})
