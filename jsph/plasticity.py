@@ -367,7 +367,8 @@ def rereference(model: Model, state: State):
     X <- x, V <- V det F (current volumes; masses stay rho * extra['volume0']), neighbour lists,
     kernel gradients and the correction L rebuilt within the same support 2h (same capacity when it
     fits, else the smallest that does: the caller recompiles), F <- I, P <- sigma (F = I, J = 1
-    relative to the new reference); sigma, p, T, e_int, w_p carry over. Clears ERR_DISTORTION.
+    relative to the new reference), the energy-form hourglass stress Q <- Q F^T / J; sigma, p, T,
+    e_int, w_p carry over. Clears ERR_DISTORTION.
     Raises model.SingularReference (a ValueError naming the particle) if a rebuilt neighbourhood
     is degenerate. With the option kernels = 'native' the data is rebuilt by the C++ loop
     (`native.reference_data`), else by numpy."""
@@ -389,6 +390,10 @@ def rereference(model: Model, state: State):
     d = model.dim
     eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (model.n, d, d))
     new_sub = dict(sub, F=eye, P=sub["sigma"][:, :d, :d])
+    if "hg_Q" in sub:       # energy-form hourglass stress (step._hourglass_energy_parts): as P,
+        F = jnp.asarray(sub["F"])      # Q F^T / J, so its stress power holds with the new operators
+        new_sub["hg_Q"] = (jnp.einsum("nab,ncb->nac", sub["hg_Q"], F)
+                           / jnp.asarray(detF, dtype)[:, None, None]).astype(dtype)
     terms = dict(state.terms, sph=new_sub)
     err = int(state.error) & ~ERR_DISTORTION
     new_state = state.replace(terms=terms, error=jnp.asarray(err, jnp.int32),

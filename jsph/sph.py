@@ -239,7 +239,9 @@ def hourglass_force(model: Model, x, F, E, alpha):
     return -(0.5 * alpha * E) * f
 
 
-def _hourglass_energy_terms(model: Model, x, F):
+def hourglass_energy_sums(model: Model, x, F):
+    """(s (n, d), Pi (n, d, d)) of `hourglass_energy_force`: s_i = sum_j hg_ij delta_ij and
+    Pi_i = sum_j hg_ij delta_ij (x) X_ij (the step applies them as a pair force and a stress)."""
     pr = model.pairs
     n, d = x.shape
     shapes = lambda x, F, j, X, hg: (_like(x), jax.ShapeDtypeStruct((n, d, d), x.dtype))
@@ -263,9 +265,10 @@ def hourglass_energy_force(model: Model, x, F, E, alpha):
     part is not central; and conservative: the hourglass term can store and return energy but not create it (up to the
     integrator's O(dt^2) error), which the projected force of `hourglass_force` (not the gradient
     of anything) can. tests/test_sph.py checks this force against jax.grad of `hourglass_energy`
-    and the O(dt^2) energy error of a free block. Cost: one more internal-force pass and a
-    (d + d^2)-wide pair accumulation per step."""
-    s, Pi = _hourglass_energy_terms(model, x, F)
+    and the O(dt^2) energy error of a free block. Cost: a (d + d^2)-wide pair accumulation per
+    step, plus one internal-force pass here; the step instead adds the stress part to the
+    material's stress before its own pass (`step.sph_internal`), so it pays no second pass."""
+    s, Pi = hourglass_energy_sums(model, x, F)
     vol = model.volume.astype(x.dtype)
     return -(alpha * E) * s + internal_force(model, (0.5 * alpha * E) * Pi / vol[:, None, None])
 

@@ -75,8 +75,17 @@ def _constrain(model: Model, v):
 # ---------------------------------------------------------------------------------------------
 # Force terms: term(model, params, state, v_half, m) -> (force (n, d), state)
 # ---------------------------------------------------------------------------------------------
+def _energy_hourglass(model: Model) -> bool:
+    return model.has("hourglass") and model.option("hourglass_form") == "energy"
+
+
 def sph_internal(model: Model, params, state: State, v_half, m):
-    """Internal forces of the SPH bodies from the constitutive law chosen by option 'material'."""
+    """Internal forces of the SPH bodies from the constitutive law chosen by option 'material'.
+
+    With the energy-form hourglass control its stress part rides on this term's force pass: the
+    internal force is linear in the stress, so f(P) + f(Q) = f(P + Q) is one pass over the pair
+    arrays instead of two (the step is memory-bound: 3.1 of 24.6 ms per step on the paper's
+    sphere, README "Table 3 at run.cfl = 0.4"). See `_hourglass_energy_parts` for its work."""
     F = sph.deformation_gradient(model, state.x)
     sub = dict(state.terms["sph"])
     if model.option("material", "elastic") == "elastic":
@@ -89,6 +98,9 @@ def sph_internal(model: Model, params, state: State, v_half, m):
         P, sub, flags = plasticity.stress_update(model, params, sub, F, v_half)
         for bit, bad in flags.items():          # non-finite stress, distortion (re-reference)
             state = flag_error(state, bit, bad)
+    if _energy_hourglass(model):
+        sub.update(_hourglass_energy_parts(model, params, state, F))
+        P = P + sub["hg_Q"]
     sub["F"] = F
     state = state.replace(terms={**state.terms, "sph": sub})
     detF = jnp.linalg.det(F)
@@ -96,17 +108,46 @@ def sph_internal(model: Model, params, state: State, v_half, m):
     return sph.internal_force(model, P), state
 
 
+def _hourglass_energy_parts(model: Model, params, state: State, F) -> dict:
+    """The energy-form hourglass force (`sph.hourglass_energy_force`) split into its pair part
+    hg_pair = -alpha E s (n, d), the force of the 'hourglass' term, and its stress part
+    hg_Q = alpha E / 2 Pi / V (n, d, d), whose nodal forces f(hg_Q) `sph_internal` adds to its own.
+
+    The work of the stress part is booked from the stress power instead of from f(hg_Q), which is
+    never formed: for the TLSPH operators sum_i u_i . f_i(Q) = -sum_i V_i Q_i : G_i(u) exactly,
+    G(u) the corrected gradient of the field u (checked in tests/test_sph.py), and with
+    x^{n+1} = x^n + dt v^{n+1/2} and F linear in x, G(v^{n+1/2}) = (F^{n+1} - F^n) / dt. Booking
+    f(Q) with the mid-step velocity, dt/2 (f(Q^n) + f(Q^{n+1})) . v^{n+1/2}, gives
+
+        hg_stress_work = -1/2 sum_i V_i (Q_i^n + Q_i^{n+1}) : (F_i^{n+1} - F_i^n)
+
+    per step. It differs from the second-order recursion of the other terms (module docstring)
+    by dt^2/8 (f^{n+1}.a^{n+1} - f^n.a^n) per step, which telescopes: the booked totals differ by
+    a bounded O(dt^2) term, not a growing one. A reference update maps hg_Q as it maps P
+    (Q F^T / J, `plasticity.rereference`), so the power of the next step uses the new operators."""
+    s, Pi = sph.hourglass_energy_sums(model, state.x, F)
+    aE = params["material.E"] * params["numerics.hourglass"]
+    vol = model.volume.astype(F.dtype)[:, None, None]
+    Q = (0.5 * aE) * Pi / vol
+    old = state.terms["sph"]
+    work = -0.5 * jnp.sum(vol * (old["hg_Q"] + Q) * (F - old["F"]))
+    return {"hg_Q": Q, "hg_pair": -aE * s, "hg_stress_work": work}
+
+
 def hourglass(model: Model, params, state: State, v_half, m):
     """Hourglass control, in the form the option 'hourglass_form' names: Ganzenmüller's projected
-    pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`).
-    Either way its work is booked as a non-conservative term's. For the energy form the exact
-    work is minus the hourglass energy stored at the time (a reference update resets delta to zero
-    and so releases that part as dissipation): on the paper's sphere at 100 m/s the booked work is
-    -3.529e-9 J against a stored 3.530e-9 J (tests/test_sph.py checks the O(dt^2) agreement)."""
+    pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`,
+    computed in `sph_internal`, which applies its stress part; this term's force is the pair
+    part). Either way its work is booked as a non-conservative term's. For the energy form the
+    exact work is minus the hourglass energy stored at the time (a reference update resets delta
+    to zero and so releases that part as dissipation): on the paper's sphere at 100 m/s the booked
+    work is -3.529e-9 J against a stored 3.530e-9 J (tests/test_sph.py checks the O(dt^2)
+    agreement)."""
+    if _energy_hourglass(model):
+        return state.terms["sph"]["hg_pair"], state
     F = state.terms["sph"]["F"]
-    force = (sph.hourglass_energy_force if model.option("hourglass_form") == "energy"
-             else sph.hourglass_force)
-    return force(model, state.x, F, params["material.E"], params["numerics.hourglass"]), state
+    return sph.hourglass_force(model, state.x, F, params["material.E"],
+                               params["numerics.hourglass"]), state
 
 
 def viscosity(model: Model, params, state: State, v_half, m):
@@ -173,6 +214,8 @@ def make_step(model: Model):
                     work[name] = (work[name] + 0.5 * dt * jnp.sum(booked[name] * v_back)
                                   + 0.25 * dt * jnp.sum(f * (v_half + v)))
                     booked[name] = f
+            if _energy_hourglass(model):            # its stress part (_hourglass_energy_parts)
+                work["hourglass"] = work["hourglass"] + state.terms["sph"]["hg_stress_work"]
             state = state.replace(v=v, a=a, t=state.t + dt, step=state.step + 1, work=work,
                                   terms={**state.terms, "booked_force": booked})
             bad = ~(jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1))
@@ -190,6 +233,10 @@ def initial_state(model: Model, params, velocity) -> State:
     terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype),
                      "F": jnp.broadcast_to(jnp.eye(model.dim, dtype=dtype),
                                            (model.n, model.dim, model.dim))}}
+    if _energy_hourglass(model):
+        terms["sph"].update(hg_Q=jnp.zeros((model.n, model.dim, model.dim), dtype),
+                            hg_pair=jnp.zeros((model.n, model.dim), dtype),
+                            hg_stress_work=jnp.zeros((), dtype))
     if not model.has("sph"):
         terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype)}}
     elif model.option("material", "elastic") != "elastic":

@@ -248,3 +248,38 @@ def test_pair_loops_match_direct_formulas(dim):
     for g, r in zip(got, ref):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=0,
                                    atol=1e-10 * float(jnp.max(jnp.abs(r))))
+
+
+def test_stress_power_identity_of_the_force_operator():
+    """sum_i u_i . f_i(Q) = -sum_i V_i Q_i : G_i(u) for any stress field Q and velocity field u
+    (f = sph.internal_force, G = sph.deformation_gradient applied to u), float64 on a block with
+    partial neighbourhoods at its faces: the identity the step uses to book the work
+    of the energy-form hourglass stress without forming its force (step._hourglass_energy_parts)."""
+    ps, model = _block(3, terms=("sph", "hourglass"), size=(6e-3, 5e-3, 4e-3))
+    rng = np.random.default_rng(11)
+    Q = jnp.asarray(rng.normal(size=(ps.n, 3, 3)))
+    u = jnp.asarray(rng.normal(size=ps.x.shape))
+    lhs = float(jnp.sum(u * sph.internal_force(model, Q)))
+    rhs = -float(jnp.sum(model.volume[:, None, None] * Q * sph.deformation_gradient(model, u)))
+    scale = float(jnp.sum(jnp.abs(u * sph.internal_force(model, Q))))
+    assert abs(lhs - rhs) < 1e-12 * scale, (lhs, rhs)
+
+
+def test_energy_hourglass_step_applies_the_whole_force():
+    """The step applies the energy-form hourglass stress through the internal-force pass
+    (f(P + Q)) and its pair part as the hourglass term: after 50 steps of a free block the
+    acceleration equals (f(P) + sph.hourglass_energy_force) / m evaluated directly at the
+    state's positions, float64."""
+    model, v0, k0, runs = _energy_form_block(3, 50)
+    params, n = runs[0]
+    end = jax.jit(lambda pr, st: rollout(make_step(model), pr, st, n)[0])(
+        params, initial_state(model, params, v0))
+    F = sph.deformation_gradient(model, end.x)
+    lam, mu = elastic.lame(70e9, 0.3)
+    P, _ = elastic.svk_stress(F, lam, mu)
+    f = sph.internal_force(model, P) + sph.hourglass_energy_force(model, end.x, F, 70e9, 1.0)
+    a = f / (2700.0 * model.volume)[:, None]
+    hg = sph.hourglass_energy_force(model, end.x, F, 70e9, 1.0)
+    assert float(jnp.max(jnp.abs(hg))) > 1e-3 * float(jnp.max(jnp.abs(f)))   # the term is felt
+    np.testing.assert_allclose(np.asarray(end.a), np.asarray(a), rtol=0,
+                               atol=1e-9 * float(jnp.max(jnp.abs(a))))
