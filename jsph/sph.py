@@ -239,14 +239,18 @@ def hourglass_force(model: Model, x, F, E, alpha):
     return -(0.5 * alpha * E) * f
 
 
-def hourglass_energy_sums(model: Model, x, F):
-    """(s (n, d), Pi (n, d, d)) of `hourglass_energy_force`: s_i = sum_j hg_ij delta_ij and
-    Pi_i = sum_j hg_ij delta_ij (x) X_ij (the step applies them as a pair force and a stress)."""
+def hourglass_energy_split(model: Model, x, F, E, alpha):
+    """The two parts of `hourglass_energy_force`: (pair force -alpha E s (n, d), hourglass stress
+    Q = alpha E / 2 Pi / V (n, d, d)), with s_i = sum_j hg_ij delta_ij and
+    Pi_i = sum_j hg_ij delta_ij (x) X_ij; the force is the pair force plus internal_force(Q). The
+    step applies Q through the material's own internal-force pass (`step.sph_internal`)."""
     pr = model.pairs
     n, d = x.shape
     shapes = lambda x, F, j, X, hg: (_like(x), jax.ShapeDtypeStruct((n, d, d), x.dtype))
     sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums, shapes)
-    return sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
+    s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
+    vol = model.volume.astype(x.dtype)
+    return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
 
 
 def hourglass_energy_force(model: Model, x, F, E, alpha):
@@ -268,9 +272,8 @@ def hourglass_energy_force(model: Model, x, F, E, alpha):
     and the O(dt^2) energy error of a free block. Cost: a (d + d^2)-wide pair accumulation per
     step, plus one internal-force pass here; the step instead adds the stress part to the
     material's stress before its own pass (`step.sph_internal`), so it pays no second pass."""
-    s, Pi = hourglass_energy_sums(model, x, F)
-    vol = model.volume.astype(x.dtype)
-    return -(alpha * E) * s + internal_force(model, (0.5 * alpha * E) * Pi / vol[:, None, None])
+    pair, Q = hourglass_energy_split(model, x, F, E, alpha)
+    return pair + internal_force(model, Q)
 
 
 def hourglass_energy(model: Model, x, E, alpha):

@@ -125,13 +125,12 @@ def _hourglass_energy_parts(model: Model, params, state: State, F) -> dict:
     by dt^2/8 (f^{n+1}.a^{n+1} - f^n.a^n) per step, which telescopes: the booked totals differ by
     a bounded O(dt^2) term, not a growing one. A reference update maps hg_Q as it maps P
     (Q F^T / J, `plasticity.rereference`), so the power of the next step uses the new operators."""
-    s, Pi = sph.hourglass_energy_sums(model, state.x, F)
-    aE = params["material.E"] * params["numerics.hourglass"]
+    pair, Q = sph.hourglass_energy_split(model, state.x, F, params["material.E"],
+                                         params["numerics.hourglass"])
     vol = model.volume.astype(F.dtype)[:, None, None]
-    Q = (0.5 * aE) * Pi / vol
     old = state.terms["sph"]
     work = -0.5 * jnp.sum(vol * (old["hg_Q"] + Q) * (F - old["F"]))
-    return {"hg_Q": Q, "hg_pair": -aE * s, "hg_stress_work": work}
+    return {"hg_Q": Q, "hg_pair": pair, "hg_stress_work": work}
 
 
 def hourglass(model: Model, params, state: State, v_half, m):
