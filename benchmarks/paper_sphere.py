@@ -55,14 +55,17 @@ KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stu
         "adhesion_energy_consumed", "separated_at", "simulated_time")
 
 
-DEFAULT_CFL = 0.2      # run.cfl of the sphere scene
+def scene_value(key):
+    """The sphere scene's own value of `key` (jsph/scenes/sphere.toml)."""
+    import jsph
+    return jsph.load_scene("sphere", [])[key]
 
 
-def chunk_for(cfl: float) -> int:
+def chunk_for(cfl: float | None) -> int:
     """Steps per chunk of the early stop: 250 at CFL 0.2 (about 19 ns at the paper's grid), the
-    same simulated time at another factor, so that the separation criterion's window does not
-    shrink or grow with the step."""
-    return max(50, round(250 * DEFAULT_CFL / cfl))
+    same simulated time at another factor (None: the scene's), so that the separation criterion's
+    window does not shrink or grow with the step."""
+    return max(50, round(250 * 0.2 / (cfl or scene_value("run.cfl"))))
 
 
 def _row(s):
@@ -325,7 +328,7 @@ def main(argv=None):
     only = set(a.only or ("table3", "fig8", "shapes"))
     cfl = [] if a.cfl is None else [f"run.cfl={a.cfl}"]
     stop = ([] if a.full_length or a.sweep else
-            ["run.stop_when_separated=true", f"run.chunk={chunk_for(a.cfl or DEFAULT_CFL)}"])
+            ["run.stop_when_separated=true", f"run.chunk={chunk_for(a.cfl)}"])
     base = (QUICK if a.quick else []) + stop + cfl + list(a.sets)
     suffix = ("_quick" if a.quick else "") + (f"_{a.tag}" if a.tag else "")
     partial = f"paper_sphere{suffix}_partial.json"     # rows so far, removed once the full file is out
@@ -345,7 +348,7 @@ def main(argv=None):
     paths = plots(rows3 if "table3" in only else [], list(a.velocities), list(a.gc), rows8, states, suffix)
     out = write(f"paper_sphere{suffix}.json", {
         "resolution": "quick (5 µm, 40x40x20 µm block)" if a.quick else "paper (2.5 µm)",
-        "sets": list(a.sets), "cfl": a.cfl or DEFAULT_CFL, "stop_when_separated": bool(stop), "jobs": a.jobs,
+        "sets": list(a.sets), "cfl": a.cfl or scene_value("run.cfl"), "stop_when_separated": bool(stop), "jobs": a.jobs,
         "table3": rows3, "table3_seconds": t3, "fig8": rows8, "wall_seconds": wall,
         "paper_table3": {"velocities": VELOCITIES, "G_c": GC, "percent": PAPER_TABLE3.tolist()},
         "agreement_with_paper": agree, "figures": paths})

@@ -31,19 +31,16 @@ import argparse
 import time
 
 from _common import RESULTS, write
-from paper_sphere import chunk_for, run_cells
-
-T0 = 300.0      # sphere scene's initial temperature [K] (plasticity T0 in scenes/sphere.toml)
+from paper_sphere import chunk_for, run_cells, scene_value
 
 
 def errors(row, ref):
-    v = row["velocity"]
-    out = {"rebound_over_impact": abs(row["rebound_velocity"] - ref["rebound_velocity"]) / v,
+    v, T0 = row["velocity"], scene_value("material.T0")
+    return {"rebound_over_impact": abs(row["rebound_velocity"] - ref["rebound_velocity"]) / v,
            "p_max": abs(row["max_plastic_strain"] / ref["max_plastic_strain"] - 1.0),
            "T_rise": abs((row["max_temperature"] - T0) / (ref["max_temperature"] - T0) - 1.0),
            "stuck_fraction": abs((row["stuck_fraction"] or 0.0) - (ref["stuck_fraction"] or 0.0)),
            "stuck_nodes_max": row["stuck_nodes_max"] - ref["stuck_nodes_max"]}
-    return out
 
 
 def plot(rows, path):
