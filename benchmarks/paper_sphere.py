@@ -327,6 +327,11 @@ def main(argv=None):
         return combine(a.combine, a.tag or "combined")
     only = set(a.only or ("table3", "fig8", "shapes"))
     cfl = [] if a.cfl is None else [f"run.cfl={a.cfl}"]
+    import jsph
+    try:        # a bad --cfl or --set names its key and range here, before any worker starts
+        jsph.load_scene("sphere", (QUICK if a.quick else []) + cfl + list(a.sets))
+    except jsph.SceneError as e:
+        raise SystemExit(f"paper_sphere.py: {e}")
     stop = ([] if a.full_length or a.sweep else
             ["run.stop_when_separated=true", f"run.chunk={chunk_for(a.cfl)}"])
     base = (QUICK if a.quick else []) + stop + cfl + list(a.sets)

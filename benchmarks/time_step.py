@@ -87,6 +87,12 @@ def main(argv=None):
                     metavar="KEY=VALUE", help="scene key for every run (repeatable)")
     ap.add_argument("--tag", default="")
     a = ap.parse_args(argv)
+    import jsph
+    for cfl in a.cfl:   # a bad factor or --set names its key and range here, before any run
+        try:
+            jsph.load_scene("sphere", list(a.sets) + [f"run.cfl={cfl}"])
+        except jsph.SceneError as e:
+            raise SystemExit(f"time_step.py: {e}")
     tasks = []
     for v in a.velocities:
         for cfl in a.cfl:
