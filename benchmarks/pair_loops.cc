@@ -1,8 +1,9 @@
 // Interleaved A/B timing of the native pair loops (benchmarks/pair_loops.py compiles and runs it).
 //
 // It includes jsph/native_pairs.cc itself, so both implementations of each float32 3-D loop are
-// the library's own: the portable one (one hardware gather per neighbour value) and, where the
-// compiler targets AVX-512, the packed-row one (native_simd.h, including its packing pass).
+// the library's own: the portable one (one hardware gather per neighbour value, stored pair
+// weights) and, where the compiler targets AVX-512, the packed-row one (native_simd.h, including
+// its packing pass, the pair weights recomputed from X, V and L).
 // Each repetition calls every variant once in turn, so the machine's drift (tens of percent
 // from hour to hour here) hits all variants alike; the medians are compared.
 //
@@ -125,20 +126,22 @@ int main(int argc, char** argv) {
              c = load<float>(dir, "c", K * n * 3), g = load<float>(dir, "g", K * n * 3),
              gsum = load<float>(dir, "gsum", n * 3),
              hg = load<float>(dir, "hg", K * n), dwdr = load<float>(dir, "dwdr", K * n),
-             vol = load<float>(dir, "vol", n), hv = load<float>(dir, "h", 1);
+             vol = load<float>(dir, "vol", n), hv = load<float>(dir, "h", 1),
+             L = load<float>(dir, "L", n * 9);
   const auto j = load<int32_t>(dir, "j", K * n);
   const float h = hv[0];
 
   struct Variant {
     std::string term, impl;
-    std::vector<float> out1, out2;
+    std::vector<float> out1, out2, out3;
     std::function<void(Variant&)> run;
     std::vector<double> t;
   };
   std::vector<Variant> vs;
   auto add = [&](const char* term, const char* impl, int64_t w1, int64_t w2,
-                 std::function<void(Variant&)> fn) {
-    vs.push_back({term, impl, std::vector<float>(n * w1), std::vector<float>(n * w2), fn, {}});
+                 std::function<void(Variant&)> fn, int64_t w3 = 1) {
+    vs.push_back({term, impl, std::vector<float>(n * w1), std::vector<float>(n * w2),
+                  std::vector<float>(n * w3), fn, {}});
   };
   add("internal_force", "portable", 3, 1, [&](Variant& o) {
     blocks([&](int64_t a, int64_t b) {
@@ -169,6 +172,13 @@ int main(int argc, char** argv) {
       grad_block<float, 3>(x.data(), j.data(), g.data(), o.out1.data(), n, K, a, b);
     });
   });
+  add("grad_viscosity", "portable", 9, 3, [&](Variant& o) {     // the two loops back to back
+    blocks([&](int64_t a, int64_t b) {
+      grad_block<float, 3>(x.data(), j.data(), g.data(), o.out1.data(), n, K, a, b);
+      viscosity_block<float, 3>(x.data(), v.data(), m.data(), j.data(), dwdr.data(), h,
+                                o.out2.data(), o.out3.data(), n, K, a, b);
+    });
+  }, 3);
   bool packed = false;
 #if defined(__AVX512F__)
   packed = true;
@@ -179,34 +189,55 @@ int main(int argc, char** argv) {
     simd::zero_tail(pk, n);
   };
   add("internal_force", "packed", 3, 1, [&](Variant& o) {
-    simd::Packed pr = pk;
-    pr.cols = nullptr;
-    blocks([&](int64_t a, int64_t b) {
-      for (int64_t i = a; i < b; ++i) simd::pack_row(pr, i, P.data() + i * 9, 9);
+    pack([&](int64_t a, int64_t b) {
+      pack_force(pk, P.data(), L.data(), X.data(), vol.data(), a, b);
     });
     blocks([&](int64_t a, int64_t b) {
-      force_block16(pr, P.data(), j.data(), c.data(), gsum.data(), vol.data(), o.out1.data(), n,
-                    K, a, b);
+      force_block16(pk, P.data(), j.data(), h, gsum.data(), vol.data(), o.out1.data(), n, K, a,
+                    b);
     });
   });
   add("hourglass", "packed", 3, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) { pack_hourglass(pk, x.data(), F.data(), X.data(), a, b); });
+    pack([&](int64_t a, int64_t b) {
+      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), a, b);
+    });
     blocks([&](int64_t a, int64_t b) {
-      hourglass_block16(pk, j.data(), hg.data(), o.out1.data(), n, K, a, b);
+      hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
     });
   });
   add("hourglass_energy", "packed", 3, 9, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) { pack_hourglass(pk, x.data(), F.data(), X.data(), a, b); });
+    pack([&](int64_t a, int64_t b) {
+      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), a, b);
+    });
     blocks([&](int64_t a, int64_t b) {
-      hourglass_energy_block16(pk, j.data(), hg.data(), o.out1.data(), o.out2.data(), n, K, a, b);
+      hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
     });
   });
   add("viscosity", "packed", 3, 3, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) { pack_viscosity(pk, x.data(), v.data(), m.data(), a, b); });
+    pack([&](int64_t a, int64_t b) {
+      pack_viscosity(pk, x.data(), v.data(), m.data(), X.data(), a, b);
+    });
     blocks([&](int64_t a, int64_t b) {
-      viscosity_block16(pk, j.data(), dwdr.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+      viscosity_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
     });
   });
+  add("deformation_gradient", "packed", 9, 1, [&](Variant& o) {
+    pack([&](int64_t a, int64_t b) {
+      pack_grad(pk, x.data(), X.data(), vol.data(), nullptr, nullptr, a, b);
+    });
+    blocks([&](int64_t a, int64_t b) {
+      grad_block16<false>(pk, j.data(), L.data(), h, o.out1.data(), nullptr, nullptr, n, K, a, b);
+    });
+  });
+  add("grad_viscosity", "packed", 9, 3, [&](Variant& o) {
+    pack([&](int64_t a, int64_t b) {
+      pack_grad(pk, x.data(), X.data(), vol.data(), v.data(), m.data(), a, b);
+    });
+    blocks([&](int64_t a, int64_t b) {
+      grad_block16<true>(pk, j.data(), L.data(), h, o.out1.data(), o.out2.data(), o.out3.data(),
+                         n, K, a, b);
+    });
+  }, 3);
 #endif
   for (auto& o : vs) o.run(o);                       // warm-up
   for (int r = 0; r < reps; ++r)
@@ -225,7 +256,8 @@ int main(int argc, char** argv) {
     double diff = 0;
     for (auto& p : vs)                               // against the portable loop of the term
       if (p.term == o.term && p.impl == "portable")
-        diff = std::max(max_rel_diff(o.out1, p.out1), max_rel_diff(o.out2, p.out2));
+        diff = std::max({max_rel_diff(o.out1, p.out1), max_rel_diff(o.out2, p.out2),
+                         max_rel_diff(o.out3, p.out3)});
     std::printf("%s{\"term\": \"%s\", \"impl\": \"%s\", \"median_ms\": %.4f, \"min_ms\": %.4f, "
                 "\"p90_ms\": %.4f, \"max_rel_diff_vs_portable\": %.3g}",
                 q ? ", " : "", o.term.c_str(), o.impl.c_str(), 1e3 * t[t.size() / 2], 1e3 * t[0],

@@ -1,5 +1,7 @@
 """Interleaved A/B timing of the native pair loops: the portable C++ loops (one hardware gather
-per neighbour value) against the AVX-512 packed-row loops of `jsph/native_simd.h`, on the state
+per neighbour value, the stored pair weights read) against the AVX-512 packed-row loops of
+`jsph/native_simd.h` (the pair weights recomputed from X, V and L; F and the viscosity also in one
+fused pass, term `grad_viscosity`, against the two portable loops back to back), on the state
 of the paper's sphere during the 500 m/s Johnson-Cook impact (the state of
 `throughput.py --terms`: 60 steps in).
 
@@ -49,7 +51,7 @@ def impact_state(spacing, warm):
     arrays = {"x": state.x, "v": v_half, "m": masses(model, params),
               "F": sph.deformation_gradient(model, state.x), "P": state.terms["sph"]["P"],
               "X": model.X, "j": pr["j"], "g": pr["g"], "c": pr["c"], "gsum": pr["gsum"],
-              "hg": pr["hg"], "dwdr": pr["dwdr"], "vol": model.volume,
+              "hg": pr["hg"], "dwdr": pr["dwdr"], "vol": model.volume, "L": model.L,
               "h": np.array([model.h])}
     out = {k: np.ascontiguousarray(np.asarray(a, np.int32 if k == "j" else np.float32))
            for k, a in arrays.items()}

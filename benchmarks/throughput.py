@@ -53,7 +53,7 @@ from jsph.build import choose_dt  # noqa: E402
 from jsph.driver import make_advance  # noqa: E402
 from jsph.model import build_model  # noqa: E402
 from jsph.scene import validate  # noqa: E402
-from jsph.step import force_terms, initial_state, make_step, masses, rollout  # noqa: E402
+from jsph.step import evaluate_forces, initial_state, make_step, masses, rollout  # noqa: E402
 
 OFF = ["material.plastic=false", "contact.enabled=false", "adhesion.enabled=false",
        "boundary.absorbing=false"]
@@ -263,15 +263,10 @@ def bench_driver(sim, chunk, repeats):
 def omega_max(model, params, iters=200):
     st = initial_state(model, params, jnp.zeros_like(model.X))
     m = masses(model, params)[:, None]
-    terms = [(k, f) for k, f in force_terms(model) if k != "viscosity"]
-
     def force(u):
-        s = st.replace(x=model.X + u)
-        total = 0.0
-        for _, term in terms:
-            f, s = term(model, params, s, jnp.zeros_like(u), m[:, 0])
-            total = total + f
-        return total
+        forces = evaluate_forces(model, params, st.replace(x=model.X + u), jnp.zeros_like(u),
+                                 m[:, 0], skip=("viscosity",))[0]
+        return sum(forces.values())
     op = jax.jit(lambda v: -jax.jvp(force, (jnp.zeros_like(v),), (v,))[1] / m)
     v = jnp.asarray(np.random.default_rng(0).normal(size=model.X.shape))
     lam = 0.0

@@ -44,7 +44,7 @@ def static_arrays(ps, flat, mask=None) -> dict:
     return {"absorbing_area": area}
 
 
-def absorbing_force(model: Model, params, state: State, v_half, m):
+def absorbing_force(model: Model, params, state: State, v_half, m, local=None):
     """Eq. (22): (force (n, d) [N], state unchanged)."""
     z = jnp.sqrt(params["material.rho"] * params["material.E"])      # impedance [kg/(m^2 s)]
     S = jnp.asarray(model.extra["absorbing_area"], v_half.dtype)

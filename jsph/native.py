@@ -1,4 +1,4 @@
-"""Native CPU loops (option ``numerics.kernels``): the four SPH pair sums of `jsph.sph`, the
+"""Native CPU loops (option ``numerics.kernels``): the SPH pair sums of `jsph.sph`, the
 contact solver sweeps of `jsph.contact` (`native_pairs.cc`) and the Johnson–Cook material-point
 update of `jsph.plasticity` (`native_material.cc`) as XLA FFI custom calls written in C++,
 compiled on first use into one library. The same library holds the host-side rebuild of the
@@ -52,7 +52,7 @@ SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one libr
            _HERE / "native_reference.cc")
 HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
-OPS = ("grad", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi", "material")
+OPS = ("grad", "grad_viscosity", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi", "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
@@ -181,11 +181,14 @@ def _suffix(dtype) -> str:
     raise TypeError(f"native pair loops support float32 and float64, not {dtype}")
 
 
-def wrap(op: str, pure, out_shapes, **attrs):
-    """The native op `jsph_<op>_<dtype>` as a function of the same arrays as `pure`: its value
-    comes from the C++ loop, its derivatives from `jax.jvp(pure)`. `out_shapes(*arrays)` gives the
-    result ShapeDtypeStructs; `attrs` are static numbers passed to the C++ side (e.g. h; ints as
-    int64, other numbers as float64)."""
+def wrap(op: str, pure, out_shapes, n_pure: int | None = None, **attrs):
+    """The native op `jsph_<op>_<dtype>` as a function of arrays: its value comes from the C++
+    loop, its derivatives from `jax.jvp(pure)` of the first `n_pure` arrays (all by default).
+    Arrays past those are read by the native loop only: the reference geometry (X, V, L) from
+    which the packed loops recompute the stored pair weights that `pure` reads; they are fixed
+    data of the model, and their tangents are dropped, as the stored weights' are.
+    `out_shapes(*arrays)` gives the result ShapeDtypeStructs; `attrs` are static numbers passed to
+    the C++ side only (e.g. h; ints as int64, other numbers as float64)."""
     reason = _load()            # registers the targets (a model may say 'native' without resolve)
     if reason:
         raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
@@ -199,18 +202,23 @@ def wrap(op: str, pure, out_shapes, **attrs):
 
     @f.defjvp
     def _jvp(primals, tangents):
-        return jax.jvp(pure, primals, tangents)
+        k = len(primals) if n_pure is None else n_pure
+        return jax.jvp(pure, primals[:k], tangents[:k])
     return f
 
 
-def kernel(model, op: str, pure, out_shapes, **attrs):
+def kernel(model, op: str, pure, out_shapes, n_pure: int | None = None,
+           native_attrs: dict | None = None, **attrs):
     """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
-    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the same arrays
-    plus `attrs` as keywords; the native side gets `attrs` as FFI attributes."""
+    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the first
+    `n_pure` arrays (all by default; the rest are the native side's own, see `wrap`) plus `attrs`
+    as keywords; the native side gets `attrs` and `native_attrs` as FFI attributes."""
     bound = functools.partial(pure, **attrs)
     if model.option("kernels", "jax") == "native":
-        return wrap(op, bound, out_shapes, **attrs)
-    return bound
+        return wrap(op, bound, out_shapes, n_pure, **attrs, **(native_attrs or {}))
+    if n_pure is None:
+        return bound
+    return lambda *arrays: bound(*arrays[:n_pure])
 
 
 def reference_data(X, volume, idx, h: float):

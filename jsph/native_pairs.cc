@@ -6,12 +6,17 @@
 // every neighbour row. Here each pair is computed once, its neighbour row is read once, and the
 // particles are split into blocks over XLA's own intra-op thread pool.
 //
-// Same arrays and the same formulas as the pure-JAX functions of jsph.sph (which stay the
-// reference and give the derivatives): slot-major pair data (K, n, ...), empty slots point at the
-// particle itself with zero weights, so they add exactly nothing. Results differ from the JAX
-// functions only by the order of floating-point additions.
+// Same formulas as the pure-JAX functions of jsph.sph (which stay the reference and give the
+// derivatives): slot-major pair data (K, n, ...), empty slots point at the particle itself with
+// zero weights, so they add exactly nothing. The portable loops read the same stored pair
+// weights (g, c, hg, dwdr) as the JAX functions and differ from them only by the order of
+// floating-point additions; the packed float32 loops recompute those weights from the reference
+// geometry (X, V, L, h: every op gets it after the JAX function's arrays) and agree to float32
+// rounding (see "The packed loops do not read the stored per-pair weights" below).
 //
 //   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
+//   jsph_grad_viscosity  F and the viscosity sums A, B below in one pass (packed loops; the
+//                   portable build runs the two loops)
 //   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
 //   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i,
 //                   X_ij = X_j - X_i from the reference positions (cheaper than reading it)
@@ -229,30 +234,137 @@ inline void for_each_group16(const simd::Packed& p, const int32_t* __restrict j,
   }
 }
 
-// Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14).
-inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
-                           int64_t i0, int64_t i1) {
+// The packed loops do not read the stored per-pair weights (g, c, hg, dwdr of sph.pair_arrays):
+// they recompute them from the reference positions X and volumes V in the neighbour rows, with
+// the correction L applied per particle (simd::spline16 says why). The portable loops read them.
+// Pair (i, j), X_ij = X_i - X_j, R = |X_ij|:
+//   gw_ij = V_j dW/dR(R) X_ij / R,  g = L_i gw,  c = L_j gw,  hg = V_i V_j W(R) / R^2,  dwdr = dW/dR
+// Volumes are packed in units of V_ref and the kernel in units of 1/V_ref (simd::volume_unit).
+// Lanes of empty slots (j = i, R = 0) and past the block's end are masked to zero.
+inline __mmask16 real_pairs(__m512 R2, int64_t m) {
+  return _mm512_cmp_ps_mask(R2, _mm512_setzero_ps(), _CMP_GT_OQ) & simd::lanes(m);
+}
+// R2 with the masked lanes set to 1, so the spline stays finite there.
+inline __m512 safe_r2(__mmask16 ok, __m512 R2) {
+  return _mm512_mask_blend_ps(ok, _mm512_set1_ps(1.f), R2);
+}
+
+// Row layout of the deformation-gradient loop: x (0-2), X (3-5), V (6), and with the viscosity
+// v (7-9), m (10).
+inline void pack_grad(const simd::Packed& p, const float* x, const float* X, const float* V,
+                      float inv_vref, const float* v, const float* m, int64_t i0, int64_t i1) {
   for (int64_t i = i0; i < i1; ++i) {
-    float v[15];
-    for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
-    for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
-    simd::pack_row(p, i, v, 15);
+    float r[11] = {};
+    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = X[i * 3 + a];
+    r[6] = V[i] * inv_vref;
+    if (v)
+      for (int a = 0; a < 3; ++a) r[7 + a] = v[i * 3 + a];
+    if (m) r[10] = m[i];
+    simd::pack_row(p, i, r, 11);
   }
 }
 
-void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j,
-                       const float* __restrict hg, float* __restrict f, int64_t n, int64_t K,
-                       int64_t i0, int64_t i1) {
-  alignas(64) float acc[3][kBlock] = {};
-  const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.f);
+// F_i = [sum_j (x_j - x_i) (x) gw_ij] L_i^T (= sum_j (x_j - x_i) (x) g_ij), and with kVisc the
+// viscosity sums A, B of viscosity_block from the same rows and the same dW/dR: one pass over
+// the pairs instead of two (sph.deformation_gradient_and_viscosity).
+template <bool kVisc>
+void grad_block16(const simd::Packed& p, const int32_t* __restrict j, const float* __restrict L,
+                  float h, float* __restrict F, float* __restrict A, float* __restrict B,
+                  int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  alignas(64) float M[9][kBlock] = {}, accA[kVisc ? 3 : 1][kBlock] = {},
+                    accB[kVisc ? 3 : 1][kBlock] = {};
+  const float vref = simd::volume_unit(h);
+  const simd::Spline16 S(h, vref);
+  const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
+               eps2 = _mm512_set1_ps(0.01f * h * h), inv_vref = _mm512_set1_ps(1.f / vref);
   for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                          const __m512* r) {
-    const float* hk = hg + k * n;
-    __m512 dx[3], Xij[3], r2 = zero, pd = zero;
+    __m512 XX[3], dx[3], R2 = zero;
+    for (int a = 0; a < 3; ++a) {
+      XX[a] = _mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
+      R2 = _mm512_fmadd_ps(XX[a], XX[a], R2);
+      dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));              // x_j - x_i
+    }
+    const __mmask16 ok = real_pairs(R2, m);
+    __m512 dw, dw_r;
+    simd::spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+    const __m512 s = _mm512_maskz_mul_ps(ok, r[6], dw_r);          // gw = s X_ij
+    for (int b = 0; b < 3; ++b) {
+      const __m512 gwb = _mm512_mul_ps(s, XX[b]);
+      for (int a = 0; a < 3; ++a)
+        _mm512_store_ps(M[a * 3 + b] + l,
+                        _mm512_fmadd_ps(dx[a], gwb, _mm512_load_ps(M[a * 3 + b] + l)));
+    }
+    if constexpr (kVisc) {        // as viscosity_block16, with x_ij = -dx
+      __m512 r2 = zero, vr = zero;
+      for (int a = 0; a < 3; ++a) {
+        r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
+        vr = _mm512_fmadd_ps(_mm512_sub_ps(r[7 + a], simd::col(p, 7 + a, i)), dx[a], vr);
+      }
+      const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
+                           _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & ok;
+      const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
+      const __m512 w = _mm512_maskz_div_ps(on, _mm512_mul_ps(_mm512_mul_ps(r[10], dw), inv_vref),
+                                           _mm512_sqrt_ps(r2));      // dW/dR itself
+      const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
+      for (int a = 0; a < 3; ++a) {
+        _mm512_store_ps(accA[a] + l, _mm512_fnmadd_ps(wm, dx[a], _mm512_load_ps(accA[a] + l)));
+        _mm512_store_ps(accB[a] + l, _mm512_fnmadd_ps(wmm, dx[a], _mm512_load_ps(accB[a] + l)));
+      }
+    }
+  });
+  for (int64_t i = i0; i < i1; ++i) {
+    const float* Li = L + i * 9;
+    const int64_t o = i - i0;
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        float s = 0;
+        for (int c = 0; c < 3; ++c) s += M[a * 3 + c][o] * Li[b * 3 + c];
+        F[i * 9 + a * 3 + b] = s;
+      }
+    if constexpr (kVisc)
+      for (int a = 0; a < 3; ++a) A[i * 3 + a] = accA[a][o], B[i * 3 + a] = accB[a][o];
+  }
+}
+
+// Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14), V (15).
+inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
+                           const float* V, float inv_vref, int64_t i0, int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    float v[16];
+    for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
+    for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
+    v[15] = V[i] * inv_vref;
+    simd::pack_row(p, i, v, 16);
+  }
+}
+
+// hg_ij = V_i V_j W(R) / R^2, from V_i V_j W in units of V_ref (S in units of 1/V_ref; vref
+// restores it): the same number from either end of the pair, so the hourglass pair forces stay
+// exactly antisymmetric.
+inline __m512 hourglass_weight(const simd::Packed& p, const simd::Spline16& S, __m512 vref,
+                               int64_t i, const __m512* r, __mmask16 ok, __m512 R2) {
+  __m512 dw, dw_r, w;
+  const __m512 R2s = safe_r2(ok, R2);
+  simd::spline16(S, R2s, dw, dw_r, &w);
+  const __m512 vv = _mm512_mul_ps(simd::col(p, 15, i), r[15]);
+  return _mm512_mul_ps(_mm512_maskz_div_ps(ok, _mm512_mul_ps(vv, w), R2s), vref);
+}
+
+void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
+                       float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  alignas(64) float acc[3][kBlock] = {};
+  const float vref = simd::volume_unit(h);
+  const simd::Spline16 S(h, vref);
+  const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.f), vr = _mm512_set1_ps(vref);
+  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                         const __m512* r) {
+    __m512 dx[3], Xij[3], r2 = zero, pd = zero, R2 = zero;
     for (int a = 0; a < 3; ++a) {
       dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));
       Xij[a] = _mm512_sub_ps(r[12 + a], simd::col(p, 12 + a, i));
       r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
+      R2 = _mm512_fmadd_ps(Xij[a], Xij[a], R2);
     }
     for (int a = 0; a < 3; ++a) {
       __m512 pred = zero;
@@ -261,9 +373,10 @@ void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j,
                                Xij[b], pred);
       pd = _mm512_fmadd_ps(pred, dx[a], pd);
     }
-    const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
-    const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hk + i);
-    const __m512 s = _mm512_maskz_mul_ps(ok, h,
+    const __mmask16 real = real_pairs(R2, m);
+    const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & real;
+    const __m512 hw = hourglass_weight(p, S, vr, i, r, real, R2);
+    const __m512 s = _mm512_maskz_mul_ps(ok, hw,
                                          _mm512_sub_ps(_mm512_maskz_div_ps(ok, pd, r2), two));
     for (int a = 0; a < 3; ++a)
       _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(s, dx[a], _mm512_load_ps(acc[a] + l)));
@@ -272,24 +385,28 @@ void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j,
     for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
 }
 
-void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j,
-                              const float* __restrict hg, float* __restrict s,
-                              float* __restrict Pi, int64_t n, int64_t K, int64_t i0,
-                              int64_t i1) {
+void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
+                              float* __restrict s, float* __restrict Pi, int64_t n, int64_t K,
+                              int64_t i0, int64_t i1) {
   alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
-  const __m512 zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f);
+  const float vref = simd::volume_unit(h);
+  const simd::Spline16 S(h, vref);
+  const __m512 zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f), vr = _mm512_set1_ps(vref);
   for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                          const __m512* r) {
-    const __m512 h = _mm512_maskz_loadu_ps(simd::lanes(m), hg + k * n + i);
-    __m512 Xij[3];
-    for (int b = 0; b < 3; ++b) Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
+    __m512 Xij[3], R2 = zero;
+    for (int b = 0; b < 3; ++b) {
+      Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
+      R2 = _mm512_fmadd_ps(Xij[b], Xij[b], R2);
+    }
+    const __m512 hw = hourglass_weight(p, S, vr, i, r, real_pairs(R2, m), R2);
     for (int a = 0; a < 3; ++a) {
       __m512 pred = zero;
       for (int b = 0; b < 3; ++b)
         pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
                                Xij[b], pred);
       const __m512 dxa = _mm512_sub_ps(r[a], simd::col(p, a, i));
-      const __m512 w = _mm512_mul_ps(h, _mm512_fmsub_ps(half, pred, dxa));
+      const __m512 w = _mm512_mul_ps(hw, _mm512_fmsub_ps(half, pred, dxa));
       _mm512_store_ps(acc[a] + l, _mm512_add_ps(_mm512_load_ps(acc[a] + l), w));
       for (int b = 0; b < 3; ++b)
         _mm512_store_ps(accP[a * 3 + b] + l,
@@ -302,63 +419,93 @@ void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j
   }
 }
 
-// Row layout of the force loop: P (0-8); no columns (the own term is P_i gsum_i).
-void force_block16(const simd::Packed& p, const float* __restrict P,
-                   const int32_t* __restrict j, const float* __restrict c,
-                   const float* __restrict gsum, const float* __restrict vol,
+// Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
+// c_ij = L_j gw_ij and g_ij = L_i gw_ij the force is a sum of pair terms,
+//   f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij] = sum_j V_i V_j dW/dR / R (P_i L_i + P_j L_j) X_ij,
+// each formed here from numbers that are the same from either end of the pair (V_i V_j, R, the
+// sum P_i L_i + P_j L_j) and X_ij = -X_ji, so the pair's two terms are exactly opposite in
+// float32 too and a free body's momentum changes only by the rounding of the per-particle sums
+// (the stored c and g, rounded separately, do not have this property).
+inline void pack_force(const simd::Packed& p, const float* P, const float* L, const float* X,
+                       const float* V, float inv_vref, int64_t i0, int64_t i1) {
+  for (int64_t i = i0; i < i1; ++i) {
+    float r[13];
+    const float *Pi = P + i * 9, *Li = L + i * 9;
+    for (int a = 0; a < 3; ++a)
+      for (int b = 0; b < 3; ++b) {
+        float s = 0;
+        for (int c = 0; c < 3; ++c) s += Pi[a * 3 + c] * Li[c * 3 + b];
+        r[a * 3 + b] = s;
+      }
+    for (int a = 0; a < 3; ++a) r[9 + a] = X[i * 3 + a];
+    r[12] = V[i] * inv_vref;
+    simd::pack_row(p, i, r, 13);
+  }
+}
+
+void force_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
                    float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
   alignas(64) float acc[3][kBlock] = {};
+  const float vref = simd::volume_unit(h);
+  const simd::Spline16 S(h, vref);          // V_i V_j dW/dR in units of V_ref, restored below
+  const __m512 zero = _mm512_setzero_ps();
   for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                          const __m512* r) {
-    __m512 cc[3];
-    simd::deinterleave3(c + (k * n + i) * 3, m, cc);
+    __m512 XX[3], R2 = zero;
     for (int a = 0; a < 3; ++a) {
-      __m512 sa = _mm512_load_ps(acc[a] + l);
-      for (int b = 0; b < 3; ++b) sa = _mm512_fmadd_ps(r[a * 3 + b], cc[b], sa);
-      _mm512_store_ps(acc[a] + l, sa);
+      XX[a] = _mm512_sub_ps(simd::col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
+      R2 = _mm512_fmadd_ps(XX[a], XX[a], R2);
+    }
+    const __mmask16 ok = real_pairs(R2, m);
+    __m512 dw, dw_r;
+    simd::spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+    const __m512 w = _mm512_maskz_mul_ps(ok, _mm512_mul_ps(simd::col(p, 12, i), r[12]), dw_r);
+    for (int a = 0; a < 3; ++a) {
+      __m512 t = zero;
+      for (int b = 0; b < 3; ++b)
+        t = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, a * 3 + b, i), r[a * 3 + b]), XX[b], t);
+      _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(w, t, _mm512_load_ps(acc[a] + l)));
     }
   });
-  for (int64_t i = i0; i < i1; ++i) {
-    const float* Pi = P + i * 9;
-    for (int a = 0; a < 3; ++a) {
-      float own = 0;
-      for (int b = 0; b < 3; ++b) own += Pi[a * 3 + b] * gsum[i * 3 + b];
-      f[i * 3 + a] = vol[i] * (own + acc[a][i - i0]);
-    }
-  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < 3; ++a) f[i * 3 + a] = vref * acc[a][i - i0];
 }
 
-// Row layout of the viscosity loop: x (0-2), v (3-5), m (6).
+// Row layout of the viscosity loop: x (0-2), v (3-5), m (6), X (7-9).
 inline void pack_viscosity(const simd::Packed& p, const float* x, const float* v, const float* m,
-                           int64_t i0, int64_t i1) {
+                           const float* X, int64_t i0, int64_t i1) {
   for (int64_t i = i0; i < i1; ++i) {
-    float r[7];
-    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a];
+    float r[10];
+    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a], r[7 + a] = X[i * 3 + a];
     r[6] = m[i];
-    simd::pack_row(p, i, r, 7);
+    simd::pack_row(p, i, r, 10);
   }
 }
 
-void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j,
-                       const float* __restrict dwdr, float h, float* __restrict A,
-                       float* __restrict B, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
+                       float* __restrict A, float* __restrict B, int64_t n, int64_t K,
+                       int64_t i0, int64_t i1) {
   alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
+  const simd::Spline16 S(h);
   const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
                eps2 = _mm512_set1_ps(0.01f * h * h);
   for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                          const __m512* r) {
-    __m512 xij[3], r2 = zero, vr = zero;
+    __m512 xij[3], r2 = zero, vr = zero, R2 = zero;
     for (int a = 0; a < 3; ++a) {
       xij[a] = _mm512_sub_ps(simd::col(p, a, i), r[a]);
       r2 = _mm512_fmadd_ps(xij[a], xij[a], r2);
       vr = _mm512_fmadd_ps(_mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]), xij[a], vr);
+      const __m512 Xa = _mm512_sub_ps(simd::col(p, 7 + a, i), r[7 + a]);
+      R2 = _mm512_fmadd_ps(Xa, Xa, R2);
     }
+    const __mmask16 real = real_pairs(R2, m);
+    __m512 dw, dw_r;
+    simd::spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
     const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
-                         _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & simd::lanes(m);
+                         _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & real;
     const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
-    const __m512 w = _mm512_maskz_div_ps(
-        on, _mm512_mul_ps(r[6], _mm512_maskz_loadu_ps(simd::lanes(m), dwdr + k * n + i)),
-        _mm512_sqrt_ps(r2));
+    const __m512 w = _mm512_maskz_div_ps(on, _mm512_mul_ps(r[6], dw), _mm512_sqrt_ps(r2));
     const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
     for (int a = 0; a < 3; ++a) {
       _mm512_store_ps(accA[a] + l, _mm512_fmadd_ps(wm, xij[a], _mm512_load_ps(accA[a] + l)));
@@ -407,9 +554,13 @@ ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, in
   return ffi::Error::Success();
 }
 
+// The pair ops' arguments: the arrays of the pure-JAX function of jsph.sph (which the portable
+// loops read), then the reference geometry the packed loops recompute the pair weights from
+// (X, V and L, with the attribute h).
 template <ffi::DataType DT>
 ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
-                    ffi::Buffer<DT> g, ffi::ResultBuffer<DT> F) {
+                    ffi::Buffer<DT> g, ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                    double h, ffi::ResultBuffer<DT> F) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -417,8 +568,56 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
   const T *px = x.typed_data(), *pg = g.typed_data();
   const int32_t* pj = j.typed_data();
   T* pF = F->typed_data();
+#if defined(__AVX512F__)
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            pack_grad(p, px, X.typed_data(), vol.typed_data(), 1.f / simd::volume_unit(h),
+                      nullptr, nullptr, i0, i1);
+          },
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
+          }))
+    return *e;
+#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1); });
+  });
+  return ffi::Error::Success();
+}
+
+// F and the viscosity sums in one pass where the packed loops run, else the two portable loops.
+template <ffi::DataType DT>
+ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                             ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
+                             ffi::Buffer<DT> dwdr, ffi::Buffer<DT> X, ffi::Buffer<DT> vol,
+                             ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> F,
+                             ffi::ResultBuffer<DT> A, ffi::ResultBuffer<DT> B) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pv = v.typed_data(), *pm = m.typed_data(),
+          *pg = g.typed_data(), *pw = dwdr.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *pF = F->typed_data(), *pA = A->typed_data(), *pB = B->typed_data();
+#if defined(__AVX512F__)
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            pack_grad(p, px, X.typed_data(), vol.typed_data(), 1.f / simd::volume_unit(h), pv,
+                      pm, i0, i1);
+          },
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
+          }))
+    return *e;
+#endif
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1);
+      viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    });
   });
   return ffi::Error::Success();
 }
@@ -426,7 +625,7 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
 template <ffi::DataType DT>
 ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
                      ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
-                     ffi::ResultBuffer<DT> f) {
+                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> f) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -437,12 +636,13 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
   T* pf = f->typed_data();
 #if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
-          pool, n, D, false,
+          pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            for (int64_t i = i0; i < i1; ++i) simd::pack_row(p, i, pP + i * 9, 9);
+            pack_force(p, pP, L.typed_data(), X.typed_data(), pv, 1.f / simd::volume_unit(h),
+                       i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
-            force_block16(p, pP, pj, pc, ps, pv, pf, n, K, i0, i1);
+            force_block16(p, pj, T(h), pf, n, K, i0, i1);
           }))
     return *e;
 #endif
@@ -455,7 +655,7 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
 template <ffi::DataType DT>
 ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
                          ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
-                         ffi::ResultBuffer<DT> f) {
+                         ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> f) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -467,9 +667,11 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 #if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) { pack_hourglass(p, px, pF, pX, i0, i1); },
           [&](const auto& p, int64_t i0, int64_t i1) {
-            hourglass_block16(p, pj, ph, pf, n, K, i0, i1);
+            pack_hourglass(p, px, pF, pX, vol.typed_data(), 1.f / simd::volume_unit(h), i0, i1);
+          },
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            hourglass_block16(p, pj, T(h), pf, n, K, i0, i1);
           }))
     return *e;
 #endif
@@ -482,7 +684,8 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 template <ffi::DataType DT>
 ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
                                ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
-                               ffi::ResultBuffer<DT> s, ffi::ResultBuffer<DT> Pi) {
+                               ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> s,
+                               ffi::ResultBuffer<DT> Pi) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -494,9 +697,11 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
 #if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) { pack_hourglass(p, px, pF, pX, i0, i1); },
           [&](const auto& p, int64_t i0, int64_t i1) {
-            hourglass_energy_block16(p, pj, ph, ps, pP, n, K, i0, i1);
+            pack_hourglass(p, px, pF, pX, vol.typed_data(), 1.f / simd::volume_unit(h), i0, i1);
+          },
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);
           }))
     return *e;
 #endif
@@ -511,7 +716,8 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
 template <ffi::DataType DT>
 ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                          ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
-                         double h, ffi::ResultBuffer<DT> A, ffi::ResultBuffer<DT> B) {
+                         ffi::Buffer<DT> X, double h, ffi::ResultBuffer<DT> A,
+                         ffi::ResultBuffer<DT> B) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -523,9 +729,11 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 #if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) { pack_viscosity(p, px, pv, pm, i0, i1); },
           [&](const auto& p, int64_t i0, int64_t i1) {
-            viscosity_block16(p, pj, pw, T(h), pA, pB, n, K, i0, i1);
+            pack_viscosity(p, px, pv, pm, X.typed_data(), i0, i1);
+          },
+          [&](const auto& p, int64_t i0, int64_t i1) {
+            viscosity_block16(p, pj, T(h), pA, pB, n, K, i0, i1);
           }))
     return *e;
 #endif
@@ -610,48 +818,76 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
 }  // namespace
 
 #define JSPH_HANDLERS(SUFFIX, DT)                                                             \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                              \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                               \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>());                                 \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForce##SUFFIX, ForceImpl<DT>,                            \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosity##SUFFIX, GradViscosityImpl<DT>,             \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Ret<ffi::Buffer<DT>>());                                 \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglass##SUFFIX, HourglassImpl<DT>,                    \
-                                ffi::Ffi::Bind()                                              \
-                                    .Ctx<ffi::ThreadPool>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Ret<ffi::Buffer<DT>>());                                 \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergy##SUFFIX, HourglassEnergyImpl<DT>,        \
-                                ffi::Ffi::Bind()                                              \
-                                    .Ctx<ffi::ThreadPool>()                                   \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
-                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                    \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForce##SUFFIX, ForceImpl<DT>,                             \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglass##SUFFIX, HourglassImpl<DT>,                     \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergy##SUFFIX, HourglassEnergyImpl<DT>,         \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                     \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \

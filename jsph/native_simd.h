@@ -21,6 +21,7 @@
 #if defined(__AVX512F__)
 #include <immintrin.h>
 
+#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 
@@ -136,6 +137,56 @@ inline void zero_tail(const Packed& p, int64_t n) {
 
 inline __m512 col(const Packed& p, int a, int64_t i) {
   return _mm512_load_ps(p.cols + a * p.stride + i);
+}
+
+// The cubic spline of Eq. (6) in 3-D (C = 1/(pi h^3)) on 16 reference pair distances at once,
+// from their squares R2 > 0: dW/dr, dW/dr / r and, if asked, W. The packed loops recompute the
+// per-pair reference weights (gw, hg, dwdr of sph.pair_arrays) this way from the reference
+// positions in the neighbour rows instead of reading them: the 56 MB of stored pair weights of
+// the paper's sphere were most of a step's memory traffic, and a reciprocal square root refined
+// by one Newton step plus ~15 multiply-adds per 16 pairs cost less than streaming them (measured:
+// README "Recomputed pair weights"). In float32 they agree with the float64-computed, then
+// rounded, stored weights to a few units in the last place (tests/test_native.py).
+struct Spline16 {
+  __m512 inv_h, c, c_h;           // 1/h, C unit, C unit / h
+  // unit (a power of two, volume_unit) scales the kernel: loops whose rows hold volumes in units
+  // of V_ref take the kernel in units of 1/V_ref, so that V_j W stays V_j W.
+  explicit Spline16(double h, float unit = 1.f)
+      : inv_h(_mm512_set1_ps(float(1.0 / h))),
+        c(_mm512_set1_ps(float(unit / (3.14159265358979323846 * h * h * h)))),
+        c_h(_mm512_set1_ps(float(unit / (3.14159265358979323846 * h * h * h * h)))) {}
+};
+
+// The packed rows hold volumes in units of V_ref = 2^round(log2 h^3), an exact scaling, and the
+// kernel in units of 1/V_ref (Spline16's unit): then V_j dW/dR is V_j dW/dR, the product
+// V_i V_j of a pair is formed from numbers near 1 (the plain product of two float32 volumes is
+// below the normal range, ~1e-38, for sub-micrometre particles) and is the same number from
+// either end of the pair, which keeps the pair forces exactly antisymmetric (force_block16).
+inline float volume_unit(double h) { return float(std::exp2(std::round(3.0 * std::log2(h)))); }
+
+inline void spline16(const Spline16& S, __m512 R2, __m512& dw, __m512& dw_r, __m512* w) {
+  __m512 y = _mm512_rsqrt14_ps(R2);                       // 14 bits, then one Newton step
+  y = _mm512_mul_ps(y, _mm512_fnmadd_ps(_mm512_mul_ps(_mm512_set1_ps(0.5f), R2),
+                                        _mm512_mul_ps(y, y), _mm512_set1_ps(1.5f)));
+  const __m512 q = _mm512_mul_ps(_mm512_mul_ps(R2, y), S.inv_h);
+  const __mmask16 inner = _mm512_cmp_ps_mask(q, _mm512_set1_ps(1.f), _CMP_LE_OQ);
+  const __m512 t = _mm512_max_ps(_mm512_sub_ps(_mm512_set1_ps(2.f), q), _mm512_setzero_ps());
+  // C/h 3/2 (-2q + 3/2 q^2) inside, C/h (-3/4) (2 - q)^2 outside
+  const __m512 d_in = _mm512_mul_ps(_mm512_mul_ps(S.c_h, q),
+                                    _mm512_fmadd_ps(_mm512_set1_ps(2.25f), q, _mm512_set1_ps(-3.f)));
+  const __m512 d_out = _mm512_mul_ps(_mm512_mul_ps(S.c_h, _mm512_set1_ps(-0.75f)),
+                                     _mm512_mul_ps(t, t));
+  dw = _mm512_mask_blend_ps(inner, d_out, d_in);
+  dw_r = _mm512_mul_ps(dw, y);
+  if (w) {   // C (1 - 3/2 q^2 + 3/4 q^3) inside, C/4 (2 - q)^3 outside
+    const __m512 q2 = _mm512_mul_ps(q, q);
+    const __m512 w_in = _mm512_mul_ps(
+        S.c, _mm512_fmadd_ps(q2, _mm512_fmadd_ps(_mm512_set1_ps(0.75f), q, _mm512_set1_ps(-1.5f)),
+                             _mm512_set1_ps(1.f)));
+    const __m512 w_out = _mm512_mul_ps(_mm512_mul_ps(S.c, _mm512_set1_ps(0.25f)),
+                                       _mm512_mul_ps(t, _mm512_mul_ps(t, t)));
+    *w = _mm512_mask_blend_ps(inner, w_out, w_in);
+  }
 }
 
 }  // namespace jsph::simd

@@ -33,7 +33,7 @@ from .scene import SceneError
 from .step import initial_state
 
 
-def spring_force(model: Model, params, state: State, v_half, m):
+def spring_force(model: Model, params, state: State, v_half, m, local=None):
     """Linear spring to the reference position on the particles of model.extra["spring_anchor"]
     (n,) (1 = attached): f = -k (x - X) [N], shape (n, d). Its work goes to state.work["spring"]."""
     k = params["spring.k"]

@@ -20,14 +20,17 @@ stays in cache. The per-pair reference data is precomputed once, slot-major, by 
 (x_j - x_i = 0) and carry zero reference weights, so they add exactly nothing and no sentinel row
 has to be padded onto the gathered arrays.
 
-Two implementations of the four pair sums (option ``kernels``, key ``numerics.kernels``):
+Two implementations of the pair sums (option ``kernels``, key ``numerics.kernels``):
 - the pure-JAX slot loops below: the reference, and the source of every derivative;
 - native C++ loops (`jsph.native`, default where they build; chosen by `native.kernel`): the
-  same arrays and formulas as XLA FFI calls, each pair computed once. The slot loops above are
-  the best layout found for XLA, but XLA's CPU backend still emits one elementwise kernel per
-  output component and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the
-  hourglass term, where ~230 are needed: read off the compiled HLO). Measured at 17,007
-  particles, float32: the four sums went from 91 to 12 ms per step (results/step_terms.json).
+  same formulas as XLA FFI calls, each pair computed once; where they run packed (float32,
+  3-D, AVX-512) they recompute the per-pair weights from the reference geometry instead of
+  reading them, and F and the viscosity share one pass
+  (`deformation_gradient_and_viscosity`). Why native: the slot loops below are the best layout
+  found for XLA, but XLA's CPU backend still emits one elementwise kernel per output component
+  and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the hourglass term,
+  where ~230 are needed: read off the compiled HLO). Measured at 17,007 particles, float32: the
+  four sums went from 91 to 12 ms per step (results/step_terms.json).
 
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """
@@ -103,9 +106,9 @@ def _unit_cols(u):
 
 
 # ---------------------------------------------------------------------------------------------
-# The four pair sums, as pure functions of arrays. They are the reference implementation and
-# give the derivatives; with option kernels = 'native' the forward values come from the C++ loops
-# of `jsph.native` (same arrays, same formulas), see `native.kernel`.
+# The pair sums, as pure functions of arrays. They are the reference implementation and give
+# the derivatives; with option kernels = 'native' the forward values come from the C++ loops of
+# `jsph.native` (same formulas; the packed ones recompute the stored weights), see `native.kernel`.
 # ---------------------------------------------------------------------------------------------
 def _grad_sum(x, j, g):
     """sum_k (x_j - x_i) (x) g_ki, (n, d, d)."""
@@ -201,12 +204,22 @@ def _like(a):
     return jax.ShapeDtypeStruct(a.shape, a.dtype)
 
 
+def _tensor(x):
+    n, d = x.shape
+    return jax.ShapeDtypeStruct((n, d, d), x.dtype)
+
+
+# The native ops take the pure functions' arrays and then the reference geometry: the AVX-512
+# loops recompute the pair weights g, c, hg, dwdr from X, V and L (with h) instead of reading
+# them, which is less memory traffic (native_simd.h, `spline16`); the pure-JAX functions and the
+# portable C++ loops read the stored weights. Each call passes only what its op does not have.
 def deformation_gradient(model: Model, x):
     """F (n, d, d) from current positions x (n, d)."""
     pr = model.pairs
-    n, d = x.shape
-    shapes = lambda x, j, g: jax.ShapeDtypeStruct((n, d, d), x.dtype)
-    return native.kernel(model, "grad", _grad_sum, shapes)(x, pr["j"], pr["g"])
+    grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x), n_pure=3,
+                         native_attrs={"h": model.h})
+    return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
+                model.L.astype(x.dtype))
 
 
 def velocity_gradient_rate(model: Model, v):
@@ -217,9 +230,10 @@ def velocity_gradient_rate(model: Model, v):
 def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
-    shapes = lambda P, j, c, gsum, vol: _like(gsum)
-    return native.kernel(model, "force", _force_sum, shapes)(P, pr["j"], pr["c"], pr["gsum"],
-                                                    model.volume.astype(P.dtype))
+    force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
+                          n_pure=5, native_attrs={"h": model.h})
+    return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
+                 model.X.astype(P.dtype), model.L.astype(P.dtype))
 
 
 def hourglass_force(model: Model, x, F, E, alpha):
@@ -233,9 +247,9 @@ def hourglass_force(model: Model, x, F, E, alpha):
     (delta . x^) x^ = (delta . x_ij) x_ij / |x_ij|^2, so no square root is needed (1.4x faster
     in the pure-JAX loop, measured)."""
     pr = model.pairs
-    shapes = lambda x, F, j, X, hg: _like(x)
-    hourglass = native.kernel(model, "hourglass", _hourglass_sum, shapes)
-    f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
+    hourglass = native.kernel(model, "hourglass", _hourglass_sum, lambda x, *_: _like(x),
+                              n_pure=5, native_attrs={"h": model.h})
+    f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], model.volume.astype(x.dtype))
     return -(0.5 * alpha * E) * f
 
 
@@ -245,11 +259,11 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
     Pi_i = sum_j hg_ij delta_ij (x) X_ij; the force is the pair force plus internal_force(Q). The
     step applies Q through the material's own internal-force pass (`step.sph_internal`)."""
     pr = model.pairs
-    n, d = x.shape
-    shapes = lambda x, F, j, X, hg: (_like(x), jax.ShapeDtypeStruct((n, d, d), x.dtype))
-    sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums, shapes)
-    s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"])
     vol = model.volume.astype(x.dtype)
+    sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
+                         lambda x, *_: (_like(x), _tensor(x)), n_pure=5,
+                         native_attrs={"h": model.h})
+    s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
 
 
@@ -297,7 +311,32 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
 
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
     pr = model.pairs
-    shapes = lambda x, v, m, j, dwdr: (_like(x), _like(x))
-    A, B = native.kernel(model, "viscosity", _viscosity_sums, shapes, h=model.h)(
-        x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"])
+    sums = native.kernel(model, "viscosity", _viscosity_sums,
+                         lambda x, *_: (_like(x), _like(x)), n_pure=5, h=model.h)
+    A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
+    return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
+
+
+def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
     return -mass[:, None] * ((-alpha * c0 / rho) * A + (beta / rho) * B)
+
+
+def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha, beta):
+    """(F, viscosity force) of `deformation_gradient`(x) and `viscosity_force`(x, v, ...), in one
+    pass over the pairs where the packed native loops run: both sums read the neighbour rows of
+    x and the kernel slope of the same reference pairs, so the fused loop reads and recomputes
+    them once (measured on the paper's sphere, one core: 4.7 ms for the two loops apart, 3.1 ms
+    fused; README "Recomputed pair weights"). Elsewhere the two functions, as they are."""
+    if model.option("kernels", "jax") != "native":
+        return (deformation_gradient(model, x),
+                viscosity_force(model, x, v, mass, rho, c0, alpha, beta))
+    pr = model.pairs
+
+    def pure(x, v, m, j, g, dwdr, *, h):
+        return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
+    sums = native.kernel(model, "grad_viscosity", pure,
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h)
+    dt = x.dtype
+    F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
+                   model.volume.astype(dt), model.L.astype(dt))
+    return F, _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)

@@ -73,39 +73,37 @@ def _constrain(model: Model, v):
 
 
 # ---------------------------------------------------------------------------------------------
-# Force terms: term(model, params, state, v_half, m) -> (force (n, d), state)
+# Pair sums of the new configuration: computed once per step, read by the force terms
 # ---------------------------------------------------------------------------------------------
 def _energy_hourglass(model: Model) -> bool:
     return model.has("hourglass") and model.option("hourglass_form") == "energy"
 
 
-def sph_internal(model: Model, params, state: State, v_half, m):
-    """Internal forces of the SPH bodies from the constitutive law chosen by option 'material'.
+def pair_sums(model: Model, params, state: State, v_half, m) -> dict:
+    """The pair sums of x^{n+1} = state.x and v^{n+1/2} that the force terms read, each computed
+    once, in a step-local dict (it is never part of the carried state):
 
-    With the energy-form hourglass control its stress part rides on this term's force pass: the
-    internal force is linear in the stress, so f(P) + f(Q) = f(P + Q) is one pass over the pair
-    arrays instead of two (the step is memory-bound: 3.1 of 24.6 ms per step on the paper's
-    sphere, README "Table 3 at run.cfl = 0.4"). See `_hourglass_energy_parts` for its work."""
-    F = sph.deformation_gradient(model, state.x)
-    sub = dict(state.terms["sph"])
-    if model.option("material", "elastic") == "elastic":
-        lam, mu = elastic.lame(params["material.E"], params["material.nu"])
-        P, psi = elastic.svk_stress(F, lam, mu)
-        sub["strain_energy"] = jax.ops.segment_sum(model.volume * psi, model.body,
-                                                   num_segments=model.n_bodies)
+    - 'F' (n, d, d), the deformation gradient; with the viscosity term on, computed together
+      with the viscosity force 'viscosity' (n, d) in one pass over the pairs
+      (`sph.deformation_gradient_and_viscosity`; the step is memory-bound);
+    - with the energy-form hourglass control, its pair force 'hg_pair' (n, d), its stress
+      'hg_Q' (n, d, d) and the work of that stress over the step 'hg_stress_work' (see
+      `_hourglass_energy_parts`).
+
+    Empty for models without SPH bodies (point-mass scenes)."""
+    if not model.has("sph"):
+        return {}
+    local = {}
+    if model.has("viscosity"):
+        c0 = longitudinal_speed(params)
+        local["F"], local["viscosity"] = sph.deformation_gradient_and_viscosity(
+            model, state.x, v_half, m, params["material.rho"], c0,
+            params["numerics.visc_alpha"], params["numerics.visc_beta"])
     else:
-        from . import plasticity
-        P, sub, flags = plasticity.stress_update(model, params, sub, F, v_half)
-        for bit, bad in flags.items():          # non-finite stress, distortion (re-reference)
-            state = flag_error(state, bit, bad)
+        local["F"] = sph.deformation_gradient(model, state.x)
     if _energy_hourglass(model):
-        sub.update(_hourglass_energy_parts(model, params, state, F))
-        P = P + sub["hg_Q"]
-    sub["F"] = F
-    state = state.replace(terms={**state.terms, "sph": sub})
-    detF = jnp.linalg.det(F)
-    state = flag_error(state, ERR_DET_F, detF <= 0.0)
-    return sph.internal_force(model, P), state
+        local.update(_hourglass_energy_parts(model, params, state, local["F"]))
+    return local
 
 
 def _hourglass_energy_parts(model: Model, params, state: State, F) -> dict:
@@ -121,10 +119,11 @@ def _hourglass_energy_parts(model: Model, params, state: State, F) -> dict:
 
         hg_stress_work = -1/2 sum_i V_i (Q_i^n + Q_i^{n+1}) : (F_i^{n+1} - F_i^n)
 
-    per step. It differs from the second-order recursion of the other terms (module docstring)
-    by dt^2/8 (f^{n+1}.a^{n+1} - f^n.a^n) per step, which telescopes: the booked totals differ by
-    a bounded O(dt^2) term, not a growing one. A reference update maps hg_Q as it maps P
-    (Q F^T / J, `plasticity.rereference`), so the power of the next step uses the new operators."""
+    per step, with Q^n and F^n from the carried state. It differs from the second-order
+    recursion of the other terms (module docstring) by dt^2/8 (f^{n+1}.a^{n+1} - f^n.a^n) per
+    step, which telescopes: the booked totals differ by a bounded O(dt^2) term, not a growing one.
+    A reference update maps the carried hg_Q as it maps P (Q F^T / J, `plasticity.rereference`),
+    so the power of the next step uses the new operators."""
     pair, Q = sph.hourglass_energy_split(model, state.x, F, params["material.E"],
                                          params["numerics.hourglass"])
     vol = model.volume.astype(F.dtype)[:, None, None]
@@ -133,29 +132,60 @@ def _hourglass_energy_parts(model: Model, params, state: State, F) -> dict:
     return {"hg_Q": Q, "hg_pair": pair, "hg_stress_work": work}
 
 
-def hourglass(model: Model, params, state: State, v_half, m):
+# ---------------------------------------------------------------------------------------------
+# Force terms: term(model, params, state, v_half, m, local) -> (force (n, d), state), with
+# local = pair_sums(model, params, state, v_half, m) of this step
+# ---------------------------------------------------------------------------------------------
+def sph_internal(model: Model, params, state: State, v_half, m, local):
+    """Internal forces of the SPH bodies from the constitutive law chosen by option 'material'.
+
+    With the energy-form hourglass control its stress part rides on this term's force pass: the
+    internal force is linear in the stress, so f(P) + f(Q) = f(P + Q) is one pass over the pair
+    arrays instead of two (the step is memory-bound: 3.1 of 24.6 ms per step on the paper's
+    sphere, README "Table 3 at run.cfl = 0.4"). See `_hourglass_energy_parts` for its work."""
+    F = local["F"]
+    sub = dict(state.terms["sph"])
+    if model.option("material", "elastic") == "elastic":
+        lam, mu = elastic.lame(params["material.E"], params["material.nu"])
+        P, psi = elastic.svk_stress(F, lam, mu)
+        sub["strain_energy"] = jax.ops.segment_sum(model.volume * psi, model.body,
+                                                   num_segments=model.n_bodies)
+    else:
+        from . import plasticity
+        P, sub, flags = plasticity.stress_update(model, params, sub, F, v_half)
+        for bit, bad in flags.items():          # non-finite stress, distortion (re-reference)
+            state = flag_error(state, bit, bad)
+    if _energy_hourglass(model):
+        sub["hg_Q"] = local["hg_Q"]             # Q^{n+1}, for the next step's stress power
+        P = P + local["hg_Q"]
+    sub["F"] = F
+    state = state.replace(terms={**state.terms, "sph": sub})
+    detF = jnp.linalg.det(F)
+    state = flag_error(state, ERR_DET_F, detF <= 0.0)
+    return sph.internal_force(model, P), state
+
+
+def hourglass(model: Model, params, state: State, v_half, m, local):
     """Hourglass control, in the form the option 'hourglass_form' names: Ganzenmüller's projected
-    pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`,
-    computed in `sph_internal`, which applies its stress part; this term's force is the pair
-    part). Either way its work is booked as a non-conservative term's. For the energy form the
+    pair force (default) or the gradient of an hourglass energy (`sph.hourglass_energy_force`:
+    its pair part is this term's force, its stress part rides on `sph_internal`'s pass, both from
+    `pair_sums`). Either way its work is booked as a non-conservative term's. For the energy form the
     exact work is minus the hourglass energy stored at the time (a reference update resets delta
     to zero and so releases that part as dissipation): on the paper's sphere at 100 m/s the booked
     work is -3.529e-9 J against a stored 3.530e-9 J (tests/test_sph.py checks the O(dt^2)
     agreement)."""
     if _energy_hourglass(model):
-        return state.terms["sph"]["hg_pair"], state
-    F = state.terms["sph"]["F"]
-    return sph.hourglass_force(model, state.x, F, params["material.E"],
+        return local["hg_pair"], state
+    return sph.hourglass_force(model, state.x, local["F"], params["material.E"],
                                params["numerics.hourglass"]), state
 
 
-def viscosity(model: Model, params, state: State, v_half, m):
-    c0 = longitudinal_speed(params)
-    return sph.viscosity_force(model, state.x, v_half, m, params["material.rho"], c0,
-                               params["numerics.visc_alpha"], params["numerics.visc_beta"]), state
+def viscosity(model: Model, params, state: State, v_half, m, local):
+    """Monaghan artificial viscosity (`sph.viscosity_force`), computed in `pair_sums` with F."""
+    return local["viscosity"], state
 
 
-# Order matters only in that 'sph' must come first (it stores F for the hourglass term).
+# Order matters only in that 'sph' must come first (it stores F^{n+1} and hg_Q in the state).
 CONSERVATIVE = ("sph",)
 
 
@@ -171,13 +201,26 @@ def force_terms(model: Model):
     return [(k, f) for k, f in table if model.has(k)]
 
 
+def evaluate_forces(model: Model, params, state: State, v_half, m, skip=()):
+    """(forces {term name: (n, d)}, state, local) of the model's force terms, but those named in
+    `skip`, at positions state.x and drift velocities v_half; local is this evaluation's
+    `pair_sums`."""
+    with jax.named_scope("pair_sums"):
+        local = pair_sums(model, params, state, v_half, m)
+    forces = {}
+    for name, term in force_terms(model):
+        if name not in skip:
+            with jax.named_scope(name):
+                forces[name], state = term(model, params, state, v_half, m, local)
+    return forces, state, local
+
+
 # ---------------------------------------------------------------------------------------------
 # The step
 # ---------------------------------------------------------------------------------------------
 def make_step(model: Model):
     """Build `step(params, state) -> state` for this model's terms (plain Python `if`s on static
     flags: a term that is off is absent from the trace)."""
-    terms = force_terms(model)
     contact_stage = None
     if model.has("contact"):
         from . import contact
@@ -194,13 +237,8 @@ def make_step(model: Model):
         with jax.named_scope("drift"):
             x = state.x + dt * v_half
             state = state.replace(x=x)
-        f_total = jnp.zeros_like(x)
-        forces = {}
-        for name, term in terms:
-            with jax.named_scope(name):
-                f, state = term(model, params, state, v_half, m)
-            f_total = f_total + f
-            forces[name] = f
+        forces, state, local = evaluate_forces(model, params, state, v_half, m)
+        f_total = sum(forces.values(), jnp.zeros_like(x))
         with jax.named_scope("kick"):
             a = _constrain(model, f_total / m[:, None])
             v = _constrain(model, v_half + 0.5 * dt * a)
@@ -214,7 +252,7 @@ def make_step(model: Model):
                                   + 0.25 * dt * jnp.sum(f * (v_half + v)))
                     booked[name] = f
             if _energy_hourglass(model):            # its stress part (_hourglass_energy_parts)
-                work["hourglass"] = work["hourglass"] + state.terms["sph"]["hg_stress_work"]
+                work["hourglass"] = work["hourglass"] + local["hg_stress_work"]
             state = state.replace(v=v, a=a, t=state.t + dt, step=state.step + 1, work=work,
                                   terms={**state.terms, "booked_force": booked})
             bad = ~(jnp.all(jnp.isfinite(x), axis=1) & jnp.all(jnp.isfinite(v), axis=1))
@@ -233,9 +271,7 @@ def initial_state(model: Model, params, velocity) -> State:
                      "F": jnp.broadcast_to(jnp.eye(model.dim, dtype=dtype),
                                            (model.n, model.dim, model.dim))}}
     if _energy_hourglass(model):
-        terms["sph"].update(hg_Q=jnp.zeros((model.n, model.dim, model.dim), dtype),
-                            hg_pair=jnp.zeros((model.n, model.dim), dtype),
-                            hg_stress_work=jnp.zeros((), dtype))
+        terms["sph"]["hg_Q"] = jnp.zeros((model.n, model.dim, model.dim), dtype)
     if not model.has("sph"):
         terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype)}}
     elif model.option("material", "elastic") != "elastic":
@@ -256,13 +292,9 @@ def initial_state(model: Model, params, velocity) -> State:
     # pre-loaded ones); the work counters are not advanced by this evaluation.
     # f_k^0 of each booked term starts the work recursion (see the module docstring).
     m = masses(model, params)
-    f_total = jnp.zeros_like(model.X)
-    booked = {}
-    for name, term in force_terms(model):
-        f, state = term(model, params, state, state.v, m)
-        f_total = f_total + f
-        if name not in CONSERVATIVE:
-            booked[name] = f
+    forces, state, _ = evaluate_forces(model, params, state, state.v, m)
+    f_total = sum(forces.values(), jnp.zeros_like(model.X))
+    booked = {k: f for k, f in forces.items() if k not in CONSERVATIVE}
     return state.replace(a=_constrain(model, f_total / m[:, None]),
                          terms={**state.terms, "booked_force": booked})
 

@@ -50,7 +50,9 @@ def _terms(model, x, v, m, P):
     return {"F": F, "force": sph.internal_force(model, P),
             "hourglass": sph.hourglass_force(model, x, F, 7e10, 1.0),
             "hourglass_energy": sph.hourglass_energy_force(model, x, F, 7e10, 1.0),
-            "viscosity": sph.viscosity_force(model, x, v, m, 2700.0, 6000.0, 1.0, 2.0)}
+            "viscosity": sph.viscosity_force(model, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+            **dict(zip(("F_fused", "viscosity_fused"), sph.deformation_gradient_and_viscosity(
+                model, x, v, m, 2700.0, 6000.0, 1.0, 2.0)))}
 
 
 def test_native_builds():
@@ -83,6 +85,31 @@ def test_native_packed_rows_equal_jax():
     for k in ra:
         scale = float(jnp.max(jnp.abs(ra[k])))
         assert scale > 0
+        err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
+        assert err < 2e-5, (k, err)
+
+
+def test_native_recomputed_pair_weights_on_an_irregular_reference():
+    """The packed loops recompute the pair weights (g, c, hg, dwdr) from X, V and L instead of
+    reading the stored ones (native_simd.h, spline16). On a lattice every particle has the same
+    volume and nearly the same L, where swapping i and j in V_i V_j or L_j would go unseen; here
+    the reference positions are displaced by up to 15 % of the spacing and the volumes vary by
+    +-30 %, as after reference updates, and the native sums still equal the pure-JAX ones, which
+    read the float64-computed stored weights."""
+    import dataclasses
+    rng = np.random.default_rng(7)
+    ps = geometry.box((12e-3, 9e-3, 7e-3), 1e-3, "hcp")
+    ps = dataclasses.replace(ps, x=ps.x + 1.5e-4 * rng.uniform(-1, 1, ps.x.shape),
+                             volume=ps.volume * rng.uniform(0.7, 1.3, ps.n))
+    a = build_model(ps, 1.2e-3, ("sph", "hourglass", "viscosity"), options={"kernels": "jax"},
+                    dtype=jnp.float32)
+    b = with_option(a, "kernels", "native")
+    L = np.asarray(a.L)
+    assert np.ptp(L[:, 0, 0]) > 0.1 * np.abs(L[:, 0, 0]).mean()     # L really varies
+    args = _fields(a, seed=2)
+    ra, rb = jax.jit(_terms)(a, *args), jax.jit(_terms)(b, *args)
+    for k in ra:
+        scale = float(jnp.max(jnp.abs(ra[k])))
         err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
         assert err < 2e-5, (k, err)
 

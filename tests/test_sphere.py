@@ -181,10 +181,14 @@ def test_stop_when_separated_keeps_the_outcome():
     """run.stop_when_separated ends a bouncing impact once the particle has flown off. The claim
     it rests on is checked on the full run: after the stop time no contact impulse or link
     acts again and the impactor's momentum stays constant (a free body); the stopped run's
-    rebound velocity and stuck fraction are then those of the full run."""
-    full = coarse_run("impact.velocity=100", "run.t_end=3.5e-7", "run.chunk=100")
-    stop = coarse_run("impact.velocity=100", "run.t_end=3.5e-7", "run.chunk=100",
-                      "run.stop_when_separated=true")
+    rebound velocity and stuck fraction are then those of the full run. In float64: in float32
+    the rounding of the velocity updates alone moves a free body's momentum by ~1e-6 relative over
+    the run (measured 0.9e-6 and 1.1e-6 with two orderings of the same pair sums; 1.9e-15 in
+    float64, as fast here), which is no test of "constant"."""
+    sets = ("impact.velocity=100", "run.t_end=3.5e-7", "run.chunk=100",
+            "numerics.precision=float64")
+    full = coarse_run(*sets)
+    stop = coarse_run(*sets, "run.stop_when_separated=true")
     s, f = stop.summary, full.summary
     assert f.get("separated_at") is None and s["error"] is None
     t_sep = s["separated_at"]
@@ -195,8 +199,8 @@ def test_stop_when_separated_keeps_the_outcome():
     assert not np.any(np.asarray(full.series["contacts"])[after])
     assert not np.any(np.asarray(full.series["links"])[after])
     vz = np.asarray(full.series["com_velocity"])[after, full.sim.model.impactor, 2]
-    assert vz[0] > 0.0 and np.ptp(vz) < 1e-6 * abs(vz[0]), (vz.min(), vz.max())
-    assert s["rebound_velocity"] == pytest.approx(f["rebound_velocity"], rel=1e-6)
+    assert vz[0] > 0.0 and np.ptp(vz) < 1e-12 * abs(vz[0]), (vz.min(), vz.max())
+    assert s["rebound_velocity"] == pytest.approx(f["rebound_velocity"], rel=1e-12)
     assert s["sticks"] == f["sticks"] and s["stuck_fraction"] == f["stuck_fraction"] == 0.0
 
 

@@ -13,7 +13,7 @@ import jsph
 from jsph import geometry
 from jsph.model import build_model
 from jsph.scene import SceneError, validate
-from jsph.step import force_terms, initial_state, make_step, masses, rollout
+from jsph.step import evaluate_forces, force_terms, initial_state, make_step, masses, rollout
 
 E, NU, RHO = 70e9, 0.3, 2700.0
 C_L = math.sqrt(E * (1 - NU) / ((1 + NU) * (1 - 2 * NU)) / RHO)
@@ -45,8 +45,9 @@ def test_off_terms_absent_from_trace(kernels):
     """Elastic single-body physics with hourglass and viscosity off: the lowered step names only
     the sph stage (named scopes), and it has exactly the two pair loops of F and the internal force
     (slot loops of the pure-JAX kernels, or calls of the native ones); each term switched on adds
-    its scope and one pair loop. Contact, adhesion, absorbing and plasticity never appear when
-    off."""
+    its scope and one pair loop, except that the native build computes the viscosity in the
+    deformation gradient's call (sph.deformation_gradient_and_viscosity). Contact, adhesion,
+    absorbing and plasticity never appear when off."""
     k = [f"numerics.kernels={kernels}"]
     bare, jp0 = _hlo(_impact(k + ["numerics.hourglass=0.0", "numerics.visc_alpha=0.0",
                                   "numerics.visc_beta=0.0"]))
@@ -64,7 +65,10 @@ def test_off_terms_absent_from_trace(kernels):
         assert _count(jp1.jaxpr, "scan") + _count(jp1.jaxpr, "while") == 0
         loops = lambda jp: _count(jp.jaxpr, "ffi_call")
     assert loops(jp0) == 2
-    assert loops(jp1) == 4
+    assert loops(jp1) == (4 if kernels == "jax" else 3)
+    if kernels == "native":     # the fused call where viscosity is on, the plain one where off
+        assert "jsph_grad_viscosity_" in full and "jsph_viscosity_" not in full
+        assert "jsph_grad_f" in bare and "jsph_grad_viscosity_" not in bare
 
 
 def test_velocity_sweep_reuses_one_compiled_step():
@@ -129,10 +133,10 @@ def _omega_max(model, params, iters=150):
     iteration on M^-1 K (K v = -d f(X + eps v)/d eps, by forward-mode AD)."""
     st = initial_state(model, params, jnp.zeros_like(model.X))
     m = masses(model, params)[:, None]
-    (name, term), = force_terms(model)
+    (name, _), = force_terms(model)
 
     def force(u):
-        return term(model, params, st.replace(x=model.X + u), u, m[:, 0])[0]
+        return evaluate_forces(model, params, st.replace(x=model.X + u), u, m[:, 0])[0][name]
     op = jax.jit(lambda v: -jax.jvp(force, (jnp.zeros_like(v),), (v,))[1] / m)
     v = jnp.asarray(np.random.default_rng(0).normal(size=model.X.shape))
     for _ in range(iters):
