@@ -185,7 +185,8 @@ def viscosity(model: Model, params, state: State, v_half, m, local):
     return local["viscosity"], state
 
 
-# Order matters only in that 'sph' must come first (it stores F^{n+1} and hg_Q in the state).
+# No term reads another's result (what they share comes from `pair_sums`); the order is that of
+# the force sum.
 CONSERVATIVE = ("sph",)
 
 
