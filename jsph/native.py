@@ -52,7 +52,8 @@ SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one libr
            _HERE / "native_reference.cc")
 HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
-OPS = ("grad", "grad_viscosity", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi", "material")
+OPS = ("grad", "grad_viscosity", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi",
+       "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
