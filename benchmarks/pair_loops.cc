@@ -184,14 +184,13 @@ int main(int argc, char** argv) {
   packed = true;
   simd::Packed pk;
   if (!simd::packed(n, true, pk)) return 3;
-  const float iv = 1.f / simd::volume_unit(h);     // volumes in units of V_ref in the rows
   auto pack = [&](auto&& fill) {
     blocks([&](int64_t a, int64_t b) { fill(a, b); });
     simd::zero_tail(pk, n);
   };
   add("internal_force", "packed", 3, 1, [&](Variant& o) {
     pack([&](int64_t a, int64_t b) {
-      pack_force(pk, P.data(), L.data(), X.data(), vol.data(), iv, a, b);
+      pack_force(pk, P.data(), L.data(), X.data(), vol.data(), h, a, b);
     });
     blocks([&](int64_t a, int64_t b) {
       force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
@@ -199,7 +198,7 @@ int main(int argc, char** argv) {
   });
   add("hourglass", "packed", 3, 1, [&](Variant& o) {
     pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), iv, a, b);
+      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
     });
     blocks([&](int64_t a, int64_t b) {
       hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
@@ -207,7 +206,7 @@ int main(int argc, char** argv) {
   });
   add("hourglass_energy", "packed", 3, 9, [&](Variant& o) {
     pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), iv, a, b);
+      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
     });
     blocks([&](int64_t a, int64_t b) {
       hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
@@ -223,7 +222,7 @@ int main(int argc, char** argv) {
   });
   add("deformation_gradient", "packed", 9, 1, [&](Variant& o) {
     pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), iv, nullptr, nullptr, a, b);
+      pack_grad(pk, x.data(), X.data(), vol.data(), h, nullptr, nullptr, a, b);
     });
     blocks([&](int64_t a, int64_t b) {
       grad_block16<false>(pk, j.data(), L.data(), h, o.out1.data(), nullptr, nullptr, n, K, a, b);
@@ -231,7 +230,7 @@ int main(int argc, char** argv) {
   });
   add("grad_viscosity", "packed", 9, 3, [&](Variant& o) {
     pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), iv, v.data(), m.data(), a, b);
+      pack_grad(pk, x.data(), X.data(), vol.data(), h, v.data(), m.data(), a, b);
     });
     blocks([&](int64_t a, int64_t b) {
       grad_block16<true>(pk, j.data(), L.data(), h, o.out1.data(), o.out2.data(), o.out3.data(),

@@ -30,6 +30,7 @@ the full 0.35 µs. `--full-length` runs every case to the end.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import pathlib
 import time
@@ -55,10 +56,21 @@ KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stu
         "adhesion_energy_consumed", "separated_at", "simulated_time")
 
 
+@functools.lru_cache(maxsize=None)
 def scene_value(key):
     """The sphere scene's own value of `key` (jsph/scenes/sphere.toml)."""
     import jsph
     return jsph.load_scene("sphere", [])[key]
+
+
+def check_sets(prog: str, sets) -> None:
+    """Stop with the scene's message (key, value, allowed range; exit 1) if the sphere scene
+    rejects `sets`: before any worker starts or any file is written."""
+    import jsph
+    try:
+        jsph.load_scene("sphere", list(sets))
+    except jsph.SceneError as e:
+        raise SystemExit(f"{prog}: {e}")
 
 
 def chunk_for(cfl: float | None) -> int:
@@ -327,11 +339,7 @@ def main(argv=None):
         return combine(a.combine, a.tag or "combined")
     only = set(a.only or ("table3", "fig8", "shapes"))
     cfl = [] if a.cfl is None else [f"run.cfl={a.cfl}"]
-    import jsph
-    try:        # a bad --cfl or --set names its key and range here, before any worker starts
-        jsph.load_scene("sphere", (QUICK if a.quick else []) + cfl + list(a.sets))
-    except jsph.SceneError as e:
-        raise SystemExit(f"paper_sphere.py: {e}")
+    check_sets("paper_sphere.py", (QUICK if a.quick else []) + cfl + list(a.sets))
     stop = ([] if a.full_length or a.sweep else
             ["run.stop_when_separated=true", f"run.chunk={chunk_for(a.cfl)}"])
     base = (QUICK if a.quick else []) + stop + cfl + list(a.sets)

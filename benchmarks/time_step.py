@@ -31,7 +31,7 @@ import argparse
 import time
 
 from _common import RESULTS, write
-from paper_sphere import chunk_for, run_cells, scene_value
+from paper_sphere import check_sets, chunk_for, run_cells, scene_value
 
 
 def errors(row, ref):
@@ -87,12 +87,8 @@ def main(argv=None):
                     metavar="KEY=VALUE", help="scene key for every run (repeatable)")
     ap.add_argument("--tag", default="")
     a = ap.parse_args(argv)
-    import jsph
     for cfl in a.cfl:   # a bad factor or --set names its key and range here, before any run
-        try:
-            jsph.load_scene("sphere", list(a.sets) + [f"run.cfl={cfl}"])
-        except jsph.SceneError as e:
-            raise SystemExit(f"time_step.py: {e}")
+        check_sets("time_step.py", list(a.sets) + [f"run.cfl={cfl}"])
     tasks = []
     for v in a.velocities:
         for cfl in a.cfl:

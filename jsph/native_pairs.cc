@@ -239,7 +239,8 @@ inline void for_each_group16(const simd::Packed& p, const int32_t* __restrict j,
 // the correction L applied per particle (simd::spline16 says why). The portable loops read them.
 // Pair (i, j), X_ij = X_i - X_j, R = |X_ij|:
 //   gw_ij = V_j dW/dR(R) X_ij / R,  g = L_i gw,  c = L_j gw,  hg = V_i V_j W(R) / R^2,  dwdr = dW/dR
-// Volumes are packed in units of V_ref and the kernel in units of 1/V_ref (simd::volume_unit).
+// Volumes are packed in units of V_ref and the kernel in units of 1/V_ref (simd::volume_unit);
+// the pack functions and the loops derive V_ref from the same float h argument.
 // Lanes of empty slots (j = i, R = 0) and past the block's end are masked to zero.
 inline __mmask16 real_pairs(__m512 R2, int64_t m) {
   return _mm512_cmp_ps_mask(R2, _mm512_setzero_ps(), _CMP_GT_OQ) & simd::lanes(m);
@@ -252,7 +253,8 @@ inline __m512 safe_r2(__mmask16 ok, __m512 R2) {
 // Row layout of the deformation-gradient loop: x (0-2), X (3-5), V (6), and with the viscosity
 // v (7-9), m (10).
 inline void pack_grad(const simd::Packed& p, const float* x, const float* X, const float* V,
-                      float inv_vref, const float* v, const float* m, int64_t i0, int64_t i1) {
+                      float h, const float* v, const float* m, int64_t i0, int64_t i1) {
+  const float inv_vref = 1.f / simd::volume_unit(h);
   for (int64_t i = i0; i < i1; ++i) {
     float r[11] = {};
     for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = X[i * 3 + a];
@@ -329,7 +331,8 @@ void grad_block16(const simd::Packed& p, const int32_t* __restrict j, const floa
 
 // Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14), V (15).
 inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
-                           const float* V, float inv_vref, int64_t i0, int64_t i1) {
+                           const float* V, float h, int64_t i0, int64_t i1) {
+  const float inv_vref = 1.f / simd::volume_unit(h);
   for (int64_t i = i0; i < i1; ++i) {
     float v[16];
     for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
@@ -427,7 +430,8 @@ void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j
 // float32 too and a free body's momentum changes only by the rounding of the per-particle sums
 // (the stored c and g, rounded separately, do not have this property).
 inline void pack_force(const simd::Packed& p, const float* P, const float* L, const float* X,
-                       const float* V, float inv_vref, int64_t i0, int64_t i1) {
+                       const float* V, float h, int64_t i0, int64_t i1) {
+  const float inv_vref = 1.f / simd::volume_unit(h);
   for (int64_t i = i0; i < i1; ++i) {
     float r[13];
     const float *Pi = P + i * 9, *Li = L + i * 9;
@@ -572,8 +576,7 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
   if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_grad(p, px, X.typed_data(), vol.typed_data(), 1.f / simd::volume_unit(h),
-                      nullptr, nullptr, i0, i1);
+            pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), nullptr, nullptr, i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
             grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
@@ -605,8 +608,7 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
   if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_grad(p, px, X.typed_data(), vol.typed_data(), 1.f / simd::volume_unit(h), pv,
-                      pm, i0, i1);
+            pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), pv, pm, i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
             grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
@@ -638,8 +640,7 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
   if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_force(p, pP, L.typed_data(), X.typed_data(), pv, 1.f / simd::volume_unit(h),
-                       i0, i1);
+            pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
             force_block16(p, pj, T(h), pf, n, K, i0, i1);
@@ -668,7 +669,7 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, vol.typed_data(), 1.f / simd::volume_unit(h), i0, i1);
+            pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
             hourglass_block16(p, pj, T(h), pf, n, K, i0, i1);
@@ -698,7 +699,7 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
   if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, vol.typed_data(), 1.f / simd::volume_unit(h), i0, i1);
+            pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
           },
           [&](const auto& p, int64_t i0, int64_t i1) {
             hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);

@@ -325,11 +325,9 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
     """(F, viscosity force) of `deformation_gradient`(x) and `viscosity_force`(x, v, ...), in one
     pass over the pairs where the packed native loops run: both sums read the neighbour rows of
     x and the kernel slope of the same reference pairs, so the fused loop reads and recomputes
-    them once (measured on the paper's sphere, one core: 4.7 ms for the two loops apart, 3.1 ms
-    fused; README "Recomputed pair weights"). Elsewhere the two functions, as they are."""
-    if model.option("kernels", "jax") != "native":
-        return (deformation_gradient(model, x),
-                viscosity_force(model, x, v, mass, rho, c0, alpha, beta))
+    them once (paper's sphere, one thread: 2.35 + 2.65 ms for the two packed loops apart, 3.22 ms
+    fused; results/pair_loops_recompute.json). The pure-JAX path and the portable C++ build run
+    the two sums one after the other."""
     pr = model.pairs
 
     def pure(x, v, m, j, g, dwdr, *, h):
