@@ -46,12 +46,11 @@ def case_overrides(scale, adhesion, quick, precision, auto_dt=False, steps=20000
     return sets
 
 
-def run_case(scale, adhesion, quick, precision, every, auto_dt=False, steps=20000):
-    import jax
+def run_case(scale, adhesion, quick, precision, every, auto_dt=False, steps=20000, sets=()):
     import jsph
     from jsph import driver
     flat = jsph.load_scene("cylinder", case_overrides(scale, adhesion, quick, precision, auto_dt, steps)
-                           + [("run.record_every", every), ("run.chunk", 50 * every)])
+                           + [("run.record_every", every), ("run.chunk", 50 * every)] + list(sets))
     sim = jsph.build(flat)
     t0 = time.perf_counter()
     res = driver.run(sim, progress=sys.stderr.isatty(), throw=False)
@@ -60,7 +59,8 @@ def run_case(scale, adhesion, quick, precision, every, auto_dt=False, steps=2000
     ser = res.series
     keys = ("rebound_velocity", "stuck_fraction", "stuck_fraction_of_max", "sticks",
             "adhesion_energy_consumed", "adhesion_energy_available", "adhesion_energy_formed",
-            "adhesion_energy_consumed_fraction", "min_gap_over_spacing", "contact_residual_max",
+            "adhesion_energy_consumed_fraction", "adhesion_hidden_dissipation",
+            "min_gap_over_spacing", "contact_residual_max",
             "contact_iterations_max", "steps", "dt", "particles", "particles_by_body",
             "wall_seconds", "compile_seconds", "particle_steps_per_second", "device", "error",
             "precision")
@@ -133,23 +133,30 @@ def main(argv=None):
     ap.add_argument("--adhesion", default="0,1", help="which of without (0) / with (1) adhesion")
     ap.add_argument("--every", type=int, default=0, help="record every N steps (0: auto)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="scene overrides for every case, e.g. adhesion.work=gap")
+    ap.add_argument("--tag", default="", help="appended to the output file names")
     args = ap.parse_args(argv)
     outdir = pathlib.Path(__file__).parent / "results"
     outdir.mkdir(parents=True, exist_ok=True)
     tag = "_quick" if args.quick else ("_autodt" if args.auto_dt else
                                        ("" if args.steps == 20000 else f"_{args.steps}steps"))
+    tag += args.tag
     out = pathlib.Path(args.out) if args.out else outdir / f"paper_cylinder{tag}.json"
     every = args.every or (1 if args.quick else (2 if args.auto_dt else 20))
     results = {}
     for scale in [float(s) for s in args.scales.split(",")]:
         for adhesion in [a == "1" for a in args.adhesion.split(",")]:
-            r = run_case(scale, adhesion, args.quick, args.precision, every, args.auto_dt, args.steps)
+            r = run_case(scale, adhesion, args.quick, args.precision, every, args.auto_dt, args.steps,
+                         args.sets)
             r.update(scale=scale, adhesion=adhesion,
                      spacing=5e-6 if args.quick and not args.auto_dt else 2.5e-6)
             results[f"x{scale:g}_{'adhesion' if adhesion else 'free'}"] = r
             tmp = f"{out}.tmp"
             with open(tmp, "w") as f:
-                json.dump({"paper": PAPER, "quick": args.quick, "cases": results}, f, default=float)
+                json.dump({"paper": PAPER, "quick": args.quick, "sets": args.sets,
+                           "command": " ".join(["python benchmarks/paper_cylinder.py"] + sys.argv[1:]),
+                           "cases": results}, f, default=float)
             os.replace(tmp, out)
     plots(results, outdir, tag)
     print(json.dumps({k: {kk: v[kk] for kk in ("rebound_velocity", "stuck_fraction", "sticks",

@@ -3,9 +3,9 @@
     jsph sweep SCENE --vary impact.velocity=100:1000:100 [--vary adhesion.G_c=0.002,0.01]
                [--set K=V ...] [--batch B] [--devices N] [--summary sweep.json]
     jsph grad SCENE --wrt adhesion.G_c --of rebound_velocity [--mode forward|reverse] [--set ...]
-    jsph calibrate SCENE --window 400:700 --velocities 200:900:100 --param adhesion.G_c
-               [--param adhesion.sigma_c] [--iterations N] [--lr 0.1] [--devices N]
-               [--summary calib.json]
+    jsph calibrate SCENE --window 650:inf --velocities 300:1000:100 --param adhesion.G_c
+               [--param adhesion.sigma_c] [--check-velocities 350:950:100] [--iterations N]
+               [--lr 0.1] [--width 1] [--devices N] [--summary calib.json]
 
 Several processes or hosts (sweep, calibrate): start the same command in every process with
 `--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed` alone where JAX
@@ -16,6 +16,7 @@ writes `--summary` (see jsph.sharding).
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 from . import scene as scene_mod
@@ -44,12 +45,18 @@ def add_parsers(sub):
 
     c = sub.add_parser("calibrate", help="fit adhesion parameters to a sticking window by gradients")
     c.add_argument("scene")
-    c.add_argument("--window", required=True, metavar="LO:HI", help="velocities [m/s] that stick")
+    c.add_argument("--window", required=True, metavar="LO:HI",
+                   help="velocities [m/s] that stick; HI may be inf (no upper bound)")
     c.add_argument("--velocities", required=True, metavar="START:STOP:STEP|A,B,C")
-    c.add_argument("--param", action="append", default=[], metavar="KEY")
+    c.add_argument("--check-velocities", default=None, metavar="START:STOP:STEP|A,B,C",
+                   help="more velocities for the hard check at the fitted parameters (not fitted)")
+    c.add_argument("--param", action="append", default=[], metavar="KEY",
+                   help="adhesion.G_c (default), adhesion.sigma_c, adhesion.activation_threshold "
+                        "or a material constant; repeat for several")
     c.add_argument("--iterations", type=int, default=20)
     c.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on log-parameters")
-    c.add_argument("--width", type=float, default=0.005, help="softness of the 1 %% sticking rule")
+    c.add_argument("--width", type=float, default=1.0,
+                   help="temperature of the logistic loss on the sticking margin (log units)")
     c.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     c.add_argument("--devices", type=int, default=None,
                    help="shard the velocities over N devices (default: all)")
@@ -116,11 +123,18 @@ def cmd_calibrate(args):
     try:
         lo, hi = (float(x) for x in args.window.split(":"))
     except ValueError:
-        raise scene_mod.SceneError(f"--window {args.window!r}: expected LO:HI in m/s") from None
+        raise scene_mod.SceneError(f"--window {args.window!r}: expected LO:HI in m/s "
+                                   f"(HI may be inf)") from None
+    if not (math.isfinite(lo) and lo >= 0 and lo < hi):
+        raise scene_mod.SceneError(f"--window {args.window!r}: needs 0 <= LO < HI, LO finite "
+                                   f"(HI may be inf)")
+    if not args.width > 0:
+        raise scene_mod.SceneError(f"--width {args.width!r}: must be > 0")
     _, vels = parse_vary(f"impact.velocity={args.velocities}")
+    check = parse_vary(f"impact.velocity={args.check_velocities}")[1] if args.check_velocities else ()
     out = calibrate(flat, vels, window=(lo, hi), fit=args.param or ["adhesion.G_c"],
                     iterations=args.iterations, learning_rate=args.lr, width=args.width,
-                    devices=args.devices,
+                    devices=args.devices, check_velocities=check,
                     log=None if args.quiet else (lambda m: print(m, file=sys.stderr)))
     if main:
         print(_write(args.summary, out))

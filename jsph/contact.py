@@ -63,19 +63,48 @@ Cohesive links (§2.5, Eqs. (11)–(13))
     removes, so the energy balance closes to round-off). The link breaks when W >= G_c S; at the
     breaking step only the part q' of the multiplier that consumes exactly what is left is
     applied, q' = (u_a - sqrt(u_a^2 - 2 w (G_c S - W)))/w, so energy is conserved to the step and
-    the outcome is continuous in G_c. (`adhesion.relaxation`, issue 5, will smooth exactly this
-    switch and the link creation test; its zero limit must be this hard model.)
+    the outcome is continuous in G_c.
+
+    Other readings of Eq. (13) (`adhesion.work`): "gap" books 1/2 (Lambda^n + Lambda^{n+1})
+    times the actual gap change over the step after the multiplier acted, "predicted" times the
+    predicted opening dt u_a. A held rigid link hardly opens, so under "gap" it books almost
+    nothing and acts as a weld; what its pull removes from the kinetic energy beyond what it
+    booked is kept per link as adhesion_hidden_dissipation, so the energy balance still closes.
+    With sigma_c = inf the rigid link encloses no area in Fig. 2: what it consumes under
+    "impulse" is the kinetic energy its hold cancels, O(dt) per unit time for a held pair
+    (tests/test_cohesive.py measures N F^2 w dt^2 / 2), a discretisation quantity.
+
+    Cohesive laws (`adhesion.law`): "rigid" is the paper's link above. "exponential" is an
+    initially rigid law with exponential softening, t = sigma_c exp(-delta_max/delta_c),
+    G_c = sigma_c delta_c (Camacho & Ortiz 1996, doi:10.1016/0020-7683(95)00255-3, with the
+    exponential softening of Ortiz & Pandolfi 1999, doi:10.1002/(SICI)1097-0207(19990330)44:9
+    <1267::AID-NME486>3.0.CO;2-7): the link is held shut by its multiplier while the pull stays
+    below S t(delta_max) (the same capped constraint as Dugdale's, so it is stable at any dt) and
+    opens with that pull past it; the strength falls as delta_max grows and never recovers (no
+    healing); unloading is rigid. Its consumption is the law's exact dissipation,
+    S G_c (exp(-x_old) - exp(-x_new)), x = delta_max/delta_c, so a pull-off takes G_c S whatever
+    the time step; the link breaks at delta_max = ln(1000) delta_c (all but 1e-3 of G_c S
+    consumed). The initially rigid form is chosen over the intrinsic t = e sigma_c (delta/delta_c)
+    exp(-delta/delta_c): the intrinsic law's initial stiffness e^2 sigma_c^2 / G_c per unit area
+    (about 7e16 Pa/m for sigma_c = 100 MPa, G_c = 1 J/m^2) puts a linked pair's frequency at
+    0.4-3 / dt at jsph's time step, which an explicit step cannot run.
+
+    Bonding activation (`adhesion.activation`): a pair's capacity G_c S and strength sigma_c are
+    scaled every step by a = 1/(1 + exp(-(phi - threshold)/width)), phi the pair's mean equivalent
+    plastic strain or temperature (the paper's "local sticking activation criterion", §5).
 
     Links are keyed by the particle pair, not by a candidate slot: a table (n_s, Kl) per surface
     particle (the lower index of the pair) of partner, active/broken flags, consumed work W and
     last multiplier Lambda [N], which no rebuild of the candidate list touches. A full table sets
     ERR_LINK_OVERFLOW.
 
-    Re-contact of a broken pair (the paper is silent): the pair keeps full frictionless contact
-    but never links again. Its cohesive energy G_c S was spent creating the two free surfaces;
-    healing would let every rebound of a vibrating interface draw a fresh G_c S, so the energy an
-    interface can absorb would grow with the number of touches (dt- and resolution-dependent)
-    instead of being the material's G_c per unit area. Tested in tests/test_contact.py.
+    Re-contact of a broken pair (the paper is silent): by default the pair keeps full
+    frictionless contact but never links again. Its cohesive energy G_c S was spent creating the
+    two free surfaces; healing would let every rebound of a vibrating interface draw a fresh
+    G_c S, so the energy an interface can absorb would grow with the number of touches (dt- and
+    resolution-dependent) instead of being the material's G_c per unit area. Tested in
+    tests/test_contact.py. `adhesion.relink = true` lets such a pair link again, with fresh
+    surfaces (W = 0), when it is pushed back into contact (tests/test_cohesive.py).
 
 Energy bookkeeping: state.work["contact"] accumulates the work of all impulses J in the
 leapfrog energy identity, J.(v^{n+1/2} + v^{n-1/2})/2 (exact kinetic-energy change for free
@@ -102,6 +131,7 @@ import numpy as np
 
 from . import native
 from .model import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, Model, State
+from .scene import SceneError
 
 # A cell grid of at most GRID cells per axis keeps the flat cell key below 2^30 (int32).
 GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
@@ -201,7 +231,7 @@ def static_options(ps, flat: dict, radius=None) -> dict:
             occ = max(occ, int(cnt.max()))
     cc = flat.get("contact.cell_capacity", 0) or _ceil4(2.5 * occ)
     kl = flat.get("adhesion.capacity", 0) or kc
-    return {"contact.cutoff": float(rc), "contact.skin": float(skin),
+    return {**adhesion_options(flat), "contact.cutoff": float(rc), "contact.skin": float(skin),
             "contact.rows": pair_rows(bs),
             "contact.capacity": int(kc), "contact.cell_capacity": int(cc),
             "adhesion.capacity": int(kl),
@@ -212,6 +242,61 @@ def static_options(ps, flat: dict, radius=None) -> dict:
                                            or min(len(surf) * (kc + kl), _ceil4(2 * len(surf) + 16))),
             "contact.tolerance": float(flat.get("contact.tolerance", 1e-6)),
             "contact.n_surface": int(len(surf))}
+
+
+# Defaults of the static adhesion choices (keys.py documents each).
+ADHESION_DEFAULTS = {"adhesion.law": "rigid", "adhesion.work": "impulse", "adhesion.relink": False,
+                     "adhesion.activation": "none"}
+# The exponential law's link breaks at delta_max = X_BREAK delta_c, where the traction has fallen to
+# exp(-X_BREAK) = 1e-3 sigma_c and all but 1e-3 of G_c S has been consumed.
+X_BREAK = math.log(1e3)
+
+
+def adhesion_options(flat: dict) -> dict:
+    """The static adhesion choices with their defaults, checked against each other: the finite
+    law needs a finite sigma_c and a positive G_c; `adhesion.work` books the rigid law's Eq. (13)
+    (the exponential law books its own exact dissipation); an activation needs its threshold and
+    width (`SceneError` naming the key and the allowed values)."""
+    out = {k: flat.get(k, v) for k, v in ADHESION_DEFAULTS.items()}
+    if not flat.get("adhesion.enabled", False):
+        return out
+    if out["adhesion.law"] == "exponential":
+        sc, gc = flat.get("adhesion.sigma_c", math.inf), flat.get("adhesion.G_c", 0.0)
+        if not math.isfinite(sc):
+            raise SceneError(f"adhesion.sigma_c = {sc!r}: adhesion.law = 'exponential' needs a finite "
+                             f"cohesive stress, allowed (0, inf) Pa")
+        if not gc > 0:
+            raise SceneError(f"adhesion.G_c = {gc!r}: adhesion.law = 'exponential' needs G_c > 0 J/m^2 "
+                             f"(delta_c = G_c / sigma_c)")
+        if out["adhesion.work"] != "impulse":
+            raise SceneError(f"adhesion.work = {out['adhesion.work']!r}: the bookkeeping choice applies "
+                             f"to adhesion.law = 'rigid'; the exponential law books its own dissipation "
+                             f"(leave adhesion.work at 'impulse')")
+    if out["adhesion.activation"] != "none":
+        if not flat.get("material.plastic", False):
+            raise SceneError(f"adhesion.activation = {out['adhesion.activation']!r} reads the plastic "
+                             f"strain or temperature of the Johnson–Cook material: it needs "
+                             f"material.plastic = true (or adhesion.activation = 'none')")
+        for k in ("adhesion.activation_threshold", "adhesion.activation_width"):
+            if k not in flat:
+                raise SceneError(f"{k} is missing: adhesion.activation = "
+                                 f"{out['adhesion.activation']!r} needs it")
+    return out
+
+
+def activation(model: Model, params, state: State, a_surf, b_surf):
+    """Bonding activation of the pairs (a_surf, b_surf) of surface indices (sentinel n_s allowed):
+    a = 1 / (1 + exp(-(phi - threshold)/width)), phi the mean over the pair's two ends of the
+    equivalent plastic strain or the temperature (the paper's "local sticking activation
+    criterion", §5). Smooth, so the bond capacity stays differentiable in the threshold."""
+    kind = model.option("adhesion.activation")
+    if kind == "none":
+        return None
+    field = state.terms["sph"]["p" if kind == "plastic_strain" else "T"]
+    phi = _pad(field[model.extra["contact_surf"]])
+    mean = 0.5 * (phi[a_surf] + phi[b_surf])
+    z = (mean - params["adhesion.activation_threshold"]) / params["adhesion.activation_width"]
+    return jax.nn.sigmoid(z)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,7 +384,7 @@ def initial_substate(model: Model, params) -> dict:
             "need_links": jnp.sum(used, axis=1).max().astype(jnp.int32),
             "need_active": jnp.zeros((), jnp.int32),
             "link_j": link_j, "link_active": used, "link_broken": jnp.zeros((nr, kl), bool),
-            "link_W": z, "link_lam": z, "link_E": E,
+            "link_W": z, "link_lam": z, "link_E": E, "link_dmax": z, "link_hidden": z,
             "residual": jnp.zeros((), dtype), "iterations": jnp.zeros((), jnp.int32),
             "n_contacts": jnp.zeros((), jnp.int32),
             "min_gap": jnp.full((), jnp.inf, dtype), "mean_gap": jnp.zeros((), dtype)}
@@ -334,6 +419,19 @@ def adhesion_surface(Ra, Rb, dim: int):
     if dim == 2:
         return Ra + Rb
     return 0.5 * jnp.pi * (Ra**2 + Rb**2)
+
+
+def link_capacity(model: Model, params, state: State, rows, link_j):
+    """Energy E = G_c S a [J] of the link slots (rows (r, 1), link_j (r, Kl) surface indices,
+    sentinel n_s -> 0): Eq. (11)'s surface, the activation a of the pair (1 without one)."""
+    ns = int(model.extra["contact_surf"].shape[0])
+    R = model.extra["contact_radius"]
+    S = adhesion_surface(R[rows], _pad(R)[link_j], model.dim)                          # Eq. (11)
+    E = params.get("adhesion.G_c", 0.0) * S
+    if model.has("adhesion"):
+        a = activation(model, params, state, jnp.broadcast_to(rows, link_j.shape), link_j)
+        E = E if a is None else E * a
+    return jnp.where(link_j < ns, E, 0.0).astype(R.dtype)
 
 
 def _safe_norm(d, valid):
@@ -470,8 +568,22 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     sigma_c = jnp.asarray(params.get("adhesion.sigma_c", jnp.inf), dtype)
     # sigma_c = inf (Griffith) must not meet a zero tangent in a product (inf * 0 = NaN in jvp).
     griffith = jnp.isinf(sigma_c)
-    cap = jnp.where(linked, jnp.where(griffith, jnp.inf,
-                                      jnp.where(griffith, 1.0, sigma_c) * S * dt), 0.0)
+    sigma_s = jnp.where(griffith, 1.0, sigma_c)
+    law = model.option("adhesion.law", "rigid")
+    a_all = activation(model, params, state, row, part) if adhesion else None
+    link_cols = lambda a: jnp.concatenate([jnp.zeros((nr, kc), a.dtype), a], axis=1).ravel()
+    if law == "exponential":
+        # Initially rigid law with exponential softening: the link holds the pair shut while its
+        # pull stays below S t(delta_max), t = sigma_c exp(-delta_max / delta_c), G_c = sigma_c
+        # delta_c; past it the gap opens with that pull. The strength only falls as delta_max grows
+        # (irreversible); unloading is rigid (a held link stores and dissipates nothing).
+        delta_c = params["adhesion.G_c"] / sigma_s
+        t_cap = sigma_s * jnp.exp(-link_cols(sub["link_dmax"]) / delta_c)
+    else:
+        t_cap = sigma_s                                          # Dugdale plateau, Eq. (12)
+    if a_all is not None:
+        t_cap = t_cap * a_all
+    cap = jnp.where(linked, jnp.where(griffith, jnp.inf, t_cap * S * dt), 0.0)
 
     # Only the engaged constraints (near touching, or linked) can take an impulse this step: a
     # pair a quarter pinball apart cannot close in one step at CFL <= 1 and impact speeds << c_L
@@ -523,29 +635,70 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     wl = w_true.reshape(nr, K)[:, kc:]
     wl_safe = wt_safe.reshape(nr, K)[:, kc:]
     u_a = u_post + q * wl                    # opening velocity the link's impulse cancels
-    # Eq. (13) evaluated across the impulse: the link's impulse q = Lambda dt takes the pair's
-    # opening velocity from u_a to u_post, so its work is q (u_a + u_post)/2 = q (u_post + q w/2)
-    # (the kinetic energy it removes from the pair within the step; on a link's first step this
-    # is exactly 1/2 (Lambda^n + Lambda^{n+1}) dgap with Lambda^n = 0 and dgap = dt u_a).
-    dW = jnp.where(active, q * (u_post + 0.5 * q * wl), 0.0)
-    E_tot = sub["link_E"]
+    rows = jnp.arange(nr)[:, None]
+    E_tot = link_capacity(model, params, state, rows, link_j)
     W_old = sub["link_W"]
-    brk = active & (W_old + dW >= E_tot)
     left = jnp.maximum(E_tot - W_old, 0.0)
-    # Breaking step: the pull q' in [0, q] that consumes exactly what is left,
-    # q' (u_a - q' w/2) = G_c S - W, smallest root (continuous in G_c, energy exact to the step).
-    disc = u_a**2 - 2.0 * wl * left
-    disc_s = jnp.where(brk & (disc > 0), disc, 1.0)
-    q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
-    q_brk = jnp.clip(q_brk, 0.0, q)          # round-off guard: never pull more than solved
+    work_rule = model.option("adhesion.work", "impulse")
+    dmax = sub["link_dmax"]
+    if law == "exponential" or work_rule == "gap":
+        # the link gaps at the end of the step if every impulse solved is applied
+        g_pred = (_safe_norm(ends_diff(xs + dt * vs), valid) - (Ra + Rb)).reshape(nr, K)[:, kc:]
+    if law == "exponential":
+        # Dissipation of the law, exact: S a G_c (exp(-x_old) - exp(-x_new)), x = delta_max / delta_c.
+        dmax_new = jnp.where(active, jnp.maximum(dmax, g_pred), dmax)
+        scale = E_tot                                          # G_c S a
+        dW = jnp.where(active, scale * (jnp.exp(-dmax / delta_c) - jnp.exp(-dmax_new / delta_c)), 0.0)
+        brk = active & (dmax_new >= X_BREAK * delta_c)
+        q_brk = q                # the pull of the breaking step is the law's own (~1e-3 sigma_c S)
+        W_new = W_old + dW
+        dmax = dmax_new
+    else:
+        if work_rule == "impulse":
+            # Eq. (13) evaluated across the impulse: the link's impulse q = Lambda dt takes the
+            # pair's opening velocity from u_a to u_post, so its work is q (u_a + u_post)/2 =
+            # q (u_post + q w/2) (the kinetic energy it removes from the pair within the step; on
+            # a link's first step this is exactly 1/2 (Lambda^n + Lambda^{n+1}) dgap with
+            # Lambda^n = 0 and dgap = dt u_a).
+            dW = q * (u_post + 0.5 * q * wl)
+        else:
+            # Eq. (13) read literally, 1/2 (Lambda^n + Lambda^{n+1}) dgap, with dgap the
+            # predicted opening dt u_a ("predicted") or the actual gap change over the step after
+            # the multiplier acted ("gap"). A link consumes only while its gap opens.
+            q_old = sub["link_lam"] * dt
+            dgap_dt = u_a if work_rule == "predicted" else (g_pred - g0.reshape(nr, K)[:, kc:]) / dt
+            dW = jnp.maximum(0.5 * (q_old + q) * dgap_dt, 0.0)
+        dW = jnp.where(active, dW, 0.0)
+        brk = active & (W_old + dW >= E_tot)
+        if work_rule == "impulse":
+            # Breaking step: the pull q' in [0, q] that consumes exactly what is left,
+            # q' (u_a - q' w/2) = G_c S - W, smallest root (continuous in G_c, energy exact).
+            disc = u_a**2 - 2.0 * wl * left
+            disc_s = jnp.where(brk & (disc > 0), disc, 1.0)
+            q_brk = jnp.where(brk, (u_a - jnp.where(disc > 0, jnp.sqrt(disc_s), 0.0)) / wl_safe, q)
+        else:
+            # Breaking step: the share of the pull that books exactly what is left.
+            q_brk = jnp.where(brk, q * left / jnp.where(dW > 0, dW, 1.0), q)
+        q_brk = jnp.clip(q_brk, 0.0, q)      # round-off guard: never pull more than solved
+        W_new = jnp.where(brk, E_tot, W_old + dW)
     corr = jnp.concatenate([jnp.zeros((nr, kc), dtype), jnp.where(brk, q - q_brk, 0.0)], axis=1)
     # Give back the unpaid pull. Only solved (engaged) link slots carry a pull, so the correction
     # goes through the compacted list: a scatter of ka entries instead of n_s (Kc + Kl).
     vs = _apply(vs, ims, jnp.where(ok, corr.ravel()[selc], 0.0), nrm_k, a, b)
-    W_new = jnp.where(brk, E_tot, W_old + dW)
+    # What the applied pull removed from the pair's kinetic energy, q' (u_a - q' w/2), beyond what
+    # the link booked: zero for the "impulse" rule, the held link's unbooked loss for the others.
+    removed = jnp.where(active, q_brk * (u_a - 0.5 * q_brk * wl), 0.0)
+    hidden = sub["link_hidden"] + removed - (W_new - W_old)
     lam = jnp.where(active, q_brk / dt, sub["link_lam"])
     active_new = active & ~brk
     broken_new = broken | brk
+    if model.option("adhesion.relink", False):
+        # A broken pair back in contact (a pushing impulse in its slot) links again, with fresh
+        # surfaces: W, delta_max and Lambda start from zero.
+        re = broken & used & (P_link > 0)
+        active_new, broken_new = active_new | re, broken_new & ~re
+        W_new, lam, dmax = (jnp.where(re, 0.0, W_new), jnp.where(re, 0.0, lam),
+                            jnp.where(re, 0.0, dmax))
 
     n_contacts = jnp.sum((P > 0) & valid).astype(jnp.int32)
     if adhesion:
@@ -558,16 +711,15 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         r_free = jnp.cumsum(free, axis=1) - 1
         n_new = jnp.sum(new, axis=1)
         overflow = n_new > jnp.sum(free, axis=1)
-        rows = jnp.arange(nr)[:, None]
         queue = jnp.full((nr, kc + 1), ns, jnp.int32).at[
             rows, jnp.where(new, r_new, kc)].set(cand)[:, :kc]
         put = free & (r_free < n_new[:, None])
         partner = jnp.take_along_axis(queue, jnp.clip(r_free, 0, kc - 1), axis=1)
         link_j = jnp.where(put, partner, link_j).astype(jnp.int32)
-        S_new = adhesion_surface(R[:nr, None], Rp[link_j], model.dim)                # Eq. (11)
-        E_tot = jnp.where(put, params.get("adhesion.G_c", 0.0) * S_new, E_tot)
+        E_tot = jnp.where(put, link_capacity(model, params, state, rows, link_j), E_tot)
         W_new = jnp.where(put, 0.0, W_new)
         lam = jnp.where(put, 0.0, lam)
+        dmax = jnp.where(put, 0.0, dmax)
         active_new = active_new | put
         sub["need_links"] = jnp.maximum(sub["need_links"],
                                         jnp.max(jnp.sum(used, axis=1) + n_new).astype(jnp.int32))
@@ -593,8 +745,8 @@ def contact_stage(model: Model, params, state: State, v_half, m):
         (res > SOLVE_FAIL) | jnp.any(missed)))
 
     sub.update(link_j=link_j, link_active=active_new, link_broken=broken_new, link_W=W_new,
-               link_lam=lam, link_E=E_tot, residual=res, iterations=it, n_contacts=n_contacts,
-               min_gap=jnp.min(g_end), mean_gap=mean_gap)
+               link_lam=lam, link_E=E_tot, link_dmax=dmax, link_hidden=hidden, residual=res,
+               iterations=it, n_contacts=n_contacts, min_gap=jnp.min(g_end), mean_gap=mean_gap)
     # Work of all impulses of the stage (contact + adhesion) in the leapfrog energy identity:
     # K^{n+1/2} - K^{n-1/2} = (dt f^n + J) . (v^{n+1/2} + v^{n-1/2})/2, so an impulse J does the
     # work J . (v^{n+1/2} + v^{n-1/2})/2 = J . (x^{n+1} - x^{n-1}) / (2 dt). With no other force
@@ -632,7 +784,9 @@ def observe(model: Model, params, state: State) -> dict:
     contact_residual (relative), contact_iterations, contacts (active contact impulses), links
     (active), stuck_nodes (impactor particles in an active link), adhesion_consumed [J] (sum of W
     over all links ever formed), adhesion_available [J] (sum of G_c S - W over active links),
-    adhesion_formed [J] (sum of G_c S over all links ever formed), mean_gap [m] (active links, at
+    adhesion_formed [J] (sum of G_c S over all links ever formed), adhesion_hidden_dissipation [J]
+    (kinetic energy the links' pulls removed beyond what they booked: 0 for adhesion.work =
+    'impulse', the held links' loss for 'gap' / 'predicted'), mean_gap [m] (active links, at
     the end of the step), min_gap [m] (all listed pairs; negative = interpenetration),
     contact_rebuilds."""
     sub = state.terms["contact"]
@@ -645,6 +799,7 @@ def observe(model: Model, params, state: State) -> dict:
             "adhesion_consumed": jnp.sum(sub["link_W"]),
             "adhesion_available": jnp.sum(jnp.where(act, sub["link_E"] - sub["link_W"], 0.0)),
             "adhesion_formed": jnp.sum(sub["link_E"]),
+            "adhesion_hidden_dissipation": jnp.sum(sub["link_hidden"]),
             "mean_gap": sub["mean_gap"], "min_gap": sub["min_gap"],
             "contact_rebuilds": sub["rebuilds"]}
 
@@ -670,6 +825,7 @@ def summarize(sim, params, state: State, series: dict) -> dict:
             "adhesion_energy_available": float(np.asarray(series["adhesion_available"])[-1]),
             "adhesion_energy_formed": formed,
             "adhesion_energy_consumed_fraction": consumed / formed if formed > 0 else 0.0,
+            "adhesion_hidden_dissipation": float(np.asarray(series["adhesion_hidden_dissipation"])[-1]),
             "links_active": int(np.asarray(series["links"])[-1]),
             "mean_gap": float(np.asarray(series["mean_gap"])[-1]),
             "min_gap_over_spacing": float(np.min(np.asarray(series["min_gap"]))) / model.spacing,
@@ -681,7 +837,59 @@ def summarize(sim, params, state: State, series: dict) -> dict:
             "contact_active_capacity": model.option("contact.active_capacity"),
             "contact_active_needed": int(sub["need_active"]),
             "link_capacity": model.option("adhesion.capacity"),
-            "link_capacity_needed": int(sub["need_links"])}
+            "link_capacity_needed": int(sub["need_links"]),
+            **_margin_summary(model, params, state)}
+
+
+def _margin_summary(model: Model, params, state: State) -> dict:
+    """sticking_margin, bond_reserve [J], rebound_energy [J] of an impact (`sticking_margin`)."""
+    if params is None or "impact.velocity" not in params or model.n_bodies < 2:
+        return {}
+    margin, B, R = sticking_margin(model, params, state)
+    return {"sticking_margin": float(margin), "bond_reserve": float(B), "rebound_energy": float(R)}
+
+
+def relative_velocity(model, params, state):
+    """(d,) velocity [m/s] of the impactor's centre of mass relative to the substrate beneath it:
+    minus the mass-weighted mean velocity of the target particles within 1.5 impactor radii of
+    the impactor's centre of mass (the material it presses on and drags along; an absorbing,
+    free-based target drifts as a whole, which the lab-frame velocity would count as rebound).
+    The set of particles is fixed by the final positions (no derivative through it)."""
+    from .step import masses
+    m = masses(model, params)
+    imp = model.body == model.impactor
+    X = np.asarray(model.X)
+    on = np.asarray(model.body) == model.impactor
+    r_imp = float(np.max(np.linalg.norm(X[on] - X[on].mean(0), axis=1))) if on.any() else 0.0
+    mi = jnp.where(imp, m, 0.0)
+    c = jnp.sum(mi[:, None] * state.x, axis=0) / jnp.sum(mi)
+    v_imp = jnp.sum(mi[:, None] * state.v, axis=0) / jnp.sum(mi)
+    near = jax.lax.stop_gradient(jnp.sum((state.x - c) ** 2, axis=1) < (1.5 * r_imp) ** 2) & ~imp
+    ms = jnp.where(near, m, 0.0)
+    v_sub = jnp.sum(ms[:, None] * state.v, axis=0) / jnp.maximum(jnp.sum(ms), jnp.finfo(m.dtype).tiny)
+    return v_imp - v_sub, jnp.sum(mi)
+
+
+def sticking_margin(model, params, state):
+    """Signed, continuous sticking margin (dimensionless) of a finished impact:
+
+        margin = log(B + eps) - log(R + eps)
+
+    B [J]: bond reserve, sum over active links of E - W (what the links can still absorb);
+    R [J]: rebound energy, 1/2 M u_n^2 with u_n the impactor's normal velocity relative to the
+    substrate when it moves away (`relative_velocity`), 0 otherwise; eps = 1e-6 of the impact
+    energy 1/2 M v^2. Positive: the bonds hold more than the particle carries away (sticks);
+    negative: it leaves. It does not saturate on either side: a bounced particle (B = 0) keeps
+    the derivative of its rebound energy, a stuck one (R = 0) that of its reserve. Returns
+    (margin, B, R)."""
+    sub = state.terms["contact"]
+    act = sub["link_active"]
+    B = jnp.sum(jnp.where(act, sub["link_E"] - sub["link_W"], 0.0))
+    u, M = relative_velocity(model, params, state)
+    un = jnp.maximum(u[-1], 0.0)
+    R = 0.5 * M * un**2
+    eps = 1e-6 * 0.5 * M * params["impact.velocity"] ** 2
+    return jnp.log(B + eps) - jnp.log(R + eps), B, R
 
 
 def describe_overflow(model: Model, state: State) -> str:

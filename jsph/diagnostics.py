@@ -90,11 +90,17 @@ def energy_parts(series) -> dict:
     # and the energy consumed by the links, sum W of Eq. (13), in the "adhesion_consumed" record.
     adhesion = float(np.asarray(series["adhesion_consumed"])[-1]) if "adhesion_consumed" in series else 0.0
     out["adhesion"] += adhesion
+    # What the links' pulls removed without booking it (adhesion.work = 'gap' / 'predicted'): its
+    # own part, so that dissipated_contact stays the contact impulses' loss.
+    hidden = (float(np.asarray(series["adhesion_hidden_dissipation"])[-1])
+              if "adhesion_hidden_dissipation" in series else 0.0)
+    if "adhesion_hidden_dissipation" in series:
+        out["adhesion_hidden_dissipation"] = hidden
     for k, v in work.items():
         if k == "absorbing":
             out["absorbed"] += float(-v[-1])
         elif k == "contact":
-            out["dissipated_contact"] = float(-v[-1]) - adhesion
+            out["dissipated_contact"] = float(-v[-1]) - adhesion - hidden
         elif "adhesion" in k:
             out["adhesion"] += float(-v[-1])
         else:

@@ -106,6 +106,7 @@ KEYS: dict[str, Key] = {
     "impact.velocity": Key(float, "m/s", "impactor speed toward the target", lo=0.0, open_lo=True, param=True,
                            hint="the impactor must move toward the target: give its speed, > 0; the "
                                 "builder places it above the target and moves it along -z, or -y in 2D"),
+    "impact.temperature": Key(float, "K", "initial temperature of the impactor (Johnson–Cook scenes; default material.T0, the reference temperature of Eq. (9))", **POS, param=True),
     # contact and adhesion
     "contact.enabled": Key(bool, "", "frictionless Lagrange-multiplier contact between bodies"),
     "contact.pinball_factor": Key(float, "spacings", "pinball radius (0: automatic, covers the surface)", lo=0.0, hi=2.0),
@@ -121,6 +122,12 @@ KEYS: dict[str, Key] = {
     "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),
     "adhesion.sigma_c": Key(float, "Pa", "maximum cohesive stress (inf: no cap, Griffith)", **POS, param=True),
     "adhesion.capacity": Key(int, "", "links per surface particle (0: automatic)", lo=0),
+    "adhesion.law": Key(str, "", "cohesive law of a link: 'rigid' (the paper's link, §2.5: held shut until its work of Eq. (13) reaches G_c S; Dugdale plateau for finite sigma_c) or 'exponential' (initially rigid, exponential softening t = sigma_c exp(-delta_max/delta_c), G_c = sigma_c delta_c: the energy to break is G_c S whatever the time step)", choices=("rigid", "exponential")),
+    "adhesion.work": Key(str, "", "rigid law: how the work of Eq. (13) is booked: 'impulse' (the kinetic energy the link's impulse removes), 'gap' (1/2 (Lambda^n + Lambda^n+1) times the actual gap change after the multiplier acted; the energy the held link removes goes to adhesion_hidden_dissipation) or 'predicted' (1/2 (Lambda^n + Lambda^n+1) times the predicted opening dt u)", choices=("impulse", "gap", "predicted")),
+    "adhesion.relink": Key(bool, "", "a broken pair links again (with fresh energy G_c S) when it is back in contact"),
+    "adhesion.activation": Key(str, "", "bonding activation: the bond capacity (G_c S and sigma_c) of a pair scaled by a smooth step of the pair's mean equivalent plastic strain or temperature ('none': always 1)", choices=("none", "plastic_strain", "temperature")),
+    "adhesion.activation_threshold": Key(float, "-, or K", "plastic strain or temperature at which the activation step is 1/2", **NONNEG, param=True),
+    "adhesion.activation_width": Key(float, "-, or K", "width of the activation step: a = 1 / (1 + exp(-(phi - threshold) / width))", **POS, param=True),
     "adhesion.relaxation": Key(float, "", "width (fraction of G_c S) of the link-integrity smoothing of soft_stuck_fraction (0: the hard count)", lo=0.0, param=True),
     # boundaries
     "boundary.base": Key(str, "", "bottom of the target", choices=("fixed", "free")),

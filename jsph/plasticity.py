@@ -252,12 +252,17 @@ def _J0(model: Model):
 
 
 def initial_substate(model: Model, params) -> dict:
-    """Fields merged into state.terms['sph'] at t = 0 (stress-free, T = T0)."""
+    """Fields merged into state.terms['sph'] at t = 0: stress-free, at T = T0 (Eq. (9)'s reference
+    temperature) except the impactor, which starts at impact.temperature when the scene sets it
+    (a preheated Cold Spray particle)."""
     n, d = model.n, model.dim
     dt = model.X.dtype
+    T = jnp.full(n, 1.0, dt) * params["material.T0"]
+    if "impact.temperature" in params:          # a static fact of the scene: which keys it sets
+        T = jnp.where(model.body == model.impactor, params["impact.temperature"], T)
     return {"sigma": jnp.zeros((n, 3, 3), dt), "P": jnp.zeros((n, d, d), dt),
             "p": jnp.zeros(n, dt), "pdot": jnp.zeros(n, dt),
-            "T": jnp.full(n, 1.0, dt) * params["material.T0"],
+            "T": T,
             "e_int": jnp.zeros(n, dt), "w_p": jnp.zeros(n, dt)}
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .contact import rows_to_surface
+from .contact import relative_velocity, rows_to_surface, sticking_margin
 
 
 def _smoothstep(z):
@@ -61,7 +61,9 @@ def soft_stuck_nodes(model, sub: dict, tau):
 
 def outcomes(sim, params, state, series) -> dict:
     """Differentiable contact outcomes (jnp scalars): soft_stuck_fraction, stuck_fraction (hard),
-    adhesion_energy_consumed [J], adhesion_energy_consumed_fraction, mean_gap [m]."""
+    adhesion_energy_consumed [J], adhesion_energy_consumed_fraction, mean_gap [m]; for impact
+    scenes also sticking_margin, bond_reserve [J], rebound_energy [J] and
+    rebound_velocity_relative [m/s] (`sticking_margin`)."""
     model = sim.model
     sub = state.terms["contact"]
     body = model.extra["contact_body"]
@@ -75,4 +77,14 @@ def outcomes(sim, params, state, series) -> dict:
     return {"soft_stuck_fraction": soft, "stuck_fraction": hard,
             "adhesion_energy_consumed": consumed,
             "adhesion_energy_consumed_fraction": consumed / jnp.where(formed > 0, formed, 1.0),
-            "mean_gap": series["mean_gap"][-1]}
+            "mean_gap": series["mean_gap"][-1],
+            **_impact_outcomes(model, params, state)}
+
+
+def _impact_outcomes(model, params, state) -> dict:
+    if "impact.velocity" not in params or model.impactor < 0 or model.n_bodies < 2:
+        return {}
+    margin, B, R = sticking_margin(model, params, state)
+    u, _ = relative_velocity(model, params, state)
+    return {"sticking_margin": margin, "bond_reserve": B, "rebound_energy": R,
+            "rebound_velocity_relative": u[-1]}

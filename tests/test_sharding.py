@@ -57,12 +57,13 @@ def test_calibration_loss_and_gradient_match_between_1_and_2_devices(run_script)
     out = run_script(CALIBRATE, json.dumps(CAL), devices=2)
     one, two = out["1"], out["2"]
     assert (one["batch"], two["batch"]) == (3, 4)      # three velocities padded to four on 2 devices
-    s = np.array(one["s"])
-    assert np.all((s > 0.0) & (s < 1.0)), s            # soft outcome inside (0, 1): gradients carry information
+    s = np.array(one["s"])                             # signed sticking margins
+    assert np.all(np.isfinite(s)), s
     assert np.all(np.abs(one["grad"]) > 1e-4), one["grad"]
-    # The loss is the documented mean over the three real velocities (the padding copy weighs 0).
-    q = 1.0 / (1.0 + np.exp(-(s - 0.01) / 0.2))
-    assert one["loss"] == pytest.approx(np.mean((q - np.array([0.0, 1.0, 0.0])) ** 2), rel=1e-12)
+    # The loss is the documented logistic mean over the three real velocities (the padding copy
+    # weighs 0): softplus(-y s / width), y = +1 inside the window, -1 outside.
+    y = np.array([-1.0, 1.0, -1.0])
+    assert one["loss"] == pytest.approx(np.mean(np.logaddexp(0.0, -y * s / 0.2)), rel=1e-12)
     np.testing.assert_allclose(two["s"], one["s"], rtol=1e-10)
     assert two["loss"] == pytest.approx(one["loss"], rel=1e-10)
     np.testing.assert_allclose(two["grad"], one["grad"], rtol=1e-9)
