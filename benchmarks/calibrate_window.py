@@ -3,7 +3,8 @@
     python benchmarks/calibrate_window.py                    # paper resolution (2.5 µm): hours here
     python benchmarks/calibrate_window.py --quick            # 5 µm sphere, 40x40x20 µm block
 
-Two windows, the same bond law (adhesion.law = "exponential", sigma_c and G_c fitted):
+Two windows, the same bond law (adhesion.law = "exponential" with a plastic-strain activation;
+G_c and the activation threshold fitted by default):
 - "aluminium": sticks from 650 m/s up with no upper bound (single-particle and deposition data for
   ~20-25 µm Al on Al: critical velocity 600-800 m/s; /work/shared/NOTES.md);
 - "paper": the paper's own claim, sticks in 400-700 m/s and bounces outside.
@@ -25,7 +26,11 @@ import time
 from _common import write
 
 QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
-LAW = ["adhesion.law='exponential'", "adhesion.sigma_c=1e8", "adhesion.G_c=1.0"]
+# The bond law and its start: exponential law, sigma_c 300 MPa, G_c 8 J/m^2, bonding activated by
+# the interface's plastic strain (threshold 0.8, width 0.1: at the start nothing sticks).
+LAW = ["adhesion.law='exponential'", "adhesion.sigma_c=3e8", "adhesion.G_c=8.0",
+       "adhesion.activation='plastic_strain'", "adhesion.activation_threshold=0.8",
+       "adhesion.activation_width=0.1"]
 WINDOWS = {"aluminium": (650.0, math.inf), "paper": (400.0, 700.0)}
 
 
@@ -39,12 +44,12 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=0.3)
     ap.add_argument("--t-end", type=float, default=2e-7)
     ap.add_argument("--param", action="append", default=None,
-                    help="fitted keys (default adhesion.G_c and adhesion.sigma_c)")
+                    help="fitted keys (default adhesion.G_c and adhesion.activation_threshold)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     import jsph
     from jsph import calibrate
-    fit = args.param or ["adhesion.G_c", "adhesion.sigma_c"]
+    fit = args.param or ["adhesion.G_c", "adhesion.activation_threshold"]
     sets = (QUICK if args.quick else []) + LAW + [f"run.t_end={args.t_end}"] + args.sets
     out = {"resolution": "5 µm (quick)" if args.quick else "2.5 µm (paper)", "sets": sets,
            "fit": fit, "windows": {}}
