@@ -12,6 +12,10 @@ Library entry points (the CLI uses the same functions):
     result.summary["rebound_velocity"], result.series["kinetic"], result.state.x
     run = jsph.load("run.h5")          # a run file of `jsph run --out`: nested numpy dict
 """
+# Before the imports: jsph.io records it in every run file.
+__version__ = "0.1.0"
+
+from . import pointmass, testscenes  # noqa: F401 (their scene builders register on import)
 from .build import Simulation, build
 from .driver import Result, SimulationError, run, simulate
 from .io import load
@@ -19,8 +23,6 @@ from .model import Model, State
 from .scene import SceneError, builtin_names
 from .scene import load as load_scene
 from .step import initial_state, make_step, rollout
-
-__version__ = "0.1.0"
 
 __all__ = ["Simulation", "build", "Result", "SimulationError", "run", "simulate", "Model", "State",
            "SceneError", "builtin_names", "load_scene", "load", "initial_state", "make_step", "rollout",

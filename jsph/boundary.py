@@ -1,4 +1,7 @@
-"""Absorbing (impedance) boundary of the substrate, Eq. (22) of Profizi et al. (2016):
+"""Boundary forces: the absorbing (impedance) boundary of the substrate and the elastic support
+of a point mass (the spring of the two-mass problem, §3.1).
+
+Absorbing boundary, Eq. (22) of Profizi et al. (2016):
 
     F_i = -v_i sqrt(rho E) S_i
 
@@ -16,7 +19,11 @@ frame that stands for the semi-infinite medium beyond the block (§4.2).
   state.work['absorbing'] (negative: energy leaving the system); `absorbed(series)` is its opposite.
   The explicit dashpot is stable while c dt / m < 2, i.e. about 1.1 c_bar dt / s, ~0.2 here.
 
-Static arrays (model.extra): ``absorbing_area`` (n,) S_i on the flagged particles, 0 elsewhere.
+Spring (term 'spring'): a linear spring from each particle of ``spring_anchor`` to its reference
+position, f = -k (x - X) with k = params['spring.k'] [N/m]; its work goes to state.work['spring'].
+
+Static arrays (model.extra): ``absorbing_area`` (n,) S_i on the flagged particles, 0 elsewhere;
+``spring_anchor`` (n,) 1 on the particles the spring holds, 0 elsewhere.
 """
 from __future__ import annotations
 
@@ -49,6 +56,14 @@ def absorbing_force(model: Model, params, state: State, v_half, m, local=None):
     z = jnp.sqrt(params["material.rho"] * params["material.E"])      # impedance [kg/(m^2 s)]
     S = jnp.asarray(model.extra["absorbing_area"], v_half.dtype)
     return -(z * S)[:, None] * v_half, state
+
+
+def spring_force(model: Model, params, state: State, v_half, m, local=None):
+    """Linear spring to the reference position on the particles of model.extra["spring_anchor"]
+    (n,) (1 = attached): f = -k (x - X) [N], shape (n, d). Its work goes to state.work["spring"]."""
+    k = params["spring.k"]
+    anchor = model.extra["spring_anchor"]
+    return -k * anchor[:, None] * (state.x - model.X), state
 
 
 def absorbed(series) -> float:

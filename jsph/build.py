@@ -16,8 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
+from . import boundary, contact, geometry, terms
+from .diagnostics import energy_parts, impactor_velocity
+from .eos import STEINBERG_AL
 from .model import Model, State, build_model
+from .neighbors import pairs_within
+from .plasticity import rereference_simulation
 from .scene import SceneError, params_of
 from .step import initial_state
 
@@ -58,24 +62,13 @@ def builder(kind):
 
 
 def build(flat: dict) -> Simulation:
+    """The Simulation of a validated flat scene, by the builder registered for its scene.kind
+    (builders in their own modules, `jsph.pointmass` and `jsph.testscenes`, register when the
+    package is imported: `jsph/__init__.py`)."""
     kind = flat.get("scene.kind", "impact")
-    if kind not in BUILDERS:
-        _load_builders()
     if kind not in BUILDERS:
         raise SceneError(f"scene.kind = {kind!r}: allowed {', '.join(sorted(BUILDERS))}")
     return BUILDERS[kind](flat)
-
-
-BUILDER_MODULES = ("pointmass", "testscenes")
-
-
-def _load_builders():
-    """Builders living in their own modules register themselves on import."""
-    import importlib
-    import importlib.util
-    for name in BUILDER_MODULES:
-        if importlib.util.find_spec(f"{__package__}.{name}") is not None:
-            importlib.import_module(f"{__package__}.{name}")
 
 
 def set_precision(flat: dict):
@@ -112,6 +105,12 @@ def choose_dt(flat: dict, spacing: float, c_l: float, v_max: float = 0.0):
                          f"(min(spacing, 0.85 h) / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
                          f"for {flat.get('run.cfl', 0.2):g} x the limit, or set run.force_dt = true")
     return dt, limit
+
+
+def step_count(t_end: float, dt: float) -> int:
+    """Steps of a run to t_end [s] at dt [s]: the first step count whose end time reaches t_end
+    (the 1e-9 absorbs the round-off of t_end / dt when t_end is a multiple of dt)."""
+    return int(math.ceil(t_end / dt - 1e-9))
 
 
 def impact_dt(flat: dict, spacing: float):
@@ -158,7 +157,6 @@ def check_bodies_apart(ps, min_distance: float):
     """Refuse a start where particles of different bodies are closer than `min_distance` [m]
     (their pinballs would overlap: the contact stage would start with a violated constraint and
     push them apart with a spurious impulse). Raises SceneError naming the pair and the gap."""
-    from .neighbors import pairs_within
     i, j = pairs_within(ps.x, min_distance * (1.0 - 1e-6))
     cross = ps.body[i] != ps.body[j]
     if not np.any(cross):
@@ -190,25 +188,24 @@ def build_impact(flat: dict) -> Simulation:
     # Target top surface at 0; impactor bottom one spacing (touching pinballs) plus the gap above.
     tgt = tgt.translated(np.eye(dim)[-1] * -tgt.x[:, -1].max())
     gap = flat.get("geometry.gap", 0.2) * spacing
-    from .contact import touching_distance
-    imp = imp.translated(np.eye(dim)[-1] * (touching_distance(flat, spacing) + gap
+    imp = imp.translated(np.eye(dim)[-1] * (contact.touching_distance(flat, spacing) + gap
                                             - imp.x[:, -1].min()))
     ps = geometry.concat(imp, tgt)
-    check_bodies_apart(ps, touching_distance(flat, spacing))
-    terms = sph_terms(flat)
+    check_bodies_apart(ps, contact.touching_distance(flat, spacing))
+    term_names = sph_terms(flat)
     contact_on = flat.get("contact.enabled", True) or flat.get("adhesion.enabled", False)
     if contact_on:
-        terms.append("contact")
+        term_names.append("contact")
     if flat.get("adhesion.enabled", False):
-        terms.append("adhesion")
+        term_names.append("adhesion")
     if flat.get("boundary.absorbing", False):
-        terms.append("absorbing")
+        term_names.append("absorbing")
     fixed = np.zeros(ps.n, bool)
     if flat.get("boundary.base", "fixed") == "fixed":
         fixed = ps.sets["base"] & (ps.body == 1)
     plastic = flat.get("material.plastic", False)
     rereference = plastic and flat.get("numerics.rereference", True)
-    options = {"material": "johnson_cook" if plastic else "elastic",
+    options = {"material": terms.JOHNSON_COOK.name if plastic else terms.ELASTIC.name,
                "eos": flat.get("material.eos", "linear"),
                "thermal_softening": flat.get("material.thermal_softening", True),
                "kernels": flat.get("numerics.kernels", "auto"),
@@ -221,23 +218,21 @@ def build_impact(flat: dict) -> Simulation:
         # masses stay rho * initial volume when a reference update replaces model.volume
         extra["volume0"] = jnp.asarray(ps.volume, dtype)
     if contact_on:
-        from . import contact
         extra.update(contact.static_arrays(ps, flat))
         options.update(contact.static_options(ps, flat))
-    if "absorbing" in terms:
-        from . import boundary
+    if "absorbing" in term_names:
         extra.update(boundary.static_arrays(ps, flat))
     # float static arrays in the run's precision (a float64 numpy array would promote a float32
     # step under jax_enable_x64)
     extra = {k: (jnp.asarray(v, dtype) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
              for k, v in extra.items()}
-    model = build_model(ps, h, terms, impactor=0, fixed=fixed, options=options,
+    model = build_model(ps, h, term_names, impactor=0, fixed=fixed, options=options,
                         capacity=flat.get("discretization.neighbor_capacity", 0) or None,
                         extra=extra, dtype=dtype)
     c_l, c_bar = elastic_speeds(flat)
     dt, limit = impact_dt(flat, spacing)
     params = make_params({**param_defaults, **flat, "run.dt": dt}, dtype)
-    n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
+    n_steps = step_count(flat["run.t_end"], dt)
 
     def init(p) -> State:
         return impact_initial_state(model, p)
@@ -245,9 +240,7 @@ def build_impact(flat: dict) -> Simulation:
     info = {"dt_limit": limit, "c_L": c_l, "c_bar": c_bar, "bodies": {
         "impactor": int((ps.body == 0).sum()), "target": int((ps.body == 1).sum())},
         "spacing": spacing, "h": h, "neighbor_capacity": model.capacity}
-    rr = None
-    if rereference:
-        from .plasticity import rereference_simulation as rr
+    rr = rereference_simulation if rereference else None
     return Simulation(flat, model, params, n_steps, init, summarize_impact, info, rr,
                       time_step=lambda f: impact_dt(f, spacing)[0], init_model=impact_initial_state)
 
@@ -273,7 +266,6 @@ def _plastic_defaults(flat) -> dict:
         raise SceneError(f"material.plastic = true needs {', '.join(missing)} (Johnson–Cook, Eq. (9))")
     out = {"numerics.rereference_strain": 0.5}
     if flat.get("material.eos", "linear") == "mie-gruneisen":
-        from .eos import STEINBERG_AL
         out.update(STEINBERG_AL)
     return out
 
@@ -281,21 +273,16 @@ def _plastic_defaults(flat) -> dict:
 def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dict:
     """Impact fields: rebound velocity (impactor centre-of-mass velocity along the impact axis,
     positive away from the target), its history extremes, and the contact/plastic fields."""
-    com = np.asarray(series["com_velocity"])[:, 0, -1]
+    com = impactor_velocity(np.asarray(series["com_velocity"]), sim.model.impactor)
     out = {"rebound_velocity": float(com[-1]),
            "impactor_velocity_min": float(com.min()),
            "particles_by_body": sim.info["bodies"]}
-    if sim.model.has("contact"):
-        from . import contact
-        out.update(contact.summarize(sim, params, state, series))
-    if sim.model.option("material") == "johnson_cook":
-        from . import plasticity
-        out.update(plasticity.summarize(sim, params, state, series))
+    for summarize in terms.hooks(sim.model, "summarize"):   # contact, then the material's
+        out.update(summarize(sim, params, state, series))
     for k in ("rereferences", "min_reference_pair_over_spacing"):
         if k in sim.info:
             out[k] = sim.info[k]
     # merged into the driver's summary["energy"] (kinetic, internal, plastic_dissipation, adhesion,
     # absorbed, balance_error ...)
-    from .diagnostics import energy_parts
     out["energy"] = energy_parts(series)
     return out

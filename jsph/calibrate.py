@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import sharding
+from . import contact, sharding
 from .build import build
 from .gradients import outcomes
 from .scene import SceneError, validate
@@ -47,8 +47,9 @@ from .sweep import member_params, stack, sweep
 
 
 def _prepare(flat, velocities, fit_keys, ndev):
-    """Model sized for the fastest velocity; the per-velocity Params, step counts and weights,
-    padded to a multiple of ndev with zero-weight copies of the last velocity."""
+    """The model (one for every velocity, built from the fastest one's scene: no capacity depends
+    on the velocity); the per-velocity Params, step counts and weights, padded to a multiple of
+    ndev with zero-weight copies of the last velocity."""
     for k in fit_keys:
         if k not in ("adhesion.G_c", "adhesion.sigma_c") and not k.startswith("material."):
             raise SceneError(f"--param {k}: allowed adhesion.G_c, adhesion.sigma_c or a material constant")
@@ -84,7 +85,7 @@ def make_loss(sim, n_max, fit_keys, mode, width, observable="soft_stuck_fraction
         s = outcome(theta, batch["params"], batch["n_end"])
         w, y = batch["weight"], batch["target"]
         if mode == "window":
-            q = jax.nn.sigmoid((s - 0.01) / width)
+            q = jax.nn.sigmoid((s - contact.STICK_FRACTION) / width)
             return jnp.sum(w * (q - y) ** 2) / jnp.sum(w), s
         return jnp.sum(w * (s - y) ** 2) / jnp.sum(w * (y**2 + 1e-4)), s
 

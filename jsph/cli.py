@@ -18,14 +18,20 @@ the step and the particle; the output file is kept, marked status = "failed"); 1
 from __future__ import annotations
 
 import argparse
-import importlib
-import importlib.util
+import dataclasses
 import json
 import math
 import pathlib
 import sys
+import tomllib
 
+from . import cli_batch, driver, io, plot
 from . import scene as scene_mod
+from .build import build as build_simulation
+from .driver import SimulationError
+from .io import write_atomic  # noqa: F401 (cli.write_atomic)
+from .keys import KEYS, help_text
+from .neighbors import NeighborOverflowError
 
 
 def _positive_int(text):
@@ -39,9 +45,8 @@ def _positive_int(text):
 
 
 def _batch_module():
-    if importlib.util.find_spec(f"{__package__}.cli_batch") is None:
-        return None
-    return importlib.import_module(f"{__package__}.cli_batch")
+    """The module of the batch commands (sweep, grad, calibrate): `add_parsers`, `COMMANDS`."""
+    return cli_batch
 
 
 def _parser():
@@ -89,8 +94,7 @@ def _parser():
 # run
 # ---------------------------------------------------------------------------------------------
 def _build(flat):
-    # `jsph.build` the attribute is the function (re-exported in __init__), not the module.
-    return importlib.import_module(f"{__package__}.build").build(flat)
+    return build_simulation(flat)
 
 
 def plan_output(n_steps: int, every: int | None, chunk: int, record_every: int):
@@ -123,7 +127,6 @@ def _progress_mode(args):
 
 
 def cmd_run(args):
-    from . import io
     if args.summary and not pathlib.Path(args.summary).resolve().parent.is_dir():
         # found now, not after a long run
         raise scene_mod.SceneError(f"--summary {args.summary}: folder "
@@ -154,13 +157,10 @@ def cmd_run(args):
 
 
 def _resume(args):
-    import tomllib
-
     import jax
     import jax.numpy as jnp
     import h5py
 
-    from . import io
     if args.scene or args.sets or args.out or args.every or args.checkpoint_every:
         raise scene_mod.SceneError("--resume RUN.h5 takes no SCENE, --set, --out, --every or "
                                    "--checkpoint-every: the run continues with the settings "
@@ -188,7 +188,6 @@ def _resume(args):
     if ck is not None:
         ck_attrs, arrays, p, model_arrays = ck
         if model_arrays is not None:    # the run had updated its reference configuration
-            import dataclasses
             info = dict(sim.info, rereferences=int(ck_attrs.get("rereferences", 0)))
             if "min_reference_pair_over_spacing" in ck_attrs:
                 info["min_reference_pair_over_spacing"] = float(ck_attrs["min_reference_pair_over_spacing"])
@@ -209,7 +208,6 @@ def _resume(args):
 
 
 def _execute(args, sim, params, writer, state, chunk, record_every, resumed=False):
-    from . import driver
     on_chunk = writer.on_chunk if writer is not None else None
     on_model = writer.set_sim if writer is not None else None
     try:
@@ -258,13 +256,6 @@ def _execute(args, sim, params, writer, state, chunk, record_every, resumed=Fals
     return 0
 
 
-def write_atomic(path, text):
-    """Write text to path through a temporary file in the same folder and rename, so a failure
-    never leaves half a file (and a reader never sees one)."""
-    from .io import _atomic_write_text
-    _atomic_write_text(path, text)
-
-
 # ---------------------------------------------------------------------------------------------
 # scenes, show, plot
 # ---------------------------------------------------------------------------------------------
@@ -277,7 +268,6 @@ def cmd_scenes(args):
 
 def cmd_show(args):
     if args.help_keys:
-        from .keys import help_text
         print(help_text())
         return 0
     if not args.scene:
@@ -289,7 +279,6 @@ def cmd_show(args):
 
 
 def cmd_plot(args):
-    from . import plot
     paths = plot.plot(args.path, args.out_dir)
     for p in paths:
         print(p)
@@ -300,7 +289,6 @@ COMMANDS = {"run": cmd_run, "scenes": cmd_scenes, "show": cmd_show, "plot": cmd_
 
 
 def _missing_key(e: KeyError):
-    from .keys import KEYS
     key = e.args[0] if e.args else None
     if isinstance(key, str) and key in KEYS:
         spec = KEYS[key]
@@ -312,8 +300,6 @@ def _missing_key(e: KeyError):
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     debug = getattr(args, "debug", False)
-    from .driver import SimulationError
-    from .neighbors import NeighborOverflowError
     commands = dict(COMMANDS)
     batch = _batch_module()
     if batch is not None:

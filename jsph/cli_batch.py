@@ -19,6 +19,12 @@ import json
 import sys
 
 from . import scene as scene_mod
+from . import sharding
+from .build import build
+from .calibrate import calibrate
+from .gradients import check
+from .io import write_atomic
+from .sweep import parse_vary, sweep
 
 
 def add_parsers(sub):
@@ -69,14 +75,12 @@ def _distributed_args(p):
 def _maybe_initialize(args):
     """Join the jax.distributed job before any JAX computation; returns whether this process
     writes the results (process 0, or the only process)."""
-    from . import sharding
     if args.distributed or args.coordinator or args.num_processes:
         sharding.initialize(args.coordinator, args.num_processes, args.process_id)
     return sharding.is_main_process()
 
 
 def _write(path, obj):
-    from .cli import write_atomic
     text = json.dumps(obj, indent=2, default=float)
     if path:
         write_atomic(path, text)
@@ -85,7 +89,6 @@ def _write(path, obj):
 
 def cmd_sweep(args):
     main = _maybe_initialize(args)
-    from .sweep import parse_vary, sweep
     flat = scene_mod.load(args.scene, args.sets)
     vary = dict(parse_vary(v) for v in args.vary)
     res = sweep(flat, vary, batch=args.batch, devices=args.devices,
@@ -96,8 +99,6 @@ def cmd_sweep(args):
 
 
 def cmd_grad(args):
-    from .build import build
-    from .gradients import check
     sets = list(args.sets)
     if args.mode == "reverse":
         # The contact solve's early exit (a while_loop) has no reverse-mode derivative.
@@ -110,8 +111,6 @@ def cmd_grad(args):
 
 def cmd_calibrate(args):
     main = _maybe_initialize(args)
-    from .calibrate import calibrate
-    from .sweep import parse_vary
     flat = scene_mod.load(args.scene, args.sets)
     try:
         lo, hi = (float(x) for x in args.window.split(":"))

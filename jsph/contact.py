@@ -101,7 +101,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import native
-from .model import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, Model, State
+from .errors import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, flag_error
+from .model import Model, State
+from .neighbors import pairs_within
 
 # A cell grid of at most GRID cells per axis keeps the flat cell key below 2^30 (int32).
 GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
@@ -110,6 +112,14 @@ GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
 ENGAGE = 0.25
 # A final relative residual above this means the iterations failed, not merely stopped early.
 SOLVE_FAIL = 1e-2
+# The paper's sticking rule (§4.4, Table 3): a particle sticks when more than 1 % of its nodes
+# are still linked at the end of the run.
+STICK_FRACTION = 0.01
+
+
+def sticks(stuck_fraction) -> bool:
+    """The paper's rule on a stuck fraction (linked impactor nodes / impactor nodes)."""
+    return bool(stuck_fraction > STICK_FRACTION)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -127,7 +137,6 @@ def pinball_radii(ps, flat: dict) -> np.ndarray:
     f = flat.get("contact.pinball_factor", 0.0)
     if f > 0:
         return np.full(ps.n, f * s)
-    from .neighbors import pairs_within
     i, j = pairs_within(ps.x, 1.5 * s)
     same = ps.body[i] == ps.body[j]
     i, j = i[same], j[same]
@@ -180,7 +189,6 @@ def static_arrays(ps, flat: dict, radius=None, initial_links=()) -> dict:
 
 def static_options(ps, flat: dict, radius=None) -> dict:
     """Static settings (hashed into the compiled step): cutoff, skin, capacities, solver."""
-    from .neighbors import pairs_within
     surf, R, skin, rc = _setup(ps, flat, radius)
     xs, bs = ps.x[surf], ps.body[surf]
     dim = ps.dim
@@ -409,7 +417,6 @@ def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, f
 def contact_stage(model: Model, params, state: State, v_half, m):
     """Correct v_half (n, d) [m/s] by the contact and link impulses of this step; update the
     candidate list, the link table, the diagnostics and state.work["contact"]."""
-    from .step import flag_error
     dt = params["run.dt"]
     sub = dict(state.terms["contact"])
     surf = model.extra["contact_surf"]

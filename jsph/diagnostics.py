@@ -15,19 +15,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .model import Model, State
-from .step import masses
+from . import terms
+from .model import Model, State, masses
 
 
 def make_observe(model: Model):
-    extra = []
-    if model.has("contact"):
-        from . import contact
-        extra.append(contact.observe)
-    if model.option("material", "elastic") != "elastic":
-        from . import plasticity
-        extra.append(plasticity.observe)
+    extra = terms.hooks(model, "observe")     # the active terms' records, then the material's
 
     def observe(params, state: State):
         m = masses(model, params)
@@ -66,7 +61,6 @@ def energy_parts(series) -> dict:
 
     with E_initial the total energy of the first record (the impactor's kinetic energy for an
     impact); max_balance_error is the largest |.| over the run."""
-    import numpy as np
     work = {k: np.asarray(v) for k, v in series["work"].items()}
     stored = {k: np.asarray(v) for k, v in series.items() if k.startswith("stored_")}
     ke = np.asarray(series["kinetic"]).sum(-1)
@@ -103,3 +97,12 @@ def energy_parts(series) -> dict:
     out["balance_error"] = float((e0 - total[-1]) / ref)
     out["max_balance_error"] = float(np.max(np.abs(e0 - total)) / ref)
     return out
+
+
+def impactor_velocity(com_velocity, impactor: int):
+    """The impactor's centre-of-mass velocity along the impact (last) axis, positive away from the
+    target (the builders move the impactor along -axis), from `com_velocity` records
+    (..., n_bodies, d) [m/s]: (T,) for a series, () for one record. impactor < 0 (no impactor)
+    reads body 0. numpy or jnp, so the differentiable outcomes use it too."""
+    return com_velocity[..., max(impactor, 0), -1]
+

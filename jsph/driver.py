@@ -24,7 +24,9 @@ import numpy as np
 
 from .build import Simulation
 from .diagnostics import make_observe, total_energy
-from .model import ERR_CONTACT_SOLVE, ERR_DET_F, ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, State
+from . import terms
+from .errors import ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, ErrorBit
+from .model import State
 from .step import make_step, rollout
 
 
@@ -118,7 +120,7 @@ def simulate(sim: Simulation, params=None, n_steps: int | None = None, checkpoin
 
 
 def describe_error(sim: Simulation, state: State) -> str:
-    code = int(state.error)
+    code = ErrorBit(int(state.error))
     names = [name for bit, name in ERROR_NAMES.items() if code & bit]
     i = int(state.err_index)
     where = ""
@@ -132,18 +134,18 @@ def describe_error(sim: Simulation, state: State) -> str:
     step = int(state.err_step)
     t = step * float(sim.params["run.dt"])
     hint = ""
-    if code & 1:
+    if code & ErrorBit.NONFINITE:
         hint = "; the run went unstable: lower run.cfl / run.dt or raise numerics.visc_alpha"
-    if (code & (ERR_DET_F | ERR_CONTACT_SOLVE) and sim.model.option("rereference", False)
+    if (code & (ErrorBit.DET_F | ErrorBit.CONTACT_SOLVE) and sim.model.option("rereference", False)
             and sim.model.option("hourglass_form", "ganzenmuller") == "ganzenmuller"):
         # The failure mode of the paper's sphere at 900-1000 m/s (README, "Why 900-1000 m/s
         # fails"): reference pairs collapse at the first-contact pole under the projected
         # hourglass force; the conservative form keeps them apart and finishes those runs.
         hint += ('; at large distortion (impacts of 900 m/s and more on the paper\'s grid) '
                  'numerics.hourglass_form = "energy" keeps reference pairs apart')
-    if sim.model.has("contact") and code & (4 | 8):     # ERR_CONTACT_OVERFLOW | ERR_LINK_OVERFLOW
-        from . import contact
-        hint += "; " + contact.describe_overflow(sim.model, state)
+    for term in terms.active(sim.model):        # capacities the overflow needs, e.g. contact's
+        if term.describe_error is not None and code & term.error_bits:
+            hint += "; " + term.describe_error(sim.model, state)
     return f"step {step} (t = {t:.4g} s): {' and '.join(names)}{where}{hint}"
 
 

@@ -9,6 +9,7 @@ and, in a slender bar, sqrt(E/rho).
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -36,3 +37,23 @@ def wave_speeds(E, nu, rho):
     """(P-wave speed sqrt((lambda+2mu)/rho), bar speed sqrt(E/rho)) [m/s]."""
     lam, mu = lame(E, nu)
     return jnp.sqrt((lam + 2 * mu) / rho), jnp.sqrt(E / rho)
+
+
+def stress_update(model, params, sub: dict, F, v_half):
+    """The material hook of `step.sph_internal` (the same signature as
+    `plasticity.stress_update`): (P (n, d, d) [Pa], new sub-state, {error bit: (n,) mask}).
+    Hyperelastic, so only F (n, d, d) is read; the sub-state gets the stored strain energy per
+    body, strain_energy (n_bodies,) [J] = sum_i V_i psi(F_i)."""
+    del v_half
+    lam, mu = lame(params["material.E"], params["material.nu"])
+    P, psi = svk_stress(F, lam, mu)
+    sub["strain_energy"] = jax.ops.segment_sum(model.volume * psi, model.body,
+                                               num_segments=model.n_bodies)
+    return P, sub, {}
+
+
+def first_piola(params, F):
+    """Host-side P (n, d, d) [Pa] of a snapshot F (numpy), for output (`io.particle_fields`)."""
+    lam, mu = lame(float(params["material.E"]), float(params["material.nu"]))
+    return svk_stress(F, lam, mu)[0]
+

@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from .neighbors import count_within
+
 LATTICES = ("sc", "hcp")
 
 
@@ -188,7 +190,6 @@ def disc(radius, spacing, lattice="hcp", body=0, inset=0.5, origin=None):
 def surface_flags(x: np.ndarray, spacing: float, lattice: str) -> np.ndarray:
     """A particle is on the surface when it misses any of its lattice's nearest neighbours (SC: 2*dim,
     HCP: 12 in 3D, 6 in 2D) within 1.01 spacing. Uses the cell-list search, O(n)."""
-    from .neighbors import count_within
     dim = x.shape[1]
     full = (2 * dim) if lattice == "sc" else (12 if dim == 3 else 6)
     return count_within(x, 1.01 * spacing) < full

@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .diagnostics import make_observe
+from . import terms
+from .diagnostics import impactor_velocity, make_observe
 from .step import make_step
 
 
@@ -63,28 +64,13 @@ def rollout_plain(step, params, state, n_steps: int, observe, n_end=None):
 
 
 def outcomes_from(sim, params, state, series) -> dict:
-    out = {"rebound_velocity": series["com_velocity"][-1, max(sim.model.impactor, 0), -1],
+    out = {"rebound_velocity": impactor_velocity(series["com_velocity"][-1], sim.model.impactor),
            "kinetic_energy": series["kinetic"][-1].sum(),
            "internal_energy": series["internal"][-1].sum(),
            "impactor_kinetic_energy": series["kinetic"][-1, max(sim.model.impactor, 0)]}
-    for mod in _term_modules(sim.model):
-        if hasattr(mod, "outcomes"):
-            out.update(mod.outcomes(sim, params, state, series))
+    for fn in terms.hooks(sim.model, "outcomes"):       # contact (soft stuck fraction), material
+        out.update(fn(sim, params, state, series))
     return out
-
-
-def _term_modules(model):
-    mods = []
-    if model.has("contact"):
-        from . import contact, softstick
-        mods += [contact, softstick]
-    if model.has("spring"):
-        from . import pointmass
-        mods.append(pointmass)
-    if model.option("material", "elastic") != "elastic":
-        from . import plasticity
-        mods.append(plasticity)
-    return mods
 
 
 def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,

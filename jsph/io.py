@@ -55,6 +55,10 @@ import xml.etree.ElementTree as ET
 import h5py
 import numpy as np
 
+from . import __version__, terms
+from .diagnostics import impactor_velocity as _impactor_velocity
+from .diagnostics import total_energy
+from .model import masses
 from .scene import flatten
 
 FORMAT = "jsph-run"
@@ -128,8 +132,9 @@ def _nest(flat: dict) -> dict:
     return out
 
 
-def _atomic_write_text(path, text: str):
-    """Write through a temporary file in the same folder and rename: never half a file."""
+def write_atomic(path, text: str):
+    """Write text to path through a temporary file in the same folder and rename, so a failure
+    never leaves half a file (and a reader never sees one)."""
     path = pathlib.Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -154,8 +159,9 @@ def _atomic_write_text(path, text: str):
 # ---------------------------------------------------------------------------------------------
 def particle_fields(sim, params, state) -> dict:
     """numpy arrays (n, ...) of the snapshot fields available in this state: x, v, stress
-    (Cauchy, from the SPH sub-state), plastic_strain, temperature, stuck, plus whatever the
-    active modules' ``particle_fields(model, params, state) -> dict`` hooks return."""
+    (Cauchy, from the SPH sub-state), plastic_strain, temperature, plus whatever the active
+    terms' ``particle_fields(model, params, state) -> dict`` hooks return (`jsph.terms`; contact
+    gives stuck)."""
     import jax
     model = sim.model
     out = {"x": np.asarray(state.x), "v": np.asarray(state.v)}
@@ -169,10 +175,8 @@ def particle_fields(sim, params, state) -> dict:
     else:
         if "P" in sub:
             P = np.asarray(sub["P"])
-        elif F is not None and model.option("material", "elastic") == "elastic":
-            from .elastic import lame, svk_stress
-            lam, mu = lame(float(params["material.E"]), float(params["material.nu"]))
-            P = np.asarray(svk_stress(np.asarray(F), lam, mu)[0])
+        elif F is not None and terms.material_of(model).first_piola is not None:
+            P = np.asarray(terms.material_of(model).first_piola(params, np.asarray(F)))
         if P is not None and F is not None:
             F = np.asarray(F)
             J = np.linalg.det(F)
@@ -186,34 +190,8 @@ def particle_fields(sim, params, state) -> dict:
             if name in sub and np.shape(sub[name]) == (model.n,):
                 out[target] = np.asarray(sub[name])
                 break
-    hooks = []
-    if model.has("contact"):
-        hooks.append("contact")
-    if model.option("material", "elastic") != "elastic":
-        hooks.append("plasticity")
-    for modname in hooks:
-        import importlib
-        try:
-            mod = importlib.import_module(f"{__package__}.{modname}")
-        except ImportError:
-            continue
-        fn = getattr(mod, "particle_fields", None)
-        if fn is not None:
-            out.update({k: np.asarray(v) for k, v in jax.device_get(fn(model, params, state)).items()})
-    if "stuck" not in out and "contact" in state.terms:
-        from . import contact
-        csub = state.terms["contact"]
-        if hasattr(contact, "stuck_mask") and "contact_surf" in model.extra:
-            # contact keeps links per surface particle: scatter them onto all particles
-            flags = np.zeros(model.n, np.uint8)
-            surf = np.asarray(model.extra["contact_surf"])
-            flags[surf] = np.asarray(contact.stuck_mask(model, csub))
-            out["stuck"] = flags
-        else:
-            for name in ("stuck", "bonded", "linked"):
-                if name in csub and np.shape(csub[name]) == (model.n,):
-                    out["stuck"] = np.asarray(csub[name])
-                    break
+    for fn in terms.hooks(model, "particle_fields"):       # e.g. contact's 'stuck'
+        out.update({k: np.asarray(v) for k, v in jax.device_get(fn(model, params, state)).items()})
     if "stuck" in out:
         out["stuck"] = np.asarray(out["stuck"]).astype(np.uint8)
     return out
@@ -222,8 +200,7 @@ def particle_fields(sim, params, state) -> dict:
 def impactor_velocity(sim, com_velocity) -> np.ndarray:
     """(T,) impactor centre-of-mass velocity along the impact (last) axis, positive away from
     the target (the builder moves the impactor along -axis)."""
-    imp = sim.model.impactor if sim.model.impactor >= 0 else 0
-    return np.asarray(com_velocity)[:, imp, -1]
+    return _impactor_velocity(np.asarray(com_velocity), sim.model.impactor)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,8 +326,6 @@ class RunWriter:
     @classmethod
     def create(cls, path, sim, params, *, every: int, chunk: int, record_every: int,
                checkpoint_every: int = 0, scene_toml: str = "", command: str = ""):
-        from . import __version__
-        from .step import masses
         path = pathlib.Path(path)
         f = h5py.File(path, "w")
         a = f.attrs
@@ -449,7 +424,6 @@ class RunWriter:
                 self._append("series", "impactor_velocity", impactor_velocity(self.sim, rows["com_velocity"]))
             if "kinetic" in rows:
                 import jax
-                from .diagnostics import total_energy
                 nested = jax.tree_util.tree_map(lambda a: np.asarray(a)[new], rec_nested)
                 self._append("series", "total_energy", np.asarray(total_energy(nested)))
             self.last_step = int(steps[new].max())
@@ -547,7 +521,7 @@ class RunWriter:
 
     # ---- XDMF ----
     def write_xdmf(self):
-        _atomic_write_text(self.xdmf_path, xdmf_text(self.f, self.path.name))
+        write_atomic(self.xdmf_path, xdmf_text(self.f, self.path.name))
 
 
 def _dtype_attrs(ds) -> dict:
@@ -672,13 +646,6 @@ def load(path, *, checkpoint: bool = False) -> dict:
             if "model" in g:
                 out["checkpoint"]["model"] = _nest(_read_group(g["model"]))
     return out
-
-
-def raw_series(path) -> dict:
-    """The recorded series exactly as the driver produced them (nesting in the `series_tree`
-    attribute), e.g. for recomputing a summary with `driver.make_summary`."""
-    with h5py.File(path, "r") as f:
-        return _fill(json.loads(f.attrs["series_tree"]), f["series"])
 
 
 def _skeleton(d: dict) -> dict:

@@ -22,43 +22,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import kernel, neighbors
+from . import neighbors
+# re-exported: model.ERR_*, model.SingularReference, model.flag_error
+from .errors import (ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_DET_F, ERR_DISTORTION,  # noqa
+                     ERR_ENERGY, ERR_LINK_OVERFLOW, ERR_NONFINITE, ERR_REFERENCE, ERROR_NAMES,
+                     ErrorBit, SingularReference, flag_error)
 from .geometry import ParticleSet
+from .native import resolve as resolve_kernels
+from .reference import (host_cast, pair_arrays, reference_arrays,  # noqa: F401 (re-exported)
+                        reference_fields)
 
 
 def _pytree(cls, meta):
     fields = [f.name for f in dataclasses.fields(cls)]
     return jax.tree_util.register_dataclass(
         cls, data_fields=[f for f in fields if f not in meta], meta_fields=list(meta))
-
-
-# Error bits carried in State.error; the host driver turns them into messages.
-ERR_NONFINITE = 1        # a position, velocity or stress is NaN/inf
-ERR_DET_F = 2            # det F <= 0 (a particle turned inside out)
-ERR_CONTACT_OVERFLOW = 4  # contact candidate list needed more slots than it has
-ERR_LINK_OVERFLOW = 8    # adhesion link table full
-ERR_CONTACT_SOLVE = 16   # contact iterations did not converge
-ERR_DISTORTION = 32      # reference configuration too distorted (see plasticity)
-ERR_ENERGY = 64          # energy balance diverged (host check, numerics.energy_guard)
-ERR_REFERENCE = 128      # a reference update found a degenerate neighbourhood (host check)
-ERROR_NAMES = {ERR_NONFINITE: "non-finite value", ERR_DET_F: "det F <= 0 (inverted particle)",
-               ERR_CONTACT_OVERFLOW: "contact candidate list overflow",
-               ERR_LINK_OVERFLOW: "adhesion link table overflow",
-               ERR_CONTACT_SOLVE: "contact solver did not converge",
-               ERR_DISTORTION: "excessive distortion of the reference configuration",
-               ERR_ENERGY: "energy balance diverged",
-               ERR_REFERENCE: "reference update failed: too few neighbours for the kernel-gradient "
-                              "correction (the particle has separated from its body)"}
-
-
-class SingularReference(ValueError):
-    """A particle's correction matrix B_i is singular (|det B_i| < 1e-8): it has too few
-    neighbours within 2h. `.particle` is its index."""
-
-    def __init__(self, particle: int, neighbours: int):
-        self.particle, self.neighbours = int(particle), int(neighbours)
-        super().__init__(f"particle {particle} has a singular kernel-gradient correction (too few "
-                         f"neighbours: {neighbours}); increase discretization.h_factor")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,11 +59,7 @@ class Model:
     sets: Any                      # dict name -> (n,) bool boundary sets
     nbr: Any                       # (n, K) int32 neighbour index, sentinel n
     nbr_mask: Any                  # (n, K) bool
-    gw: Any                        # (n, K, dim) V_j * grad W(X_i - X_j) [m^dim / m^(dim+1)*m^dim]
     L: Any                         # (n, dim, dim) gradient correction, L_i = B_i^{-T}
-    gw_sum: Any                    # (n, dim) sum_j gw_ij
-    w_ref: Any                     # (n, K) W(|X_i - X_j|) reference kernel values
-    dwdr_ref: Any                  # (n, K) dW/dr at |X_i - X_j|
     extra: Any                     # dict of per-term static arrays (contact, absorbing, ...)
     pairs: Any = None              # dict of slot-major per-pair arrays (K, n, ...) (sph.pair_arrays)
 
@@ -123,76 +97,13 @@ class State:
 _pytree(State, ())
 
 
-def reference_arrays(X: np.ndarray, volume: np.ndarray, body: np.ndarray, h: float,
-                     capacity: int | None = None):
-    """Neighbour list (within support 2h, never across bodies) and the kernel data of the
-    total-Lagrangian formulation, all in float64 numpy:
-
-        gw_ij = V_j grad W(X_i - X_j),   B_i = sum_j (X_j - X_i) (x) gw_ij,   L_i = B_i^{-T}
-
-    so that the corrected gradient of any field f is grad f_i = sum_j (f_j - f_i) (x) L_i gw_ij,
-    exact for linear fields (the "normalized formulation" of §2.1)."""
-    nl = _reference_neighbors(X, body, h, capacity)
-    return (nl, *_kernel_data(X, volume, nl, h))
-
-
-def _kernel_data(X, volume, nl, h):
-    """(gw, L, gw_sum, w_ref, dwdr) of `reference_arrays` for a given neighbour list (numpy)."""
-    n, dim = X.shape
-    Xp = np.concatenate([X, np.zeros((1, dim))])
-    Vp = np.concatenate([volume, np.zeros(1)])
-    d = X[:, None, :] - Xp[nl.idx]                               # X_i - X_j
-    m = nl.mask
-    rs = np.where(m, np.sqrt(np.einsum("ika,ika->ik", d, d)), 1.0)
-    dwdr = np.where(m, np.asarray(kernel.dw_dr(rs, h, dim)), 0.0)
-    wref = np.where(m, np.asarray(kernel.w(rs, h, dim)), 0.0)
-    gw = (Vp[nl.idx] * dwdr / rs)[..., None] * d                  # V_j dW/dr (X_i - X_j)/r
-    B = -np.matmul(np.swapaxes(d, 1, 2), gw)                      # sum (X_j - X_i) (x) gw
-    det = np.linalg.det(B)
-    if np.any(np.abs(det) < 1e-8):
-        bad = int(np.argmin(np.abs(det)))
-        raise SingularReference(bad, int(m[bad].sum()))
-    L = np.transpose(np.linalg.inv(B), (0, 2, 1))
-    return gw, L, gw.sum(axis=1), wref, dwdr
-
-
-def host_cast(a, dtype):
-    """jnp array of `dtype` from host data, cast on the host: a float64 array handed to
-    jnp.asarray(..., float32) is copied at 8 bytes per entry and converted on the device."""
-    return jnp.asarray(np.asarray(a, np.dtype(jnp.dtype(dtype))))
-
-
-def _reference_neighbors(X, body, h, capacity):
-    # The cubic spline vanishes at 2h: a pair at exactly 2h contributes nothing, so cut just inside.
-    return neighbors.build(np.asarray(X, np.float64), 2.0 * h * (1.0 - 1e-9), capacity=capacity,
-                           groups=np.asarray(body),
-                           what="SPH neighbour list (discretization.neighbor_capacity)")
-
-
-def reference_fields(X, volume, body, h: float, capacity, dtype, native: bool = False) -> dict:
-    """The Model fields that follow from a reference configuration (X, volume): nbr, nbr_mask,
-    gw, L, gw_sum, w_ref, dwdr_ref and pairs, as jnp arrays of `dtype` (the builder's and the
-    reference update's common path). The float64 data comes from `reference_arrays` +
-    `sph.pair_arrays` (numpy), or with native=True from the C++ loop `native.reference_data`
-    (same formulas, 1e-15 apart; tests/test_native.py), which falls back to numpy where the
-    library is unavailable. Raises NeighborOverflowError if `capacity` is too small."""
-    from . import native as native_mod
-    from .sph import pair_arrays      # sph imports this module
-    X = np.asarray(X, np.float64)
-    volume = np.asarray(volume, np.float64)
-    f = lambda a: host_cast(a, dtype)
-    nl = _reference_neighbors(X, body, h, capacity)
-    data = native_mod.reference_data(X, volume, nl.idx, h) if native else None
-    if data is None:
-        gw, L, gws, wref, dwdr = _kernel_data(X, volume, nl, h)
-        pairs = pair_arrays(X, nl.idx, nl.mask, gw, L, volume, wref, dwdr, dtype)
-        data = {"gw": gw, "L": L, "gw_sum": gws, "w_ref": wref, "dwdr_ref": dwdr}
-    else:
-        pairs = {k: f(data[k]) for k in ("g", "c", "gsum", "hg", "dwdr")}
-        pairs["j"] = jnp.asarray(data["j"])
-    out = {k: f(data[k]) for k in ("gw", "L", "gw_sum", "w_ref", "dwdr_ref")}
-    out.update(nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), pairs=pairs)
-    return out
+def masses(model: Model, params):
+    """Particle masses (n,) [kg]: rho * V, or the scene's explicit masses (point-mass scenes)."""
+    if "mass" in model.extra:
+        return model.extra["mass"]
+    if "volume0" in model.extra:    # re-referenced bodies: model.volume is the current volume
+        return params["material.rho"] * model.extra["volume0"]
+    return params["material.rho"] * model.volume
 
 
 def with_option(model: Model, key: str, value) -> Model:
@@ -215,8 +126,7 @@ def with_capacity(model: Model, K: int) -> Model:
     e = K - k0
     rows = lambda a, fill: jnp.concatenate([a, jnp.full(a.shape[:1] + (e,) + a.shape[2:], fill,
                                                          a.dtype)], axis=1)
-    changes = dict(nbr=rows(model.nbr, model.n), nbr_mask=rows(model.nbr_mask, False),
-                   gw=rows(model.gw, 0), w_ref=rows(model.w_ref, 0), dwdr_ref=rows(model.dwdr_ref, 0))
+    changes = dict(nbr=rows(model.nbr, model.n), nbr_mask=rows(model.nbr_mask, False))
     if model.pairs is not None:
         slots = lambda a, fill: jnp.concatenate([a, jnp.broadcast_to(
             jnp.asarray(fill, a.dtype), (e,) + a.shape[1:])], axis=0)
@@ -237,20 +147,17 @@ def build_model(ps: ParticleSet, h: float, terms, impactor: int = -1, fixed=None
     f = (lambda a: jnp.asarray(a, dtype=dtype))
     options = dict(options or {})
     if "sph" in terms or "contact" in terms:    # pair loops and contact solve: native or JAX
-        from .native import resolve
-        options["kernels"] = resolve(options.get("kernels", "auto"))
+        options["kernels"] = resolve_kernels(options.get("kernels", "auto"))
     if "sph" in terms:
         ref = reference_fields(ps.x, ps.volume, ps.body, h, capacity, dtype,
                                native=options.get("kernels") == "native")
     else:   # point-mass scenes: no SPH neighbours at all
-        from .sph import pair_arrays     # sph imports this module: import here, at build time
         d = ps.dim
         nl = neighbors.NeighborList(idx=np.zeros((ps.n, 0), np.int32),
                                     mask=np.zeros((ps.n, 0), bool), cutoff=0.0, max_count=0)
         gw, wref, dwdr = np.zeros((ps.n, 0, d)), np.zeros((ps.n, 0)), np.zeros((ps.n, 0))
-        L, gws = np.broadcast_to(np.eye(d), (ps.n, d, d)), np.zeros((ps.n, d))
-        ref = dict(nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), gw=f(gw), L=f(L),
-                   gw_sum=f(gws), w_ref=f(wref), dwdr_ref=f(dwdr),
+        L = np.broadcast_to(np.eye(d), (ps.n, d, d))
+        ref = dict(nbr=jnp.asarray(nl.idx), nbr_mask=jnp.asarray(nl.mask), L=f(L),
                    pairs=pair_arrays(ps.x, nl.idx, nl.mask, gw, L, ps.volume, wref, dwdr, dtype))
     fixed = np.zeros(ps.n, bool) if fixed is None else np.asarray(fixed, bool)
     return Model(

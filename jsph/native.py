@@ -45,6 +45,7 @@ import warnings
 import jax
 import numpy as np
 
+from .errors import SingularReference
 from .keys import KEYS
 
 _HERE = pathlib.Path(__file__).parent
@@ -228,7 +229,7 @@ def reference_data(X, volume, idx, h: float):
     unavailable. X (n, d), volume (n,), idx (n, K) int32 with the sentinel n in empty slots.
     Returns a dict with gw (n, K, d), L (n, d, d), gw_sum (n, d), w_ref, dwdr_ref (n, K), and
     the slot-major j (K, n) int32, g, c (K, n, d), gsum (n, d), hg, dwdr (K, n). Raises
-    model.SingularReference (a ValueError) naming the particle whose correction is singular."""
+    errors.SingularReference (a ValueError) naming the particle whose correction is singular."""
     lib, _ = _library()
     if lib is None:
         return None
@@ -249,6 +250,5 @@ def reference_data(X, volume, idx, h: float):
                  "gw", "L", "gw_sum", "w_ref", "dwdr_ref", "j", "g", "c", "gsum", "hg", "dwdr")),
              ctypes.c_int64(os.cpu_count() or 1))
     if bad >= 0:
-        from .model import SingularReference
         raise SingularReference(bad, int((idx[bad] < n).sum()))
     return out

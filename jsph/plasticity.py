@@ -15,7 +15,7 @@ Kinematics (objective, no eigendecomposition, every gradient finite):
 the Cauchy stress sigma = s - p I is updated hypoelastically in the current configuration.
 
 - F^n (stored) and F^{n+1} (this step) come from `sph.deformation_gradient`; F is linear in the
-  positions, so F^{n+1} - F^n = dt * sph.velocity_gradient_rate(model, v_half) exactly.
+  positions, so F^{n+1} - F^n = dt * sph.deformation_gradient(model, v_half) exactly.
 - Hughes & Winget (1980, doi:10.1002/nme.1620151210) midpoint increment: with F_mid = (F^n+F^{n+1})/2,
       dL = (F^{n+1} - F^n) F_mid^{-1},  dD = sym dL,  dW = skew dL,
       Q = (I - dW/2)^{-1} (I + dW/2)           (Cayley transform: an exact rotation)
@@ -59,7 +59,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import elastic, eos, native
-from .model import ERR_DISTORTION, ERR_NONFINITE, Model, State
+from .errors import ERR_DISTORTION, ERR_NONFINITE, ERR_REFERENCE, SingularReference
+from .model import Model, State, reference_fields
+from .neighbors import NeighborOverflowError
 
 NEWTON_ITERATIONS = 24
 
@@ -298,7 +300,7 @@ def stress_update(model: Model, params, sub: dict, F, v_half):
     """Hook of step.sph_internal: (P (n, d, d), new sub-state, {error bit: (n,) bool mask}).
 
     sub['F'] still holds F^n when this is called (sph_internal stores F^{n+1} afterwards). v_half is
-    not needed: F^{n+1} - F^n = dt * velocity_gradient_rate(model, v_half) exactly, and the
+    not needed: F^{n+1} - F^n = dt * sph.deformation_gradient(model, v_half) exactly, and the
     difference is cheaper than a second gather. The per-particle work is `_material_point`, run
     by the native loop when the model's option 'kernels' is 'native' (`jsph.native`)."""
     del v_half
@@ -369,11 +371,9 @@ def rereference(model: Model, state: State):
     fits, else the smallest that does: the caller recompiles), F <- I, P <- sigma (F = I, J = 1
     relative to the new reference), the energy-form hourglass stress Q <- Q F^T / J; sigma, p, T,
     e_int, w_p carry over. Clears ERR_DISTORTION.
-    Raises model.SingularReference (a ValueError naming the particle) if a rebuilt neighbourhood
+    Raises errors.SingularReference (a ValueError naming the particle) if a rebuilt neighbourhood
     is degenerate. With the option kernels = 'native' the data is rebuilt by the C++ loop
     (`native.reference_data`), else by numpy."""
-    from .model import reference_fields
-    from .neighbors import NeighborOverflowError
     dtype = model.X.dtype
     sub = state.terms["sph"]
     x = np.asarray(state.x, np.float64)
@@ -395,7 +395,7 @@ def rereference(model: Model, state: State):
         new_sub["hg_Q"] = (jnp.einsum("nab,ncb->nac", sub["hg_Q"], F)
                            / jnp.asarray(detF, dtype)[:, None, None]).astype(dtype)
     terms = dict(state.terms, sph=new_sub)
-    err = int(state.error) & ~ERR_DISTORTION
+    err = int(state.error) & ~int(ERR_DISTORTION)
     new_state = state.replace(terms=terms, error=jnp.asarray(err, jnp.int32),
                               err_step=jnp.full((), -1, jnp.int32),
                               err_index=jnp.full((), -1, jnp.int32))
@@ -426,7 +426,6 @@ def rereference_simulation(sim, params, state: State):
     fragment that left its body), the run cannot go on from it: the Simulation is returned
     unchanged and the state keeps ERR_DISTORTION plus ERR_REFERENCE with that particle, so the
     driver (and each member of a sweep) stops there with a message naming it."""
-    from .model import ERR_REFERENCE, SingularReference
     try:
         model, state = rereference(sim.model, state)
     except SingularReference as e:

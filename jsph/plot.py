@@ -22,6 +22,9 @@ import pathlib
 
 import numpy as np
 
+from . import contact
+from .io import load
+
 BODY_NAMES = {0: "impactor", 1: "target"}
 
 
@@ -59,7 +62,6 @@ def _find(series: dict, *words):
 
 
 def plot_run(path, out_dir=None) -> list[str]:
-    from .io import load
     path = pathlib.Path(path)
     run = load(path)
     s = run["series"]
@@ -156,7 +158,7 @@ def plot_sweep(path, out_dir=None) -> list[str]:
         if r.get("stuck_fraction") is None:       # a member that failed (its "error" says why)
             continue
         grid[i, j] = float(r["stuck_fraction"])
-        sticks[i, j] = bool(r.get("sticks", r["stuck_fraction"] > 0.01))
+        sticks[i, j] = bool(r.get("sticks", contact.sticks(r["stuck_fraction"])))
     written = []
 
     # Heatmap: rows velocity (as Table 3), columns G_C, cells in percent.

@@ -1,4 +1,4 @@
-"""Point-mass scenes and the spring term: the two-mass adhesion problem of §3.1 (Fig. 3, Table 1).
+"""Point-mass scenes: the two-mass adhesion problem of §3.1 (Fig. 3, Table 1).
 
 Scene ``two-mass``: a rigid mass M (body 0) moving down at V0 has just struck a rigid mass m
 (body 1) held by a spring of stiffness k. The rigid impact is instantaneous and elastic, so the
@@ -10,7 +10,8 @@ with the two masses touching (gap 0) and linked by one cohesive link whose adhes
 both pinballs have R = 1/sqrt(pi), so S = pi/2 (R^2 + R^2) = 1, Eq. (11), and `adhesion.G_c` is
 the link's energy [J] and `adhesion.sigma_c` its force cap F_c [N] (inf: Griffith). The masses
 sit on the z axis (M above), so the gap opens when M moves up relative to m. There is no SPH:
-the model's terms are contact, adhesion and spring; masses come from model.extra["mass"].
+the model's terms are contact, adhesion and spring (`boundary.spring_force`); masses come from
+model.extra["mass"].
 
 Units are whatever the user's are (the reference case is dimensionless: M = 1, m = 2, V0 = -1).
 
@@ -26,19 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import contact
-from .build import Simulation, builder, make_params, set_precision
+from .boundary import spring_force  # noqa: F401 (the spring term of this scene)
+from .build import Simulation, builder, make_params, set_precision, step_count
+from .diagnostics import impactor_velocity
 from .geometry import ParticleSet
-from .model import Model, State, build_model
+from .model import State, build_model
 from .scene import SceneError
 from .step import initial_state
-
-
-def spring_force(model: Model, params, state: State, v_half, m, local=None):
-    """Linear spring to the reference position on the particles of model.extra["spring_anchor"]
-    (n,) (1 = attached): f = -k (x - X) [N], shape (n, d). Its work goes to state.work["spring"]."""
-    k = params["spring.k"]
-    anchor = model.extra["spring_anchor"]
-    return -k * anchor[:, None] * (state.x - model.X), state
 
 
 @builder("two-mass")
@@ -68,7 +63,7 @@ def build_two_mass(flat: dict) -> Simulation:
                      ("adhesion.G_c", flat.get("adhesion.G_c", 0.2)),
                      ("adhesion.sigma_c", flat.get("adhesion.sigma_c", math.inf))):
         params.setdefault(key, jnp.asarray(val, dtype))
-    n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
+    n_steps = step_count(flat["run.t_end"], dt)
     ez = jnp.asarray([0.0, 0.0, 1.0], dtype)
 
     def init(p) -> State:
@@ -88,7 +83,7 @@ def summarize_two_mass(sim: Simulation, params, state: State, series: dict) -> d
     at which it broke. max_gap: largest gap while linked; gap_closed_time: first time the gap is
     back to 0 while still linked after having opened."""
     t = np.asarray(series["t"])
-    V = np.asarray(series["com_velocity"])[:, 0, -1]
+    V = impactor_velocity(np.asarray(series["com_velocity"]), sim.model.impactor)   # M: body 0
     links = np.asarray(series["links"])
     gap = np.asarray(series["mean_gap"])
     if "adhesion" in sim.model.terms:

@@ -1,7 +1,7 @@
 """Total-Lagrangian SPH with normalized kernel gradients (§2.1; Vignjevic & Campbell 2009,
 doi:10.1007/978-0-387-84878-0_12; Ganzenmüller 2015, doi:10.1016/j.cma.2014.12.005).
 
-With gw_ij = V_j grad W(X_i - X_j) and the correction L_i = B_i^{-T} of `model.reference_arrays`:
+With gw_ij = V_j grad W(X_i - X_j) and the correction L_i = B_i^{-T} (`reference.reference_arrays`):
 
     F_i = sum_j (x_j - x_i) (x) L_i gw_ij                           deformation gradient
     f_i = V_i sum_j (P_i L_i + P_j L_j) gw_ij                        internal force
@@ -15,10 +15,10 @@ and 3.4 ns per row of 9 (measured here), and materialising (n, K, d, d) intermed
 batched matrix products (einsum) cost far more than the arithmetic. So
 the pair sums are loops over the K neighbour slots (`lax.fori_loop`, partly unrolled): slot k
 gathers one row per particle (n, c) and adds its contribution to an (n, ...) accumulator that
-stays in cache. The per-pair reference data is precomputed once, slot-major, by `pair_arrays`
-(`model.pairs`), and read as contiguous (n, d) slabs. Empty slots point at the particle itself
-(x_j - x_i = 0) and carry zero reference weights, so they add exactly nothing and no sentinel row
-has to be padded onto the gathered arrays.
+stays in cache. The per-pair reference data is precomputed once, slot-major, by
+`reference.pair_arrays` (`model.pairs`), and read as contiguous (n, d) slabs. Empty slots point
+at the particle itself (x_j - x_i = 0) and carry zero reference weights, so they add exactly
+nothing and no sentinel row has to be padded onto the gathered arrays.
 
 Two implementations of the pair sums (option ``kernels``, key ``numerics.kernels``):
 - the pure-JAX slot loops below: the reference, and the source of every derivative;
@@ -38,43 +38,13 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import native
-from .model import Model, host_cast
+from .model import Model
+from .reference import pair_arrays  # noqa: F401 (sph.pair_arrays: the layout the loops read)
 
 
 UNROLL = 4      # slots per loop iteration: amortises the loop overhead, keeps code size small
-
-
-def pair_arrays(X, nbr, mask, gw, L, volume, w_ref, dwdr_ref, dtype):
-    """Per-pair reference data of the pair loops, slot-major (host numpy in, jnp of `dtype` out):
-
-    - ``j``    (K, n) int32 neighbour index, empty slots -> the particle itself
-    - ``g``    (K, n, d) L_i gw_ij   (F_i = sum_j (x_j - x_i) (x) g_ij)                [1/m]
-    - ``c``    (K, n, d) L_j gw_ij   (f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij])      [1/m]
-    - ``gsum`` (n, d)    sum_j g_ij                                                 [1/m]
-    - ``hg``   (K, n) V_i V_j W_ij / |X_ij|^2, the hourglass pair weight              [m^(d-2)]
-    - ``dwdr`` (K, n) dW/dr(|X_ij|), the viscosity pair slope                        [1/m^(d+1)]
-    all zero on empty slots."""
-    nbr, mask = np.asarray(nbr), np.asarray(mask)
-    n, K = nbr.shape
-    jT = np.where(mask, nbr, np.arange(n, dtype=np.int32)[:, None]).astype(np.int32).T  # (K, n)
-    maskT = mask.T
-    gwT = np.where(maskT[..., None], np.transpose(gw, (1, 0, 2)), 0.0)           # (K, n, d)
-    L = np.asarray(L, np.float64)
-    g = np.einsum("iab,kib->kia", L, gwT)                        # L_i gw_ij
-    c = np.empty_like(g)
-    for k in range(K):      # L_j gw_ij slot by slot: a (K, n, d, d) gather of L_j is 113 MB here
-        c[k] = np.einsum("iab,ib->ia", L[jT[k]], gwT[k])
-    vol = np.asarray(volume, np.float64)
-    X = np.asarray(X, np.float64)
-    R2 = np.where(maskT, np.sum((X[jT] - X[None]) ** 2, axis=-1), 1.0)
-    f = lambda a: host_cast(a, dtype)
-    return {"j": jnp.asarray(np.ascontiguousarray(jT)), "g": f(g), "c": f(c),
-            "gsum": f(g.sum(axis=0)),
-            "hg": f(np.where(maskT, vol[None, :] * vol[jT] * np.asarray(w_ref).T / R2, 0.0)),
-            "dwdr": f(np.where(maskT, np.asarray(dwdr_ref).T, 0.0))}
 
 
 def _slot_sum(fn, K, init):
@@ -220,11 +190,6 @@ def deformation_gradient(model: Model, x):
                          native_attrs={"h": model.h})
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
-
-
-def velocity_gradient_rate(model: Model, v):
-    """dF/dt (n, d, d) from velocities v (n, d): the same corrected gradient applied to v."""
-    return deformation_gradient(model, v)
 
 
 def internal_force(model: Model, P):

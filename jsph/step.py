@@ -10,7 +10,7 @@ Central differences (Newmark beta = 0, gamma = 1/2) in velocity-Verlet form:
 
 `make_step(model)` returns a pure `step(params, state) -> state`. Terms that the model does not
 turn on are never called, so they never enter the traced program (tests inspect the jaxpr).
-Nothing raises inside the step: failures set bits of `state.error` (see `model.ERR_*`) together
+Nothing raises inside the step: failures set bits of `state.error` (`errors.ErrorBit`) together
 with the first failing step and particle, and the host driver turns them into messages.
 
 Work bookkeeping (`state.work[k]`, J, work done on the system by each non-conservative term k),
@@ -34,37 +34,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import elastic, sph
-from .model import ERR_DET_F, ERR_NONFINITE, Model, State
+from . import boundary, contact, elastic, sph, terms
+from .errors import ERR_DET_F, ERR_NONFINITE, flag_error
+from .model import Model, State, masses  # noqa: F401 (step.masses: the masses the terms read)
 
 
 # ---------------------------------------------------------------------------------------------
 # Helpers shared by the terms
 # ---------------------------------------------------------------------------------------------
-def masses(model: Model, params):
-    """Particle masses (n,) [kg]: rho * V, or the scene's explicit masses (point-mass scenes)."""
-    if "mass" in model.extra:
-        return model.extra["mass"]
-    if "volume0" in model.extra:    # re-referenced bodies: model.volume is the current volume
-        return params["material.rho"] * model.extra["volume0"]
-    return params["material.rho"] * model.volume
-
-
 def longitudinal_speed(params):
     lam, mu = elastic.lame(params["material.E"], params["material.nu"])
     return jnp.sqrt((lam + 2.0 * mu) / params["material.rho"])
-
-
-def flag_error(state: State, bits, bad_mask):
-    """Set `bits` in state.error where `bad_mask` (n,) has any True, recording the first step and
-    particle if no error was recorded before."""
-    hit = jnp.any(bad_mask)
-    first = hit & (state.error == 0)
-    idx = jnp.argmax(bad_mask).astype(jnp.int32)
-    return state.replace(
-        error=jnp.where(hit, state.error | bits, state.error),
-        err_step=jnp.where(first, state.step, state.err_step),
-        err_index=jnp.where(first, idx, state.err_index))
 
 
 def _constrain(model: Model, v):
@@ -145,16 +125,9 @@ def sph_internal(model: Model, params, state: State, v_half, m, local):
     sphere, README "Table 3 at run.cfl = 0.4"). See `_hourglass_energy_parts` for its work."""
     F = local["F"]
     sub = dict(state.terms["sph"])
-    if model.option("material", "elastic") == "elastic":
-        lam, mu = elastic.lame(params["material.E"], params["material.nu"])
-        P, psi = elastic.svk_stress(F, lam, mu)
-        sub["strain_energy"] = jax.ops.segment_sum(model.volume * psi, model.body,
-                                                   num_segments=model.n_bodies)
-    else:
-        from . import plasticity
-        P, sub, flags = plasticity.stress_update(model, params, sub, F, v_half)
-        for bit, bad in flags.items():          # non-finite stress, distortion (re-reference)
-            state = flag_error(state, bit, bad)
+    P, sub, flags = terms.material_of(model).stress_update(model, params, sub, F, v_half)
+    for bit, bad in flags.items():              # non-finite stress, distortion (re-reference)
+        state = flag_error(state, bit, bad)
     if _energy_hourglass(model):
         sub["hg_Q"] = local["hg_Q"]             # Q^{n+1}, for the next step's stress power
         P = P + local["hg_Q"]
@@ -192,13 +165,8 @@ CONSERVATIVE = ("sph",)
 
 def force_terms(model: Model):
     """The (name, function) pairs of the force terms this model turns on, in evaluation order."""
-    table = [("sph", sph_internal), ("hourglass", hourglass), ("viscosity", viscosity)]
-    if model.has("absorbing"):
-        from . import boundary
-        table.append(("absorbing", boundary.absorbing_force))
-    if model.has("spring"):
-        from . import pointmass
-        table.append(("spring", pointmass.spring_force))
+    table = [("sph", sph_internal), ("hourglass", hourglass), ("viscosity", viscosity),
+             ("absorbing", boundary.absorbing_force), ("spring", boundary.spring_force)]
     return [(k, f) for k, f in table if model.has(k)]
 
 
@@ -222,10 +190,7 @@ def evaluate_forces(model: Model, params, state: State, v_half, m, skip=()):
 def make_step(model: Model):
     """Build `step(params, state) -> state` for this model's terms (plain Python `if`s on static
     flags: a term that is off is absent from the trace)."""
-    contact_stage = None
-    if model.has("contact"):
-        from . import contact
-        contact_stage = contact.contact_stage
+    contact_stage = contact.contact_stage if model.has("contact") else None
 
     def step(params, state: State) -> State:
         dt = params["run.dt"]
@@ -268,27 +233,27 @@ def initial_state(model: Model, params, velocity) -> State:
     initial accelerations are computed by one force evaluation at rest positions."""
     dtype = model.X.dtype
     z = jnp.zeros((), dtype)
-    terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype),
-                     "F": jnp.broadcast_to(jnp.eye(model.dim, dtype=dtype),
-                                           (model.n, model.dim, model.dim))}}
+    sub = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype),
+                   "F": jnp.broadcast_to(jnp.eye(model.dim, dtype=dtype),
+                                         (model.n, model.dim, model.dim))}}
     if _energy_hourglass(model):
-        terms["sph"]["hg_Q"] = jnp.zeros((model.n, model.dim, model.dim), dtype)
+        sub["sph"]["hg_Q"] = jnp.zeros((model.n, model.dim, model.dim), dtype)
+    material = terms.material_of(model)
     if not model.has("sph"):
-        terms = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype)}}
-    elif model.option("material", "elastic") != "elastic":
-        from . import plasticity
-        terms["sph"].update(plasticity.initial_substate(model, params))
-    if model.has("contact"):
-        from . import contact
-        terms["contact"] = contact.initial_substate(model, params)
+        sub = {"sph": {"strain_energy": jnp.zeros(model.n_bodies, dtype)}}
+    elif material.init is not None:
+        sub["sph"].update(material.init(model, params))
+    for term in terms.active(model):
+        if term.init is not None:
+            sub[term.name] = term.init(model, params)
     work = {name: z for name, _ in force_terms(model) if name not in CONSERVATIVE}
-    if model.has("contact"):
-        from . import contact
-        work.update(contact.initial_work(model))
+    for term in terms.active(model):
+        if term.initial_work is not None:
+            work.update(term.initial_work(model))
     state = State(x=model.X, v=jnp.asarray(velocity, dtype), a=jnp.zeros_like(model.X), t=z,
                   step=jnp.zeros((), jnp.int32), error=jnp.zeros((), jnp.int32),
                   err_step=jnp.full((), -1, jnp.int32), err_index=jnp.full((), -1, jnp.int32),
-                  terms=terms, work=work)
+                  terms=sub, work=work)
     # a^0 from the forces at the reference configuration (zero for stress-free bodies, not for
     # pre-loaded ones); the work counters are not advanced by this evaluation.
     # f_k^0 of each booked term starts the work recursion (see the module docstring).

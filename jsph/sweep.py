@@ -8,9 +8,10 @@ compiled chunk over (params, state, n_end):
 - the time step of each member is the one a single run of that member would use (run.dt = 0:
   run.cfl * spacing / (c_L + v)), and each member stops at its own step count: the guarded step of
   `driver.make_advance` makes members that are done (or failed) idle while the others finish;
-- capacities (contact candidates, links) are sized once, by the builder, for the member with the
-  largest impact velocity: fixed-capacity lists cannot be reallocated under vmap (jax-md issues
-  101/192). A member that still overflows reports it in its own summary (`error`), the others go on;
+- capacities (contact candidates, links) are sized once, by the builder, from the geometry alone
+  (no capacity depends on a Params value such as the impact velocity): fixed-capacity lists
+  cannot be reallocated under vmap (jax-md issues 101/192). A member that overflows reports it
+  in its own summary (`error`), the others go on;
 - reference-configuration updates (Johnson–Cook with numerics.rereference, `jsph.plasticity`):
   each member then carries its own Model (a batch axis on every model array). A member whose
   distortion passes the threshold freezes (as in the host driver), the host re-references that
@@ -43,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sharding
-from .build import build
+from .build import build, step_count
 from .diagnostics import make_observe
 from .driver import describe_error, make_advance, make_summary
 from .keys import KEYS
@@ -115,7 +116,7 @@ def member_params(sim, flat, member: dict):
     dt = (sim.time_step(mflat) if sim.time_step is not None
           else float(mflat.get("run.dt") or sim.params["run.dt"]))
     p["run.dt"] = jnp.asarray(dt, sim.dtype)
-    n_steps = int(math.ceil(mflat["run.t_end"] / dt - 1e-9)) if "run.t_end" in mflat else sim.n_steps
+    n_steps = step_count(mflat["run.t_end"], dt) if "run.t_end" in mflat else sim.n_steps
     return p, n_steps
 
 
@@ -148,7 +149,9 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
     after `jax.distributed.initialize()`); `batch`: members per compiled batch (rounded up to a
     multiple of the device count). Every process returns the complete result."""
     _check_varied(flat, vary)
-    # Size the static model (capacities) for the worst member: the largest impact velocity.
+    # One static model for all members (capacities follow from the geometry, not from the varied
+    # Params), built from the largest impact velocity's scene; each member's dt and step count
+    # come from member_params.
     worst = dict(flat)
     for k, vals in vary.items():
         worst[k] = max(vals) if k == "impact.velocity" else worst.get(k, vals[0])

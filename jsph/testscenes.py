@@ -28,7 +28,7 @@ import numpy as np
 
 from . import geometry
 from .build import (Simulation, builder, choose_dt, elastic_speeds, make_params, set_precision,
-                    sph_terms)
+                    sph_terms, step_count)
 from .model import build_model
 from .scene import SceneError
 from .step import initial_state
@@ -55,7 +55,7 @@ def _finish(flat, ps, h, dtype, fixed, velocity_fn, info, kind):
     amp = flat.get("excitation.velocity", 1.0)
     dt, limit = choose_dt(flat, ps.spacing, c_l, amp)
     params = make_params({**flat, "run.dt": dt, "excitation.velocity": amp}, dtype)
-    n_steps = int(math.ceil(flat["run.t_end"] / dt - 1e-9))
+    n_steps = step_count(flat["run.t_end"], dt)
     shape = jnp.asarray(velocity_fn(ps.x), dtype)           # (n, d) per unit amplitude
 
     def init(p):

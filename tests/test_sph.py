@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from jsph import elastic, geometry, sph
 from jsph.model import build_model, gather
+from jsph.reference import reference_arrays
 from jsph.step import initial_state, make_step, rollout
 
 
@@ -202,27 +203,39 @@ def test_booked_work_converges_as_dt_squared():
     assert gaps[0] < 0.02 and gaps[1] < gaps[0] / 3.0, gaps
 
 
-def _reference_forces(model, x, v, P, F, E, alpha, mass, rho, c0, a, b):
-    """The formulas of jsph.sph written directly over (n, K) arrays with the model's reference
-    arrays (model.gw, model.L, model.nbr): the pair loops must give the same numbers."""
+def _dense_reference(model):
+    """(gw, gw_sum, w_ref, dwdr_ref): the per-neighbour (n, K) reference data of
+    `reference_arrays` on the model's neighbour list (host numpy, float64)."""
+    nl, gw, _, gw_sum, w_ref, dwdr_ref = reference_arrays(
+        np.asarray(model.X), np.asarray(model.volume), np.asarray(model.body), model.h,
+        model.capacity)
+    assert np.array_equal(nl.idx, np.asarray(model.nbr))
+    return tuple(map(jnp.asarray, (gw, gw_sum, w_ref, dwdr_ref)))
+
+
+def _reference_forces(model, dense, x, v, P, F, E, alpha, mass, rho, c0, a, b):
+    """The formulas of jsph.sph written directly over (n, K) arrays with the per-neighbour
+    reference data `dense` (`_dense_reference`) and model.L: the pair loops, which read the
+    slot-major `model.pairs`, must give the same numbers."""
+    gw, gw_sum, w_ref, dwdr_ref = dense
     dx = gather(x, model.nbr) - x[:, None, :]
-    Fr = jnp.einsum("ika,ikb->iab", dx, model.gw) @ jnp.swapaxes(model.L, 1, 2)
+    Fr = jnp.einsum("ika,ikb->iab", dx, gw) @ jnp.swapaxes(model.L, 1, 2)
     A = P @ model.L
-    fs = model.volume[:, None] * (jnp.einsum("iab,ib->ia", A, model.gw_sum)
-                                  + jnp.einsum("ikab,ikb->ia", gather(A, model.nbr), model.gw))
+    fs = model.volume[:, None] * (jnp.einsum("iab,ib->ia", A, gw_sum)
+                                  + jnp.einsum("ikab,ikb->ia", gather(A, model.nbr), gw))
     Xij = gather(model.X, model.nbr) - model.X[:, None, :]
     pred = jnp.einsum("ikab,ikb->ika", F[:, None] + gather(F, model.nbr), Xij)
     r = jnp.linalg.norm(dx, axis=-1, keepdims=True)
     e = jnp.where(model.nbr_mask[..., None], dx / jnp.where(r > 0, r, 1.0), 0.0)
     delta = jnp.sum((pred - 2 * dx) * e, axis=-1)
     R2 = jnp.where(model.nbr_mask, jnp.sum(Xij**2, -1), 1.0)
-    cc = 0.5 * alpha * E * model.volume[:, None] * gather(model.volume, model.nbr) * model.w_ref / R2
+    cc = 0.5 * alpha * E * model.volume[:, None] * gather(model.volume, model.nbr) * w_ref / R2
     fh = -jnp.sum((jnp.where(model.nbr_mask, cc, 0.0) * delta)[..., None] * e, axis=1)
     xij, vij = -dx, v[:, None, :] - gather(v, model.nbr)
     vr = jnp.sum(vij * xij, -1)
     mu = model.h * vr / (r[..., 0] ** 2 + 0.01 * model.h**2)
     pi = jnp.where((vr < 0) & model.nbr_mask, (-a * c0 * mu + b * mu * mu) / rho, 0.0)
-    fv = -jnp.sum((mass[:, None] * gather(mass, model.nbr) * pi * model.dwdr_ref)[..., None] * (-e),
+    fv = -jnp.sum((mass[:, None] * gather(mass, model.nbr) * pi * dwdr_ref)[..., None] * (-e),
                   axis=1)
     return Fr, fs, fh, fv
 
@@ -237,14 +250,17 @@ def test_pair_loops_match_direct_formulas(dim):
     v = jnp.asarray(rng.normal(size=ps.x.shape))
     mass = 2700.0 * model.volume
 
+    dense = _dense_reference(model)
+
     @jax.jit
-    def both(model, x, v):
+    def both(model, dense, x, v):
         F = sph.deformation_gradient(model, x)
         P, _ = elastic.svk_stress(F, 40e9, 27e9)
         got = (F, sph.internal_force(model, P), sph.hourglass_force(model, x, F, 70e9, 0.1),
                sph.viscosity_force(model, x, v, mass, 2700.0, 5900.0, 0.5, 1.0))
-        return got, _reference_forces(model, x, v, P, F, 70e9, 0.1, mass, 2700.0, 5900.0, 0.5, 1.0)
-    got, ref = both(model, x, v)
+        return got, _reference_forces(model, dense, x, v, P, F, 70e9, 0.1, mass, 2700.0, 5900.0,
+                                      0.5, 1.0)
+    got, ref = both(model, dense, x, v)
     for g, r in zip(got, ref):
         np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=0,
                                    atol=1e-10 * float(jnp.max(jnp.abs(r))))
