@@ -46,7 +46,7 @@ def pairs_within(x: np.ndarray, cutoff: float):
     """All ordered pairs (i, j), i != j, with |x_i - x_j| < cutoff. Returns (i, j) int arrays
     sorted by i then j.
 
-    scipy's k-d tree (scipy is a dependency of jax itself) finds the unordered pairs with
+X the unordered pairs with
     |x_i - x_j| <= cutoff; the boundary is made strict here. Its query took 0.05 s where the
     numpy cell list it replaced took 0.65 s for the 17,007 particles of the paper's sphere (this
     runs at every reference-configuration update); same pairs (tests/test_neighbors.py: brute
