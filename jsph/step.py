@@ -34,7 +34,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import boundary, contact, elastic, sph, terms
+from . import boundary, elastic, sph, terms
 from .errors import ERR_DET_F, ERR_NONFINITE, flag_error
 from .model import Model, State, masses  # noqa: F401 (step.masses: the masses the terms read)
 
@@ -190,16 +190,17 @@ def evaluate_forces(model: Model, params, state: State, v_half, m, skip=()):
 def make_step(model: Model):
     """Build `step(params, state) -> state` for this model's terms (plain Python `if`s on static
     flags: a term that is off is absent from the trace)."""
-    contact_stage = contact.contact_stage if model.has("contact") else None
+    # velocity corrections before the drift (jsph.terms: contact and adhesion impulses)
+    stages = [(t.name, t.stage) for t in terms.active(model) if t.stage is not None]
 
     def step(params, state: State) -> State:
         dt = params["run.dt"]
         m = masses(model, params)
         with jax.named_scope("kick"):
             v_half = _constrain(model, state.v + 0.5 * dt * state.a)
-        if contact_stage is not None:
-            with jax.named_scope("contact"):
-                v_half, state = contact_stage(model, params, state, v_half, m)
+        for name, stage in stages:
+            with jax.named_scope(name):
+                v_half, state = stage(model, params, state, v_half, m)
         with jax.named_scope("drift"):
             x = state.x + dt * v_half
             state = state.replace(x=x)

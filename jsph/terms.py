@@ -2,17 +2,19 @@
 
 A physics term that carries its own sub-state, records or outcomes is declared once, as a `Term`:
 a record of pure functions (in the spirit of optax's `GradientTransformation(init, update)`), each
-optional. The step (`step.initial_state`), the per-step diagnostics (`diagnostics.make_observe`),
+optional. The step (`step.make_step`, `step.initial_state`), the per-step diagnostics (`diagnostics.make_observe`),
 the builder's summary (`build.summarize_impact`), the snapshot writer (`io.particle_fields`), the
 differentiable outcomes (`gradients.outcomes_from`) and the driver's error message
 (`driver.describe_error`) iterate over `active(model)` instead of asking for a term by name.
 
-    Term(name, enabled, init, initial_work, observe, summarize, outcomes, particle_fields,
-         describe_error, error_bits)
+    Term(name, enabled, init, initial_work, stage, observe, summarize, outcomes,
+         particle_fields, describe_error, error_bits)
 
 - enabled(model) -> bool: static (read once, when the step or the summary is assembled);
 - init(model, params) -> dict: the sub-state state.terms[name] at t = 0 (traced);
 - initial_work(model) -> {name: 0}: the term's entries of state.work (traced);
+- stage(model, params, state, v_half, m) -> (v_half, state): a velocity correction applied after
+  the first half kick and before the drift (contact and adhesion impulses, §2.3–2.5; traced);
 - observe(model, params, state) -> dict of small per-step records (traced, inside the scan);
 - summarize(sim, params, state, series) -> dict of JSON-able summary fields (host, numpy);
 - outcomes(sim, params, state, series) -> dict of jnp scalars (differentiable, `jsph.gradients`);
@@ -51,6 +53,7 @@ class Term(NamedTuple):
     enabled: Callable
     init: Callable | None = None
     initial_work: Callable | None = None
+    stage: Callable | None = None
     observe: Callable | None = None
     summarize: Callable | None = None
     outcomes: Callable | None = None
@@ -80,7 +83,7 @@ def _contact_particle_fields(model, params, state) -> dict:
 
 CONTACT = Term("contact", enabled=lambda model: model.has("contact"),
                init=contact.initial_substate, initial_work=contact.initial_work,
-               observe=contact.observe, summarize=contact.summarize, outcomes=softstick.outcomes,
+               stage=contact.contact_stage, observe=contact.observe, summarize=contact.summarize, outcomes=softstick.outcomes,
                particle_fields=_contact_particle_fields, describe_error=contact.describe_overflow,
                error_bits=CAPACITY_BITS)
 
