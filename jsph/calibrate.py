@@ -55,8 +55,9 @@ FITTABLE = tuple(BOUNDS)
 
 
 def _prepare(flat, velocities, fit_keys, ndev):
-    """Model sized for the fastest velocity; the per-velocity Params, step counts and weights,
-    padded to a multiple of ndev with zero-weight copies of the last velocity."""
+    """The model (one for every velocity, built from the fastest one's scene: no capacity depends
+    on the velocity); the per-velocity Params, step counts and weights, padded to a multiple of
+    ndev with zero-weight copies of the last velocity."""
     for k in fit_keys:
         if k not in FITTABLE and not k.startswith("material."):
             raise SceneError(f"--param {k}: allowed {', '.join(FITTABLE)} or a material constant")

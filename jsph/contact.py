@@ -130,7 +130,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import native
-from .model import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, Model, State
+from .errors import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, flag_error
+from .model import Model, State, masses
+from .neighbors import pairs_within
 from .scene import SceneError
 
 # A cell grid of at most GRID cells per axis keeps the flat cell key below 2^30 (int32).
@@ -140,6 +142,14 @@ GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
 ENGAGE = 0.25
 # A final relative residual above this means the iterations failed, not merely stopped early.
 SOLVE_FAIL = 1e-2
+# The paper's sticking rule (§4.4, Table 3): a particle sticks when more than 1 % of its nodes
+# are still linked at the end of the run.
+STICK_FRACTION = 0.01
+
+
+def sticks(stuck_fraction) -> bool:
+    """The paper's rule on a stuck fraction (linked impactor nodes / impactor nodes)."""
+    return bool(stuck_fraction > STICK_FRACTION)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -157,7 +167,6 @@ def pinball_radii(ps, flat: dict) -> np.ndarray:
     f = flat.get("contact.pinball_factor", 0.0)
     if f > 0:
         return np.full(ps.n, f * s)
-    from .neighbors import pairs_within
     i, j = pairs_within(ps.x, 1.5 * s)
     same = ps.body[i] == ps.body[j]
     i, j = i[same], j[same]
@@ -210,7 +219,6 @@ def static_arrays(ps, flat: dict, radius=None, initial_links=()) -> dict:
 
 def static_options(ps, flat: dict, radius=None) -> dict:
     """Static settings (hashed into the compiled step): cutoff, skin, capacities, solver."""
-    from .neighbors import pairs_within
     surf, R, skin, rc = _setup(ps, flat, radius)
     xs, bs = ps.x[surf], ps.body[surf]
     dim = ps.dim
@@ -507,7 +515,6 @@ def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, f
 def contact_stage(model: Model, params, state: State, v_half, m):
     """Correct v_half (n, d) [m/s] by the contact and link impulses of this step; update the
     candidate list, the link table, the diagnostics and state.work["contact"]."""
-    from .step import flag_error
     dt = params["run.dt"]
     sub = dict(state.terms["contact"])
     surf = model.extra["contact_surf"]
@@ -855,7 +862,6 @@ def relative_velocity(model, params, state):
     the impactor's centre of mass (the material it presses on and drags along; an absorbing,
     free-based target drifts as a whole, which the lab-frame velocity would count as rebound).
     The set of particles is fixed by the final positions (no derivative through it)."""
-    from .step import masses
     m = masses(model, params)
     imp = model.body == model.impactor
     X = np.asarray(model.X)
