@@ -6,14 +6,20 @@
     python benchmarks/paper_sphere.py --sweep              # Table 3 as vmapped sweeps (jsph.sweep)
     python benchmarks/paper_sphere.py --combine A.json B.json --tag all   # one Table 3, no runs
 
-Outputs under benchmarks/results/ (suffix _quick with --quick):
-- paper_sphere.json: every run's summary fields (stuck fractions, sticks, rebound velocity, maxima of
+Outputs under benchmarks/results/, paper_sphere<suffix>.json with suffix _quick (--quick) and
+_<tag> (--tag); a figure is paper_sphere_<part><suffix>.png, or paper_sphere<suffix>.png when the
+tag starts with the part's name:
+- the JSON: every run's summary fields (stuck fractions, sticks, rebound velocity, maxima of
   plastic strain and temperature, energy parts, runtime), the paper's Table 3 and the agreement;
-- paper_sphere_table3.png: Table 3 as a heatmap beside the paper's;
-- paper_sphere_fig8.png: rebound velocity / impact velocity against sigma_c (elastic, 20 m/s,
-  yield x1000 as in the paper), built-in base and absorbing boundaries;
-- paper_sphere_shapes.png: deformed shapes (slice |y| < spacing) at 300, 600, 700 m/s, G_c = 0.02,
-  coloured by accumulated plastic strain, von Mises stress and temperature (Figs. 9–11).
+- table3: Table 3 as a heatmap beside the paper's;
+- fig8: rebound velocity / impact velocity against sigma_c (elastic, 20 m/s, yield x1000 as in
+  the paper), built-in base and absorbing boundaries;
+- shapes: deformed shapes (slice |y| < spacing) at 300, 600, 700 m/s, G_c = 0.02, coloured by
+  accumulated plastic strain, von Mises stress and temperature (Figs. 9–11).
+
+The committed results (docs/validation.md gives each command): paper_sphere_table3.json (--tag
+table3), paper_sphere_table3_default_hourglass.json (--combine of the default-hourglass columns),
+paper_sphere_fig8.json (--tag fig8), paper_sphere_paper_dt.json (--tag paper_dt).
 
 Table 3 protocol (§4.4): Johnson–Cook with adiabatic heating, no sigma_c cap, run to 0.35 µs; the
 percentage is the share of the impactor's nodes still in an active link at the end; "sticks" when
@@ -246,6 +252,14 @@ def combine(paths, tag):
     print(out, agreement(rows3))
 
 
+def _figure(part, suffix):
+    """paper_sphere_<part><suffix>.png, or paper_sphere<suffix>.png when the tag already names the
+    part (--tag table3 writes paper_sphere_table3.json and paper_sphere_table3.png)."""
+    if suffix.lstrip("_").startswith(part):
+        return RESULTS / f"paper_sphere{suffix}.png"
+    return RESULTS / f"paper_sphere_{part}{suffix}.png"
+
+
 def plots(rows3, velocities, gcs, rows8, states, suffix):
     import matplotlib
     matplotlib.use("Agg")
@@ -275,7 +289,7 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
                     elif data is ours and failed[i, j]:
                         a.text(j, i, "failed", ha="center", va="center", color="k", fontsize=8)
         fig.colorbar(im, ax=ax, label="% impactor nodes stuck at the end")
-        p = RESULTS / f"paper_sphere_table3{suffix}.png"
+        p = _figure("table3", suffix)
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
     if rows8:
         fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
@@ -285,7 +299,7 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
         ax.axhline(0.3, color="k", ls=":", label="paper plateau (≈30 %)")
         ax.set_xlabel("σ_c [MPa]"); ax.set_ylabel("rebound / impact velocity"); ax.legend()
         ax.set_title("Fig. 8: elastic 20 m/s, G_c = 0.02 J/m²")
-        p = RESULTS / f"paper_sphere_fig8{suffix}.png"
+        p = _figure("fig8", suffix)
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
     if states:
         from jsph import plasticity
@@ -303,7 +317,7 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
                 sc = ax[i, j].scatter(x[sl, 0], x[sl, 2], c=f[sl], s=6, cmap="jet")
                 ax[i, j].set_aspect("equal"); ax[i, j].set_title(f"{v} m/s: {name}, max {f.max():.3g}")
                 fig.colorbar(sc, ax=ax[i, j], shrink=0.8)
-        p = RESULTS / f"paper_sphere_shapes{suffix}.png"
+        p = _figure("shapes", suffix)
         fig.savefig(p, dpi=110); plt.close(fig); paths.append(str(p))
     return paths
 

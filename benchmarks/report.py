@@ -1,136 +1,456 @@
-"""Markdown tables from the benchmark JSONs (for docs/benchmarks.md and the README).
+"""The tables of README.md and docs/*.md, rebuilt from the JSONs in benchmarks/results/.
 
-    python benchmarks/report.py                       # all results found in benchmarks/results
-    python benchmarks/report.py results/vs_lammps.json
+    python benchmarks/report.py             # rewrite every marked table in README.md and docs/
+    python benchmarks/report.py --check     # exit 1, naming each table that differs from its JSON
+    python benchmarks/report.py --list      # the table names and the JSON each one reads
+    python benchmarks/report.py --raw results/vs_lammps.json   # every field of one result file
+
+A table lives between two marker lines in a Markdown file,
+
+    <!-- report:NAME -->
+    ... generated ...
+    <!-- /report -->
+
+and NAME is a key of TABLES below. Everything between the markers is generated: edit the function,
+not the Markdown, and run this script. A marker whose JSON is missing is reported, not emptied, so
+a checkout without a results file fails the check instead of silently dropping the table.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
+import re
 import sys
 
 HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
 RESULTS = HERE / "results"
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+MARKER = re.compile(r"(<!-- report:([a-z0-9_]+) -->\n)(.*?)(<!-- /report -->)", re.S)
 
 
-def _g(v, fmt="{:.3g}"):
+def load(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
+
+
+def cpu(m: dict) -> str:
+    """'2-core Intel Xeon (AVX-512)' from either machine record the benchmarks write."""
+    model = m.get("cpu_model") or m.get("cpu") or "unknown CPU"
+    cores = m.get("logical_cores") or m.get("cores")
+    model = re.sub(r"\((R|TM)\)", "", model).replace(" Processor", "").replace(" CPU", "")
+    model = re.sub(r"\s+", " ", model).strip()
+    avx512 = m.get("avx512")
+    if avx512 is None:              # older records: the Xeon these ran on has AVX-512
+        avx512 = "Xeon" in model
+    return f"{cores}-core {model}" + (" (AVX-512)" if avx512 else " (no AVX-512)")
+
+
+def f(v, fmt="{:.3g}"):
     if v is None:
         return "—"
-    if isinstance(v, str):
-        return v
     return fmt.format(v)
 
 
-def machine_line(m: dict) -> str:
-    shared = f"; **shared** while timing: {m.get('shared_note')}" if m.get("shared") else ""
-    load = m.get("load_average_at_start"), m.get("load_average_at_end")
-    ld = ""
-    if load[0]:
-        ld = f"; load average {load[0][0]:.1f} at start" + (f", {load[1][0]:.1f} at end" if load[1] else "")
-    return (f"Machine: {m.get('cpu_model')}, {m.get('logical_cores')} cores, {m.get('memory_gib')} GiB, "
-            f"jax {m.get('jax')}, jsph {m.get('jsph_commit')}, {m.get('date_utc')}{ld}{shared}.")
+# ---------------------------------------------------------------------------------------------
+# Table 3 (paper §4.4): stuck % jsph / paper per cell
+PAPER_GC = [0.002, 0.01, 0.015, 0.017, 0.018, 0.019, 0.02, 0.05]
 
 
-def vs_lammps(doc: dict) -> str:
-    out = [machine_line(doc["machine"]), ""]
-    inst = doc.get("lammps_install", {})
-    if inst.get("lammps_version"):
-        out.append(f"LAMMPS {inst['lammps_version']} (wheel {inst['lammps_wheel']}), mpich {inst['mpich_wheel']}.")
-        out.append("")
-    out += ["| case | particles | steps | dt [s] | code | particle-steps/s | run [s] | jsph / this | "
-            "rebound [m/s] | crater [um] | max plastic strain |",
-            "| --- | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for name, c in doc.get("cases", {}).items():
-        if c.get("skipped"):
-            out.append(f"| {name} | | | | failed: {c.get('reason')} | | | | | | |")
-            continue
-        head = f"| {name} | {c['particles']} | {c['steps']} | {c['dt']:.3g} "
-        j = c.get("jsph", {})
-        if j.get("skipped"):
-            out.append(head + f"| jsph | skipped: {j.get('reason')} | | | | | |")
-        else:
-            out.append(head + f"| jsph ({j.get('precision')}) | {_g(j.get('particle_steps_per_second'))} | "
-                       f"{_g(j.get('wall_seconds'))} | 1 | {_g(j.get('rebound_velocity'))} | "
-                       f"{_g(None if j.get('crater_depth') is None else 1e6 * j['crater_depth'])} | "
-                       f"{_g(j.get('max_plastic_strain'))} |")
-        for r, lm in c.get("lammps", {}).items():
-            if lm.get("skipped"):
-                out.append(f"| | | | | LAMMPS {r} rank | failed: {lm.get('reason', '')[:80]} | | | | | |")
+def _cells(d):
+    return {(int(r["velocity"]), r["G_c"]): r for r in d["table3"]}
+
+
+def _failed(r):
+    return bool(r.get("error"))
+
+
+def _table3_grid(d, extra_columns):
+    pt = d["paper_table3"]
+    cells = _cells(d)
+    vel = sorted({v for v, _ in cells})
+    gcs = sorted({g for _, g in cells})
+    head = "| v [m/s] | " + " | ".join(f"{g:g}" for g in gcs) + "".join(f" | {c}" for c, _ in extra_columns) + " |"
+    out = [head, "|---" * (1 + len(gcs) + len(extra_columns)) + "|"]
+    for v in vel:
+        row = [str(v)]
+        for g in gcs:
+            r = cells[(v, g)]
+            paper = pt["percent"][pt["velocities"].index(v)][pt["G_c"].index(g)]
+            if _failed(r):
+                row.append(f"**stopped** / {paper:g}")
                 continue
-            ratio = c.get("throughput_ratio", {}).get(f"jsph_over_lammps_{r}rank")
-            out.append(f"| | | | | LAMMPS SMD, {r} rank{'s' if r != '1' else ''} | "
-                       f"{_g(lm.get('particle_steps_per_second'))} | {_g(lm.get('loop_seconds'))} | "
-                       f"{_g(ratio, '{:.2f}')} | {_g(lm.get('rebound_velocity'))} | "
-                       f"{_g(None if lm.get('crater_depth') is None else 1e6 * lm['crater_depth'])} | "
-                       f"{_g(lm.get('max_plastic_strain'))} |")
-        nc = c.get("jsph_step_without_contact")
-        if nc and not nc.get("skipped"):
-            out.append(f"| | | {nc['steps']} | | jsph, contact off (cost reference) | "
-                       f"{_g(nc.get('particle_steps_per_second'))} | {_g(nc.get('wall_seconds'))} | | | | |")
+            ours = 100.0 * (r["stuck_fraction"] or 0.0)
+            mark = "" if bool(r["sticks"]) == (paper > 1) else " ✗"
+            row.append(f"{ours:.1f} / {paper:g}{mark}".replace(".0 /", " /"))
+        ok = [cells[(v, g)] for g in gcs if not _failed(cells[(v, g)])]
+        for _, fn in extra_columns:
+            row.append(fn(ok))
+        out.append("| " + " | ".join(row) + " |")
+    return out
+
+
+def _range(vals, fmt):
+    lo, hi = fmt.format(min(vals)), fmt.format(max(vals))
+    return lo if lo == hi else f"{lo} … {hi}"
+
+
+def _span(key, fmt):
+    def fn(rows):
+        vals = [r[key] for r in rows if r.get(key) is not None]
+        if not vals:
+            return "—"
+        lo, hi = fmt.format(min(vals)), fmt.format(max(vals))
+        return lo if lo == hi else f"{lo} … {hi}"
+    return fn
+
+
+def table3() -> str:
+    d = load("paper_sphere_table3.json")
+    a = d["agreement_with_paper"]
+    bal = [r["energy"]["balance_error"] for r in d["table3"] if not _failed(r) and r.get("energy")]
+    out = _table3_grid(d, [("rebound [m/s]", _span("rebound_velocity", "{:.1f}")),
+                           ("p_max", _span("max_plastic_strain", "{:.2f}")),
+                           ("T_max [K]", _span("max_temperature", "{:.0f}"))])
+    out += ["", f"% of the impactor's nodes still linked at the end, jsph / paper; ✗: stick/bounce "
+            f"differs (\"sticks\" = more than 1 %). {a['cells']} of "
+            f"{a['cells'] + len(a['failed_cells'])} runs finish, stick/bounce agrees in {a['same_stick_or_bounce']}; energy "
+            f"balance {100 * min(bal):+.3f} … {100 * max(bal):+.3f} %. The last three columns span "
+            f"the eight G_C. Settings: {', '.join(d['sets'])}, run.cfl = {d['cfl']}, "
+            f"{d['jobs']} one-core workers; {d['table3_seconds'] / 60:.1f} min for the 80 runs on a "
+            f"{cpu(d['machine'])}."]
     return "\n".join(out)
 
 
-def accuracy(doc: dict) -> str:
-    out = [machine_line(doc["machine"]), ""]
-    for name, c in doc.get("cases", {}).items():
-        out.append(f"**{name}**" + (f" — ![{name}](../benchmarks/results/{c['png']})" if c.get("png") else ""))
+def table3_default() -> str:
+    d = load("paper_sphere_table3_default_hourglass.json")
+    out = _table3_grid(d, [("rebound [m/s]", _span("rebound_velocity", "{:.1f}"))])
+    a = d["agreement_with_paper"]
+    out += ["", f"Default hourglass control (Ganzenmüller, α = 0.1), run.cfl = 0.2: "
+            f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} runs finish, stick/bounce agrees "
+            f"in {a['same_stick_or_bounce']} of the finished ones; the stopped runs end with a message "
+            f"naming the step, the particle and the quantity."]
+    return "\n".join(out)
+
+
+def cylinder() -> str:
+    d = load("paper_cylinder_autodt.json")
+    paper = d["paper"]
+    c = d["cases"]
+    out = ["| size | jsph, no adhesion | paper | jsph, G_C = 0.02 | stuck | paper, G_C = 0.02 |",
+           "|---|---|---|---|---|---|"]
+    for s in ("1", "10", "100"):
+        free, adh = c[f"x{s}_free"], c[f"x{s}_adhesion"]
+        if paper["sticks"][s]:
+            p = f"stuck, {100 * paper['consumed_fraction'][s]:g} % of G_C·S consumed"
+        else:
+            p = f"leaves at {paper['rebound_x100_adhesion']:g} m/s"
+        out.append(f"| ×{s} | {free['rebound_velocity']:.2f} m/s | {paper['rebound_no_adhesion']:g} m/s | "
+                   f"{adh['rebound_velocity']:.2f} m/s | {100 * adh['stuck_fraction']:.0f} % | {p} |")
+    x = c["x1_free"]
+    out += ["", f"{x['particles']} particles, float64, dt = {x['dt']:.3g} s × size "
+            f"(run.cfl 0.2), {x['steps']} steps; {x['wall_seconds']:.0f}–"
+            f"{max(v['wall_seconds'] for v in c.values()):.0f} s per run on a 2-core Intel Xeon (AVX-512)."]
+    return "\n".join(out)
+
+
+def fig8() -> str:
+    d = load("paper_sphere_fig8.json")
+    rows = d["fig8"]
+    sig = sorted({r["sigma_c"] for r in rows})
+    by = {(r["sigma_c"], r["absorbing"]): r for r in rows}
+    base = [by[(s, False)]["rebound_over_impact"] for s in sig]
+    absb = [by[(s, True)]["rebound_over_impact"] for s in sig]
+    cons = [r["adhesion_energy_consumed"] for r in rows]
+    return "\n".join([
+        "| σ_c [MPa] | rebound / impact, built-in base | absorbing boundaries | paper |",
+        "|---|---|---|---|",
+        f"| {sig[0] / 1e6:g} … {sig[-1] / 1e6:g} ({len(sig)} values) | {_range(base, '{:.3f}')} | "
+        f"{_range(absb, '{:.3f}')} | falls to a plateau near 0.30 |",
+        "", f"Elastic sphere, 20 m/s, G_C = 0.02 J/m², paper resolution; the links consume "
+        f"{_range(cons, '{:.2g}')} J in every run, so the cap never binds. {len(rows)} runs, "
+        f"{d['wall_seconds'] / 60:.0f} min on a {cpu(d['machine'])}."])
+
+
+def stability() -> str:
+    d = load("stability.json")
+    names = {"jc_1000_f32": "1000 m/s, float32", "jc_1000_f64": "1000 m/s, float64",
+             "sigma_c_1600": "σ_c = 1600 MPa, 600 m/s", "G_c_0.05": "G_C = 0.05, 600 m/s",
+             "yield_x1000_20": "yield ×1000 (elastic limit), 20 m/s", "E_x10": "E ×10, 600 m/s",
+             "mie_gruneisen_1000": "1000 m/s, Mie–Grüneisen EOS",
+             "no_rereference_1000": "1000 m/s, no reference update"}
+    out = ["| case | finished | balance error | interpenetration [spacing] | p_max | T_max [K] | "
+           "reference updates | closest reference pair [spacing] | run [s] |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for c in d["cases"]:
+        out.append(f"| {names.get(c['case'], c['case'])} | {'yes' if c['finished'] else 'no: ' + str(c['error'])[:60]} | "
+                   f"{100 * c['balance_error']:+.3f} % | {f(c['largest_interpenetration_over_spacing'], '{:.2g}')} | "
+                   f"{c['max_plastic_strain']:.2f} | {c['max_temperature']:.0f} | {c['rereferences'] or 0} | "
+                   f"{f(c.get('min_reference_pair_over_spacing'), '{:.2f}')} | {c['runtime_seconds']:.0f} |")
+    out += ["", f"Paper resolution (17,007 particles), to {d['t_end']:.3g} s, {', '.join(d['sets'])}; "
+            f"{cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def time_step() -> str:
+    d = load("time_step.json")
+    rows = d["rows"]
+    out = ["| velocity | run.cfl | steps | run [s] | rebound [m/s] | p_max | T_max [K] | Δrebound / v | Δp_max |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for v in sorted({r["velocity"] for r in rows}):
+        rr = sorted((r for r in rows if r["velocity"] == v), key=lambda r: r["cfl"])
+        ref = rr[0]
+        for r in rr:
+            if r["cfl"] not in (0.1, 0.2, 0.4, 0.5):
+                continue
+            dr = "—" if r is ref else f"{abs(r['rebound_velocity'] - ref['rebound_velocity']) / v:.1e}"
+            dp = "—" if r is ref else f"{100 * abs(r['max_plastic_strain'] / ref['max_plastic_strain'] - 1):.2f} %"
+            out.append(f"| {v} m/s | {r['cfl']} | {r['steps']} | {r['runtime_seconds']:.0f} | "
+                       f"{r['rebound_velocity']:.2f} | {r['max_plastic_strain']:.3f} | {r['max_temperature']:.1f} | {dr} | {dp} |")
+    out += ["", f"G_C = 0.02, {', '.join(d['sets'])}, differences against run.cfl = 0.1 (0.3 and 0.6 are in "
+            f"the JSON); two one-core workers on a {cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def hourglass() -> str:
+    d = load("hourglass.json")
+    out = ["| case | velocity | G_C | settings | outcome | balance error | rebound [m/s] | p_max | "
+           "closest reference pair [spacing] |", "|---|---|---|---|---|---|---|---|---|"]
+    # the closest pair is over the references that were built (the last one before a stop)
+    for c in d["cases"]:
+        sets = ", ".join(s for s in c["sets"] if not s.startswith(("run.stop", "run.chunk"))) or "defaults"
+        err = c.get("error")
+        outcome = "finishes" if not err else "stops: " + err.split(":", 1)[0] + ": " + \
+            err.split(":", 1)[1].split(" at particle")[0].strip()[:70]
+        bal = c.get("balance_error")
+        ups = c.get("reference_updates") or []
+        closest = min((u["min_pair_over_spacing"] for u in ups), default=None)
+        out.append(f"| {c['case']} | {c['velocity']} | {c['G_c']} | {sets} | {outcome} | "
+                   f"{'—' if err or bal is None else f'{100 * bal:+.3f} %'} | "
+                   f"{'—' if err else f(c.get('rebound_velocity'), '{:.2f}')} | "
+                   f"{'—' if err else f(c.get('max_plastic_strain'), '{:.2f}')} | "
+                   f"{f(closest, '{:.2g}')} |")
+    cpus = sorted({cpu(c["machine"]) for c in d["cases"]})
+    out += ["", f"Paper resolution (2.5 µm) unless the settings name a spacing; to {d['t_end']:.3g} s; "
+            f"{'; '.join(cpus)}."]
+    return "\n".join(out)
+
+
+def vs_lammps() -> str:
+    d = load("vs_lammps_recompute.json")
+    names = {"elastic": "elastic, 20 m/s", "jc": "Johnson–Cook, 500 m/s"}
+    out = ["| sphere-on-block, 17,007 particles | steps | jsph float32 | SMD 1 rank | SMD 2 ranks | "
+           "jsph / SMD 1 rank | jsph / SMD 2 ranks |", "|---|---|---|---|---|---|---|"]
+    for n, c in d["cases"].items():
+        r = c["throughput_ratio"]
+        out.append(f"| {names.get(n, n)} | {c['steps']} | {c['jsph']['particle_steps_per_second']:.3g} | "
+                   f"{c['lammps']['1']['particle_steps_per_second']:.3g} | "
+                   f"{c['lammps']['2']['particle_steps_per_second']:.3g} | "
+                   f"{r['jsph_over_lammps_1rank']:.1f}× | {r['jsph_over_lammps_2rank']:.1f}× |")
+    m = d["machine"]
+    out += ["", f"Particle-steps per second, same particles, time step and steps in both codes, one "
+            f"invocation; {cpu(m)}, load average {m['load_average_at_start'][0]:.1f} at the start."]
+    return "\n".join(out)
+
+
+def scaling() -> str:
+    d = load("scaling.json")
+    pts = [p for p in d["series"]["float32"] if p.get("ok")]
+    out = ["| particles | " + " | ".join(f"{p['particles']:,}" for p in pts) + " |",
+           "|---" * (len(pts) + 1) + "|",
+           "| particle-steps/s | " + " | ".join(f"{p['particle_steps_per_second']:.3g}" for p in pts) + " |",
+           "", f"Elastic step, float32, native loops; cost ∝ N^{d['exponent']['float32']:.2f}; "
+               f"{cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+LOOPS = {"internal_force": "internal force", "hourglass": "hourglass (Ganzenmüller)",
+         "hourglass_energy": "hourglass (energy form)", "viscosity": "viscosity",
+         "deformation_gradient": "deformation gradient",
+         "grad_viscosity": "deformation gradient + viscosity, one pass"}
+
+
+def pair_loops() -> str:
+    d = load("pair_loops_recompute.json")
+    by = {}
+    for v in d["variants"]:
+        by.setdefault(v["term"], {})[v["impl"]] = v
+    out = ["| loop | portable (stored weights) [ms] | packed (recomputed weights) [ms] | speed-up |",
+           "|---|---|---|---|"]
+    for term, s in d["speedup_median"].items():
+        impls = by.get(term, {})
+        port = impls.get("portable", {}).get("median_ms")
+        other = [v["median_ms"] for k, v in impls.items() if k != "portable"]
+        out.append(f"| {LOOPS.get(term, term)} | {f(port, '{:.2f}')} | {f(min(other) if other else None, '{:.2f}')} | {s:.2f}× |")
+    out += ["", f"{d['case']}; {d['threads']} thread, medians of {d['reps']} interleaved calls; "
+            f"{cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def gradients() -> str:
+    d = load("gradients.json")
+    fw, jvp, rev = d["forward_run"], d["jvp"], d["reverse_sqrt_checkpoint"]
+    out = ["| | run [s] | compile [s] | / forward run |", "|---|---|---|---|",
+           f"| forward run | {fw['seconds']:.2f} | {fw['compile_seconds']:.1f} | 1 |",
+           f"| forward mode (jax.jvp) | {jvp['seconds']:.2f} | {jvp['compile_seconds']:.1f} | {d['jvp_over_forward']:.1f}× |",
+           f"| reverse mode, √n checkpoints | {rev['seconds']:.2f} | {rev['compile_seconds']:.1f} | {d['reverse_over_forward']:.1f}× |",
+           "", "| steps | " + " | ".join(str(r["steps"]) for r in d["reverse_memory_vs_steps"]) + " |",
+           "|---" * (1 + len(d["reverse_memory_vs_steps"])) + "|",
+           "| reverse, plain [GB] | " + " | ".join(f"{r['plain_temp_bytes'] / 1e9:.2f}" for r in d["reverse_memory_vs_steps"]) + " |",
+           "| reverse, √n checkpoints [GB] | " + " | ".join(f"{r['sqrt_checkpoint_temp_bytes'] / 1e9:.2f}" for r in d["reverse_memory_vs_steps"]) + " |",
+           "", f"d {d['of']} / d {d['wrt']}, {d['scene']} at 5 µm ({d['particles']} particles), {d['steps']} steps; "
+               f"{cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def sweep() -> str:
+    d = load("sweep.json")
+    out = ["| members | vmapped wall [s] | one by one [s] | wall speed-up | particle-steps/s, vmapped / single |",
+           "|---|---|---|---|---|"]
+    for b in d["batches"]:
+        out.append(f"| {b['batch']} | {b['vmapped']['wall_seconds']:.1f} | {b['one_by_one']['wall_seconds']:.1f} | "
+                   f"{b['speedup_wall']:.2f}× | {b['speedup_particle_steps']:.2f} |")
+    out += ["", f"{d['scene']}, {', '.join(d['overrides'])}; {cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def accuracy() -> str:
+    d = load("accuracy.json")
+    out = []
+    for case, key in (("sphere_elastic", "rebound_velocity"), ("sphere_jc", "max_plastic_strain")):
+        pts = [q for q in d["cases"][case]["points"] + d["cases"][case].get("lammps_points", [])
+               if q.get("ok") and q.get("cfl") == 0.2 and q.get("precision") in ("float32", None)
+               or (q.get("ok") and q.get("code") == "lammps" and q.get("cfl") == 0.2)]
+        out += [f"**{case}** ({key.replace('_', ' ')}; error against each code's own finest run)", "",
+                "| code | spacing [µm] | particles | " + key.replace("_", " ") + " | error | wall [s] |",
+                "|---|---|---|---|---|---|"]
+        for q in sorted(pts, key=lambda q: (q["code"], -q["spacing"])):
+            out.append(f"| {q['code']} | {1e6 * q['spacing']:.3g} | {int(q['particles']):,} | {q[key]:.4g} | "
+                       f"{f(q.get('error'), '{:.2g}')} | {q['wall_seconds']:.3g} |")
         out.append("")
-        if name == "two_mass":
-            for k, r in c.get("reference", {}).items():
-                out.append(f"- reference {k}: {_g(r.get('rebound_velocity'), '{:.5f}')} ({r.get('method', r.get('reason'))})")
-            out.append("")
-        pts = c.get("points", []) + c.get("lammps_points", [])
-        cols = ["code", "precision", "config", "spacing", "cfl", "dt", "particles", "steps", "value",
-                "frequency", "rebound_velocity", "max_plastic_strain", "error", "wall_seconds",
-                "rebound_vs_lammps_same_resolution"]
-        cols = [k for k in cols if any(k in p for p in pts)]
-        if pts:
-            out.append("| " + " | ".join(cols) + " | status |")
-            out.append("|" + " --- |" * (len(cols) + 1))
-            for p in pts:
-                cells = []
-                for k in cols:
-                    v = p.get(k)
-                    cells.append(_g(v, "{:.4g}") if not isinstance(v, str) else v)
-                st = "ok" if p.get("ok") else f"failed: {str(p.get('reason', p.get('run_error')))[:70]}"
-                out.append("| " + " | ".join(cells) + f" | {st} |")
-        for f in c.get("failures", []):
-            out.append(f"- failure ({f.get('precision')}): {f.get('reason')}")
-        out.append("")
+    out.append(f"run.cfl 0.2, jsph in float32 with the native loops, LAMMPS SMD on 2 ranks; "
+               f"{cpu(d['machine'])}.")
     return "\n".join(out)
 
 
-def scaling(doc: dict) -> str:
-    out = [machine_line(doc["machine"]), "",
-           "| precision | particles | steps | us/step | ns/particle-step | particle-steps/s |",
-           "| --- | ---: | ---: | ---: | ---: | ---: |"]
-    for prec, pts in doc.get("series", {}).items():
-        for p in pts:
-            if p.get("ok"):
-                out.append(f"| {prec} | {p['particles']} | {p['steps']} | {p['us_per_step']:.4g} | "
-                           f"{p['ns_per_particle_step']:.3g} | {p['particle_steps_per_second']:.3g} |")
-            else:
-                out.append(f"| {prec} | {p.get('requested_particles')} | | failed: {p.get('reason')} | | |")
-    out.append("")
-    out.append("Fitted exponent p (cost ~ N^p): " + ", ".join(
-        f"{k} {v:.2f}" for k, v in doc.get("exponent", {}).items() if v is not None))
+def paper_cases() -> str:
+    """The README's one-line-per-case summary."""
+    cyl = load("paper_cylinder_autodt.json")["cases"]
+    t3 = load("paper_sphere_table3.json")
+    f8 = load("paper_sphere_fig8.json")["fig8"]
+    a = t3["agreement_with_paper"]
+    c700 = [r for r in t3["table3"] if int(r["velocity"]) == 700 and not _failed(r)]
+    base = [r["rebound_over_impact"] for r in f8 if not r["absorbing"]]
+    p700 = min(r["max_plastic_strain"] for r in c700)
+    free = [cyl[f"x{s}_free"]["rebound_velocity"] for s in ("1", "10", "100")]
+    adh = [cyl[f"x{s}_adhesion"]["rebound_velocity"] for s in ("1", "10", "100")]
+    stuck = sum(bool(cyl[f"x{s}_adhesion"]["sticks"]) for s in ("1", "10", "100"))
+    rows = [
+        ("Two-mass, G_C = 0.2, k = 0 (§3.1, Table 1)", "0.0898 m/s", "0.0883037 (closed form: 0.0883037)",
+         "jsph matches the closed form; the paper is 1.7 % off it", "validation.md#two-mass"),
+        ("Cylinder, no adhesion, ×1 / ×10 / ×100 (§3.3)", "12 m/s, all sizes",
+         f"{free[0]:.2f} m/s, all sizes", "size-independent: yes; value: no (resolution)", "validation.md#cylinder"),
+        ("Cylinder, G_C = 0.02 (Figs. 4–6)", "×1, ×10 stick; ×100 leaves at 1.64 m/s",
+         f"{' / '.join(f'{v:.2f}' for v in adh)} m/s, {stuck} of 3 stick", "size trend: yes; sticking: no",
+         "validation.md#cylinder"),
+        ("Sphere, Table 3 (80 cells, §4.4)", "sticks in 36 cells",
+         f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} finish, none sticks",
+         f"{a['same_stick_or_bounce']} of {a['cells'] + len(a['failed_cells'])} cells (every bounce)", "validation.md#sphere-table-3"),
+        ("Sphere, 700 m/s: p_max, T_max (Figs. 9–11)", "≈1.47, ≈500 K",
+         f"{p700:.2f}, {min(r['max_temperature'] for r in c700):.0f} K",
+         f"same order; strain {100 * (p700 / 1.47 - 1):.0f} % higher", "validation.md#sphere-figs-9-11"),
+        ("Sphere, Fig. 8 (elastic, 20 m/s, σ_c 100–1600 MPa)", "falls to ≈0.30 of the impact velocity",
+         f"{_range(base, '{:.3f}')}, flat in σ_c", "no", "validation.md#sphere-fig-8"),
+    ]
+    out = ["| case | paper | jsph | agree? | details |", "|---|---|---|---|---|"]
+    out += [f"| {c} | {p} | {j} | {ag} | [{l.split('#')[1]}](docs/{l}) |" for c, p, j, ag, l in rows]
     return "\n".join(out)
 
 
-def main(argv=None):
-    paths = [pathlib.Path(a) for a in (argv or sys.argv[1:])] or sorted(RESULTS.glob("*.json"))
-    for p in paths:
-        doc = json.loads(p.read_text())
-        kind = doc.get("benchmark", "")
-        print(f"### {p.name}\n")
-        if "LAMMPS" in kind:
-            print(vs_lammps(doc))
-        elif "error against wall time" in kind:
-            print(accuracy(doc))
-        elif "cost per step" in kind:
-            print(scaling(doc))
-        print()
+TABLES = {
+    "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_sphere_table3.json", "paper_sphere_fig8.json"]),
+    "table3": (table3, ["paper_sphere_table3.json"]),
+    "table3_default": (table3_default, ["paper_sphere_table3_default_hourglass.json"]),
+    "cylinder": (cylinder, ["paper_cylinder_autodt.json"]),
+    "fig8": (fig8, ["paper_sphere_fig8.json"]),
+    "stability": (stability, ["stability.json"]),
+    "time_step": (time_step, ["time_step.json"]),
+    "hourglass": (hourglass, ["hourglass.json"]),
+    "vs_lammps": (vs_lammps, ["vs_lammps_recompute.json"]),
+    "scaling": (scaling, ["scaling.json"]),
+    "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
+    "gradients": (gradients, ["gradients.json"]),
+    "sweep": (sweep, ["sweep.json"]),
+    "accuracy": (accuracy, ["accuracy.json"]),
+}
+
+
+def render(text: str, problems: list, path: pathlib.Path) -> str:
+    def sub(m):
+        name = m.group(2)
+        if name not in TABLES:
+            problems.append(f"{path.name}: unknown table {name!r} (known: {', '.join(TABLES)})")
+            return m.group(0)
+        fn, files = TABLES[name]
+        missing = [p for p in files if not (RESULTS / p).exists()]
+        if missing:
+            problems.append(f"{path.name}: table {name!r} needs benchmarks/results/{missing[0]}, which is missing")
+            return m.group(0)
+        return m.group(1) + fn().rstrip("\n") + "\n" + m.group(4)
+    return MARKER.sub(sub, text)
+
+
+def update(check: bool) -> int:
+    problems, stale = [], []
+    for path in DOCS:
+        if not path.exists():
+            continue
+        old = path.read_text()
+        new = render(old, problems, path)
+        if new != old:
+            stale += [f"{path.relative_to(ROOT)}: table {m.group(2)!r}"
+                      for m, n in zip(MARKER.finditer(old), MARKER.finditer(new)) if m.group(0) != n.group(0)]
+            if not check:
+                path.write_text(new)
+    for p in problems:
+        print(p, file=sys.stderr)
+    if check:
+        for s in stale:
+            print(f"{s} differs from its JSON; run python benchmarks/report.py", file=sys.stderr)
+        return 1 if stale or problems else 0
+    for s in stale:
+        print(f"rewrote {s}")
+    return 1 if problems else 0
+
+
+def raw(path: pathlib.Path) -> None:
+    def walk(x, prefix=""):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{prefix}.{k}" if prefix else str(k))
+        elif isinstance(x, list) and x and isinstance(x[0], (dict, list)):
+            for i, v in enumerate(x):
+                walk(v, f"{prefix}[{i}]")
+        else:
+            print(f"{prefix} = {x}")
+    walk(json.loads(path.read_text()))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if a table is stale")
+    ap.add_argument("--list", action="store_true", help="the table names and their JSON files")
+    ap.add_argument("--raw", type=pathlib.Path, help="print every field of one result JSON")
+    a = ap.parse_args(argv)
+    if a.list:
+        for name, (_, files) in TABLES.items():
+            print(f"{name}: {', '.join(files)}")
+        return 0
+    if a.raw:
+        raw(a.raw)
+        return 0
+    return update(a.check)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

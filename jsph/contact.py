@@ -63,8 +63,8 @@ Cohesive links (§2.5, Eqs. (11)–(13))
     removes, so the energy balance closes to round-off). The link breaks when W >= G_c S; at the
     breaking step only the part q' of the multiplier that consumes exactly what is left is
     applied, q' = (u_a - sqrt(u_a^2 - 2 w (G_c S - W)))/w, so energy is conserved to the step and
-    the outcome is continuous in G_c. (`adhesion.relaxation`, issue 5, will smooth exactly this
-    switch and the link creation test; its zero limit must be this hard model.)
+    the outcome is continuous in G_c. (`adhesion.relaxation`, `jsph.softstick`, smooths the
+    stuck count built on this switch; its zero limit is this hard model.)
 
     Links are keyed by the particle pair, not by a candidate slot: a table (n_s, Kl) per surface
     particle (the lower index of the pair) of partner, active/broken flags, consumed work W and

@@ -136,8 +136,8 @@ def describe_error(sim: Simulation, state: State) -> str:
         hint = "; the run went unstable: lower run.cfl / run.dt or raise numerics.visc_alpha"
     if (code & (ERR_DET_F | ERR_CONTACT_SOLVE) and sim.model.option("rereference", False)
             and sim.model.option("hourglass_form", "ganzenmuller") == "ganzenmuller"):
-        # The failure mode of the paper's sphere at 900-1000 m/s (README, "Why 900-1000 m/s
-        # fails"): reference pairs collapse at the first-contact pole under the projected
+        # The failure mode of the paper's sphere at 900-1000 m/s (docs/physics.md, "Hourglass
+        # control"): reference pairs collapse at the first-contact pole under the projected
         # hourglass force; the conservative form keeps them apart and finishes those runs.
         hint += ('; at large distortion (impacts of 900 m/s and more on the paper\'s grid) '
                  'numerics.hourglass_form = "energy" keeps reference pairs apart')

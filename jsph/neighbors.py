@@ -47,10 +47,9 @@ def pairs_within(x: np.ndarray, cutoff: float):
     sorted by i then j.
 
     scipy's k-d tree (scipy is a dependency of jax itself) finds the unordered pairs with
-    |x_i - x_j| <= cutoff; the boundary is made strict here. Its query took 0.05 s where the
-    numpy cell list it replaced took 0.65 s for the 17,007 particles of the paper's sphere (this
-    runs at every reference-configuration update); same pairs (tests/test_neighbors.py: brute
-    force)."""
+    |x_i - x_j| <= cutoff; the boundary is made strict here. Its query takes about 0.05 s for the
+    17,007 particles of the paper's sphere, a numpy cell list 13x longer (this runs at every
+    reference-configuration update); same pairs as brute force (tests/test_neighbors.py)."""
     from scipy.spatial import cKDTree
     x = np.asarray(x, dtype=np.float64)
     n = len(x)

@@ -29,8 +29,9 @@ Two implementations of the pair sums (option ``kernels``, key ``numerics.kernels
   (`deformation_gradient_and_viscosity`). Why native: the slot loops below are the best layout
   found for XLA, but XLA's CPU backend still emits one elementwise kernel per output component
   and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the hourglass term,
-  where ~230 are needed: read off the compiled HLO). Measured at 17,007 particles, float32: the
-  four sums went from 91 to 12 ms per step (results/step_terms.json).
+  where ~230 are needed: read off the compiled HLO). At 17,007 particles, float32, the four sums
+  take 91 ms per step in these slot loops and 12 ms natively (results/step_terms.json, portable
+  C++ loops).
 
 Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
 """

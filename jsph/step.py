@@ -141,8 +141,8 @@ def sph_internal(model: Model, params, state: State, v_half, m, local):
 
     With the energy-form hourglass control its stress part rides on this term's force pass: the
     internal force is linear in the stress, so f(P) + f(Q) = f(P + Q) is one pass over the pair
-    arrays instead of two (the step is memory-bound: 3.1 of 24.6 ms per step on the paper's
-    sphere, README "Table 3 at run.cfl = 0.4"). See `_hourglass_energy_parts` for its work."""
+    arrays instead of two (the step is memory-bound, so a pass saved is time saved). See
+    `_hourglass_energy_parts` for its work."""
     F = local["F"]
     sub = dict(state.terms["sph"])
     if model.option("material", "elastic") == "elastic":
