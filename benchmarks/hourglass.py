@@ -1,5 +1,5 @@
 """Why the paper-resolution sphere fails above 900 m/s, and what the hourglass coefficient does
-(issue 4) -> benchmarks/results/hourglass.json
+-> benchmarks/results/hourglass.json
 
 Each case is the `sphere` scene at the paper's resolution (2.5 µm, 737 + 16,270 particles,
 Johnson–Cook, re-referencing on) run to 0.35 µs through `driver.run(throw=False)`. After every
@@ -25,16 +25,17 @@ Cases (name: velocity, G_C, scene keys):
                            particle has left the substrate
 
     python benchmarks/hourglass.py                  # all cases, about 45 min on 2 cores
-    python benchmarks/hourglass.py --cases v100_hg0.3
+    python benchmarks/hourglass.py --cases v100_hg0.3   # replaces that case in hourglass.json
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
 
-from _common import write
+from _common import RESULTS, machine, write
 
 ENERGY = 'numerics.hourglass_form="energy"'
 SEPARATE = ["run.stop_when_separated=true", "run.chunk=250"]
@@ -103,9 +104,14 @@ def main(argv=None):
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--out", default="hourglass.json")
     a = ap.parse_args(argv)
+    # one file for the study: a run of some cases replaces those cases and keeps the others, each
+    # case with the machine it ran on
+    old = RESULTS / a.out
+    kept = [c for c in (json.loads(old.read_text())["cases"] if old.exists() else [])
+            if c["case"] not in a.cases]
     rows = []
     for name in a.cases:
-        rows.append(run_case(name))
+        rows.append({**run_case(name), "machine": machine()})
         row = rows[-1]
         print(f"{name}: error={row['error']} balance={row['balance_error']:.4f} "
               f"hourglass work={row['work'].get('hourglass', 0.0):.3e} J "
@@ -113,7 +119,7 @@ def main(argv=None):
               f"{min(u['min_pair_over_spacing'] for u in row['reference_updates']):.2e} spacing "
               f"{row['runtime_seconds']:.0f} s", flush=True)
         path = write(a.out, {"resolution": "paper (2.5 µm) unless a case sets discretization.spacing",
-                             "t_end": 3.5e-7, "cases": rows})
+                             "t_end": 3.5e-7, "cases": kept + rows})
     print(path)
 
 

@@ -39,6 +39,7 @@ def cpu(m: dict) -> str:
     model = m.get("cpu_model") or m.get("cpu") or "unknown CPU"
     cores = m.get("logical_cores") or m.get("cores")
     model = re.sub(r"\((R|TM)\)", "", model).replace(" Processor", "").replace(" CPU", "")
+    model = re.sub(r"\s+[0-9]+-Core", "", model)
     model = re.sub(r"\s+", " ", model).strip()
     avx512 = m.get("avx512")
     if avx512 is None:              # older records: the Xeon these ran on has AVX-512
@@ -212,24 +213,34 @@ def time_step() -> str:
     return "\n".join(out)
 
 
+def _stop(err: str) -> str:
+    """'stops at step 524: det F <= 0 (inverted particle), contact solver did not converge' from
+    the driver's message."""
+    where, what = err.split(":", 1)
+    what = what.split(" at particle")[0].strip()
+    what = what.replace(" and reference update failed:", ", reference update failed:")
+    return f"stops at {where.split(' (')[0]}: " + ", ".join(w.strip() for w in what.split(" and "))
+
+
 def hourglass() -> str:
     d = load("hourglass.json")
     out = ["| case | velocity | G_C | settings | outcome | balance error | rebound [m/s] | p_max | "
-           "closest reference pair [spacing] |", "|---|---|---|---|---|---|---|---|---|"]
+           "closest reference pair [spacing] | largest hourglass weight / initial |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     # the closest pair is over the references that were built (the last one before a stop)
     for c in d["cases"]:
         sets = ", ".join(s for s in c["sets"] if not s.startswith(("run.stop", "run.chunk"))) or "defaults"
         err = c.get("error")
-        outcome = "finishes" if not err else "stops: " + err.split(":", 1)[0] + ": " + \
-            err.split(":", 1)[1].split(" at particle")[0].strip()[:70]
+        outcome = "finishes" if not err else _stop(err)
         bal = c.get("balance_error")
         ups = c.get("reference_updates") or []
         closest = min((u["min_pair_over_spacing"] for u in ups), default=None)
+        weight = max((u["max_hourglass_weight_over_initial"] for u in ups), default=None)
         out.append(f"| {c['case']} | {c['velocity']} | {c['G_c']} | {sets} | {outcome} | "
                    f"{'—' if err or bal is None else f'{100 * bal:+.3f} %'} | "
                    f"{'—' if err else f(c.get('rebound_velocity'), '{:.2f}')} | "
                    f"{'—' if err else f(c.get('max_plastic_strain'), '{:.2f}')} | "
-                   f"{f(closest, '{:.2g}')} |")
+                   f"{f(closest, '{:.2g}')} | {f(weight, '{:.2g}')} |")
     cpus = sorted({cpu(c["machine"]) for c in d["cases"]})
     out += ["", f"Paper resolution (2.5 µm) unless the settings name a spacing; to {d['t_end']:.3g} s; "
             f"{'; '.join(cpus)}."]
@@ -333,6 +344,31 @@ def accuracy() -> str:
     return "\n".join(out)
 
 
+SCENE_TEXT = {
+    "cylinder": "elastic Al cylinder (R 12.5 µm) at 20 m/s onto a larger cylinder, G_C = 0.02 J/m² (§3.3)",
+    "sphere": "Johnson–Cook Al sphere (R 12.5 µm) at 600 m/s onto a 75 × 75 × 33.4 µm block, absorbing sides (§4)",
+    "two-mass": "two point masses on a spring with one cohesive link (§3.1, Table 1)",
+    "disc2d": "plane-strain Al disc onto a block: a fast 2-D scene for calibration",
+}
+
+
+def scenes() -> str:
+    d = load("scenes.json")["scenes"]
+    out = ["| scene | what it models | particles | `jsph run` here |", "|---|---|---|---|"]
+    for name in SCENE_TEXT:
+        if name not in d:
+            continue
+        c = d[name]
+        out.append(f"| `{name}` | {SCENE_TEXT[name]} | {c['particles']:,} | "
+                   f"{c['process_seconds']:.0f} s ({c['compile_seconds']:.0f} s compiling) |")
+    ms = {cpu({**c["machine"], "avx512": c["machine"].get("avx512", False)}) for c in d.values()}
+    loads = [x for c in d.values() for x in (c["load_average_before"][0], c["load_average_after"][0])]
+    out += ["", f"One run each with the scene's defaults, `jsph run SCENE --quiet --summary s.json` in a "
+            f"fresh process (`python benchmarks/scenes.py`), on a {'; '.join(sorted(ms))} shared with "
+            f"other jobs (load average {min(loads):.0f}–{max(loads):.0f})."]
+    return "\n".join(out)
+
+
 def paper_cases() -> str:
     """The README's one-line-per-case summary."""
     cyl = load("paper_cylinder_autodt.json")["cases"]
@@ -382,6 +418,7 @@ TABLES = {
     "gradients": (gradients, ["gradients.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
+    "scenes": (scenes, ["scenes.json"]),
 }
 
 
