@@ -25,9 +25,11 @@ Without adhesion the problem has no length scale, so the three sizes must give t
 the notebook asserts it. The cohesive zone brings one (G_C / E), which is where the size effect
 comes from.
 
-**How long it takes** (2-core CPU): `JSPH_NOTEBOOK_QUICK=1` (what the test suite sets) runs the
-six cases at 5 µm spacing to 40 ns × size, about 40 s in all; the default is the paper's
-resolution (2.5 µm, 3,090 particles, 0.14 µs × size, 1,660 steps per case), about 15 minutes.
+**How long it takes.** `JSPH_NOTEBOOK_QUICK=1` (what the test suite sets) runs the six cases at
+5 µm spacing (314 particles) to 40 ns × size: 73 s of CPU time in all, measured on a 2-core AMD
+EPYC (4 minutes of wall time there with the machine shared at load 16). The default is the
+paper's resolution (2.5 µm, 3,090 particles, 0.14 µs × size, 1,660 steps per case): 20 minutes on
+a 2-core Intel Xeon with AVX-512.
 `python benchmarks/paper_cylinder.py --auto-dt` is the same study as a script; its committed result
 is `benchmarks/results/paper_cylinder_autodt.json`.""")
 

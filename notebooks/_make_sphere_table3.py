@@ -23,10 +23,11 @@ plastic strain, von Mises stress and temperature. This notebook
 3. reruns three impacts (300, 600, 700 m/s at G_C = 0.02 J/m²) and draws **Figs. 9–11**, the
    deformed shapes in the slice |y| < one spacing.
 
-**How long it takes** (2-core CPU): parts 1–2 read a JSON (a second). Part 3 with
-`JSPH_NOTEBOOK_QUICK=1` (what the test suite sets) runs at 5 µm spacing on a 40 × 40 × 20 µm block,
-about 30 s; the default is the paper's resolution (2.5 µm, 17,007 particles), several minutes per
-impact. The whole table is `python benchmarks/paper_sphere.py --only table3 --jobs 2 --cfl 0.4
+**How long it takes.** Parts 1–2 read a JSON (a second). Part 3 with `JSPH_NOTEBOOK_QUICK=1`
+(what the test suite sets) runs at 5 µm spacing on a 40 × 40 × 20 µm block: the whole notebook
+takes 28 s of CPU time, measured on a 2-core AMD EPYC (100 s of wall time there with the machine
+shared at load 15). The default is the paper's resolution (2.5 µm, 17,007 particles): each impact
+took about 2 minutes on a 2-core Intel Xeon with AVX-512. The whole table is `python benchmarks/paper_sphere.py --only table3 --jobs 2 --cfl 0.4
 --set 'numerics.hourglass_form="energy"' --tag table3` (20 minutes on a 2-core Intel Xeon with
 AVX-512).""")
 
