@@ -12,8 +12,8 @@ contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rol
 `--impact-warm` steps (the sphere touches after ~15 steps at 2.5 um, so the timed steps are all
 during contact, with the candidate rebuilds and solver sweeps of a real impact), then a compiled
 `fori_loop` of `--impact-steps` steps is timed (best of repeats, with the CPU time of the
-process and the load average). The figure is appended to benchmarks/results/throughput_history.json
-as {date, change, case, particle_steps_per_second, ..., load_average}.
+process and the load average). The figure is written to benchmarks/results/throughput_impact.json
+as {machine, change, case, particle_steps_per_second, ..., load_average}.
 
 Particle sets: the sphere-on-block scene (jsph.load_scene('sphere', elastic, no contact, adhesion or
 absorbing boundary): Al sphere R 12.5 um on a 75 x 75 x 33.4 um block, HCP, h = 1.2 spacing) at
@@ -239,15 +239,10 @@ def bench_rereference(repeats: int):
             {k: v[0] for k, v in times.items()}, "load_average": os.getloadavg()}
 
 
-def record_history(entry: dict, change: str):
-    """Append one figure to benchmarks/results/throughput_history.json (a list)."""
-    import json
-    path = _common.RESULTS / "throughput_history.json"
-    hist = json.loads(path.read_text()) if path.exists() else []
-    hist.append({"date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "change": change,
-                 **entry, "machine": _common.machine()["cpu"]})
-    path.write_text(json.dumps(hist, indent=2, default=float))
-    return path
+def record_impact(entry: dict, change: str):
+    """The impact case's figure -> benchmarks/results/throughput_impact.json (the current one:
+    compare code versions interleaved on one machine, not against an older file)."""
+    return _common.write("throughput_impact.json", {"change": change, **entry})
 
 
 def bench_driver(sim, chunk, repeats):
@@ -322,13 +317,13 @@ def main(argv=None):
     ap.add_argument("--out", default=str(_common.RESULTS / "throughput.json"))
     ap.add_argument("--no-stability", action="store_true")
     ap.add_argument("--impact", action="store_true",
-                    help="only the Johnson-Cook + contact impact case, appended to the history")
+                    help="only the Johnson-Cook + contact impact case (throughput_impact.json)")
     ap.add_argument("--impact-spacing", type=float, default=2.5e-6)
     ap.add_argument("--impact-precision", default="float32")
     ap.add_argument("--impact-warm", type=int, default=100)
     ap.add_argument("--impact-steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--change", default="current tree", help="history label of this figure")
+    ap.add_argument("--change", default="current tree", help="what the measured tree changes (recorded)")
     ap.add_argument("--terms", action="store_true",
                     help="only the per-term profile of the impact step, both implementations")
     ap.add_argument("--kernels", default="auto", choices=("auto", "native", "jax"),
@@ -352,7 +347,7 @@ def main(argv=None):
               f"{r['particle_steps_per_second']:.3g} particle-steps/s (CPU "
               f"{r['cpu_ms_per_step_min']:.1f} ms/step, compile {r['compile_seconds']:.1f} s, "
               f"load {r['load_average']})", flush=True)
-        print(f"appended to {record_history(r, a.change)}")
+        print(f"wrote {record_impact(r, a.change)}")
         return
     load0 = os.getloadavg()
     spacings = [5e-6, 2.5e-6] if a.quick else [5e-6, 3.5e-6, 2.5e-6]

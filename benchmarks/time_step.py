@@ -13,7 +13,7 @@ outcome's difference from the smallest factor, beside the run time, so that the 
 
 The reference is jsph itself at the smallest factor (a self-convergence study: it measures the
 time-discretisation error, not the distance to the paper or to the continuum). The spatial error
-for comparison is in results/hourglass_resolution*.json (the 100 m/s rebound moves by 23 % between
+for comparison is in results/hourglass.json (the 100 m/s rebound moves by 23 % between
 the 2.5 and 1.25 µm grids with this hourglass form).
 
 Errors, each against the reference run of the same velocity:
