@@ -352,6 +352,10 @@ SCENE_TEXT = {
 }
 
 
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 300 else f"{seconds / 60:.0f} min"
+
+
 def scenes() -> str:
     d = load("scenes.json")["scenes"]
     out = ["| scene | what it models | particles | `jsph run` here |", "|---|---|---|---|"]
@@ -360,7 +364,7 @@ def scenes() -> str:
             continue
         c = d[name]
         out.append(f"| `{name}` | {SCENE_TEXT[name]} | {c['particles']:,} | "
-                   f"{c['process_seconds']:.0f} s ({c['compile_seconds']:.0f} s compiling) |")
+                   f"{_duration(c['process_seconds'])} ({c['compile_seconds']:.0f} s compiling) |")
     ms = {cpu({**c["machine"], "avx512": c["machine"].get("avx512", False)}) for c in d.values()}
     loads = [x for c in d.values() for x in (c["load_average_before"][0], c["load_average_after"][0])]
     out += ["", f"One run each with the scene's defaults, `jsph run SCENE --quiet --summary s.json` in a "

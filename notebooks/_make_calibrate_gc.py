@@ -15,7 +15,10 @@ its parameters. This notebook
 5. sweeps the hard model over velocities to show the sticking window before and after.
 
 Everything runs on a laptop CPU. `QUICK = True` (what the test suite sets through the
-`JSPH_NOTEBOOK_QUICK` environment variable) uses a coarser particle spacing and fewer iterations.""")
+`JSPH_NOTEBOOK_QUICK` environment variable) uses a coarser particle spacing and fewer velocities.
+
+**How long it takes.** Quick: 190 s of CPU time, measured on a 2-core AMD EPYC (10 minutes of
+wall time there with the machine shared at load 23). FULL_TIME""")
 code("""import os, time
 import numpy as np
 import matplotlib
