@@ -18,7 +18,8 @@ Everything runs on a laptop CPU. `QUICK = True` (what the test suite sets throug
 `JSPH_NOTEBOOK_QUICK` environment variable) uses a coarser particle spacing and fewer velocities.
 
 **How long it takes.** Quick: 190 s of CPU time, measured on a 2-core AMD EPYC (10 minutes of
-wall time there with the machine shared at load 23). FULL_TIME""")
+wall time there with the machine shared at load 23); the default settings: 277 s of CPU time
+(14 minutes of wall time at load 20).""")
 code("""import os, time
 import numpy as np
 import matplotlib
