@@ -63,7 +63,8 @@ Cohesive links (§2.5, Eqs. (11)–(13))
     removes, so the energy balance closes to round-off). The link breaks when W >= G_c S; at the
     breaking step only the part q' of the multiplier that consumes exactly what is left is
     applied, q' = (u_a - sqrt(u_a^2 - 2 w (G_c S - W)))/w, so energy is conserved to the step and
-    the outcome is continuous in G_c.
+    the outcome is continuous in G_c. (`adhesion.relaxation`, `jsph.softstick`, smooths the
+    stuck count built on this switch; its zero limit is this hard model.)
 
     Other readings of Eq. (13) (`adhesion.work`): "gap" books 1/2 (Lambda^n + Lambda^{n+1})
     times the actual gap change over the step after the multiplier acted, "predicted" times the
