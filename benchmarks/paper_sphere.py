@@ -7,7 +7,8 @@
     python benchmarks/paper_sphere.py --combine A.json B.json --tag all   # one Table 3, no runs
 
 Outputs under benchmarks/results/ (suffix _quick with --quick):
-- paper_sphere.json: every run's summary fields (stuck fractions, sticks, rebound velocity, maxima of
+- paper_sphere.json: every run's summary fields (outcome, stuck fractions, sticks and sticks_paper,
+  the stuck_nodes series, rebound velocity in the lab and relative to the substrate, maxima of
   plastic strain and temperature, energy parts, runtime), the paper's Table 3 and the agreement;
 - paper_sphere_table3.png: Table 3 as a heatmap beside the paper's;
 - paper_sphere_fig8.png: rebound velocity / impact velocity against sigma_c (elastic, 20 m/s,
@@ -49,9 +50,12 @@ PAPER_TABLE3 = np.array([
     [18, 23, 31, 31, 31, 31, 31, 38]], float)
 SIGMA_C = [100e6, 200e6, 300e6, 400e6, 500e6, 600e6, 700e6, 800e6, 900e6, 1000e6, 1100e6, 1200e6,
            1300e6, 1400e6, 1500e6, 1600e6]
+# a run's outcome (jsph.outcome) as marked in a Table 3 cell
+OUTCOME_MARK = {"stick": "S", "bounce": "B", "not_separated": "N"}
 QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
-KEEP = ("stuck_fraction", "stuck_fraction_of_max", "sticks", "stuck_nodes", "stuck_nodes_max",
-        "rebound_velocity", "max_plastic_strain", "max_temperature", "max_von_mises",
+KEEP = ("outcome", "stuck_fraction", "stuck_fraction_of_max", "sticks", "sticks_paper",
+        "stuck_nodes_end", "stuck_nodes_max", "stuck_nodes", "stuck_nodes_t",
+        "rebound_velocity", "rebound_velocity_relative", "rebound_vector", "impactor_spin", "max_plastic_strain", "max_temperature", "max_von_mises",
         "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
         "adhesion_energy_consumed", "separated_at", "simulated_time")
 
@@ -144,8 +148,9 @@ def _report(row):
         print(f"sigma_c={row['sigma_c'] / 1e6:.0f} MPa absorbing={row['absorbing']}: rebound/impact "
               f"{row['rebound_velocity'] / 20.0:.3f} error={row['error']}", flush=True)
     else:
-        print(f"v={row['velocity']} G_c={row['G_c']}: stuck {100 * (row['stuck_fraction'] or 0):.1f}% "
-              f"sticks={row['sticks']} p_max={row['max_plastic_strain']} T_max={row['max_temperature']} "
+        print(f"v={row['velocity']} G_c={row['G_c']}: {row.get('outcome')}, stuck "
+              f"{100 * (row['stuck_fraction'] or 0):.1f}% sticks={row['sticks']} "
+              f"sticks_paper={row.get('sticks_paper')} p_max={row['max_plastic_strain']} T_max={row['max_temperature']} "
               f"balance={(row['energy'] or {}).get('balance_error')} error={row['error']} "
               f"{row['runtime_seconds']:.0f} s", flush=True)
     return row
@@ -198,9 +203,14 @@ def _failed(row) -> bool:
 def agreement(rows3) -> dict:
     """Stick/bounce agreement with the paper's Table 3 over the runs that finished."""
     ok = [r for r in rows3 if r["G_c"] in GC and int(r["velocity"]) in VELOCITIES and not _failed(r)]
-    same = sum(bool(r["sticks"]) == (PAPER_TABLE3[VELOCITIES.index(int(r["velocity"])),
-                                                    GC.index(r["G_c"])] > 1) for r in ok)
+    paper = lambda r: PAPER_TABLE3[VELOCITIES.index(int(r["velocity"])), GC.index(r["G_c"])] > 1
+    same = sum(bool(r["sticks"]) == paper(r) for r in ok)
+    # the other readings, where the rows have them (files written before they existed lack them)
+    by = lambda f: int(sum(bool(f(r)) == paper(r) for r in ok)) if all(f(r) is not None for r in ok) else None
     return {"cells": len(ok), "same_stick_or_bounce": int(same),
+            "same_sticks_paper": by(lambda r: r.get("sticks_paper")),
+            "same_outcome_stick": by(lambda r: None if r.get("outcome") is None
+                                     else r["outcome"] == "stick"),
             "failed_cells": [[int(r["velocity"]), r["G_c"]] for r in rows3 if _failed(r)]}
 
 
@@ -254,10 +264,12 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
     if rows3:
         ours = np.full((len(velocities), len(gcs)), np.nan)
         failed = np.zeros(ours.shape, bool)
+        outcome = np.full(ours.shape, "", dtype=object)
         for r in rows3:
             i, j = velocities.index(int(r["velocity"])), gcs.index(r["G_c"])
             failed[i, j] = _failed(r)
             ours[i, j] = np.nan if failed[i, j] else 100.0 * (r["stuck_fraction"] or 0.0)
+            outcome[i, j] = OUTCOME_MARK.get(r.get("outcome"), "")
         paper = PAPER_TABLE3[[VELOCITIES.index(v) for v in velocities]][:, [GC.index(g) for g in gcs]]
         fig, ax = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
         cmap = plt.get_cmap("viridis").copy()
@@ -270,10 +282,14 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
             for i in range(data.shape[0]):
                 for j in range(data.shape[1]):
                     if np.isfinite(data[i, j]):
-                        a.text(j, i, f"{data[i, j]:.0f}", ha="center", va="center",
+                        mark = outcome[i, j] if data is ours else ""
+                        a.text(j, i, f"{data[i, j]:.0f}" + (f" {mark}" if mark else ""),
+                               ha="center", va="center",
                                color="w" if data[i, j] < 30 else "k", fontsize=8)
                     elif data is ours and failed[i, j]:
                         a.text(j, i, "failed", ha="center", va="center", color="k", fontsize=8)
+        if np.any(outcome != ""):
+            ax[0].set_title("jsph (outcome: S stick, B bounce, N not separated)")
         fig.colorbar(im, ax=ax, label="% impactor nodes stuck at the end")
         p = RESULTS / f"paper_sphere_table3{suffix}.png"
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))

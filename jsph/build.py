@@ -154,6 +154,39 @@ def _body(shape, flat, prefix, spacing, scale, lattice, body, dim):
     raise SceneError(f"geometry.{prefix} = {shape!r}: unknown shape")
 
 
+def symmetric_offset(imp, tgt, lattice: str, spacing: float) -> np.ndarray:
+    """(d,) lateral translation [m] that puts the impactor's centre of mass over the nearest
+    symmetric point of the target's top layer (`geometry.symmetric_sites`), a hollow where a site
+    and a hollow are equally near (a hollow seats the impactor's lowest particle between
+    several target particles: a stable position; atop one particle it is an unstable one).
+
+    Why: a body cut from the lattice about a lattice site is symmetric about its centre (a
+    sphere of the HCP lattice under the 3-fold rotation and the x mirror), but the target's
+    lattice, cut to fit its box, is in general not symmetric about the same axis. A normal impact
+    then lands the impactor's lowest particles on the flanks of the target's pinballs, and the
+    lateral components of the contact normals push it sideways and spin it (the paper-resolution
+    sphere: its lowest particle lands 0.29 spacings off a target particle's top). A body already
+    over a symmetric point does not move. The height is left as placed (the lowest particle one
+    spacing plus the gap above the top layer), so a particle over a 3-fold hollow of the HCP
+    lattice sinks a further (1 - sqrt(2/3)) = 0.18 spacings before its pinball touches the three
+    around the hollow."""
+    dim = imp.dim
+    w = imp.volume
+    c = (w[:, None] * imp.x).sum(0) / w.sum()
+    ztop = tgt.x[:, -1].max()
+    top = tgt.x[tgt.x[:, -1] > ztop - 0.25 * spacing, :-1]
+    # sites near the axis are enough (the nearest symmetric point is within a spacing of it)
+    near = np.linalg.norm(top - c[:-1], axis=1) < 3.0 * spacing
+    pts, hollow = geometry.symmetric_sites(top[near] if near.any() else top, lattice, spacing)
+    d = np.linalg.norm(pts - c[:-1], axis=1)
+    best = d <= d.min() + 1e-6 * spacing
+    k = np.flatnonzero(best & hollow)
+    k = int(k[0]) if len(k) else int(np.flatnonzero(best)[0])
+    off = np.zeros(dim)
+    off[:-1] = pts[k] - c[:-1]
+    return off
+
+
 def check_bodies_apart(ps, min_distance: float):
     """Refuse a start where particles of different bodies are closer than `min_distance` [m]
     (their pinballs would overlap: the contact stage would start with a violated constraint and
@@ -193,6 +226,8 @@ def build_impact(flat: dict) -> Simulation:
     from .contact import touching_distance
     imp = imp.translated(np.eye(dim)[-1] * (touching_distance(flat, spacing) + gap
                                             - imp.x[:, -1].min()))
+    if flat.get("geometry.placement", "symmetric") == "symmetric":
+        imp = imp.translated(symmetric_offset(imp, tgt, lattice, spacing))
     ps = geometry.concat(imp, tgt)
     check_bodies_apart(ps, touching_distance(flat, spacing))
     terms = sph_terms(flat)
@@ -212,7 +247,8 @@ def build_impact(flat: dict) -> Simulation:
                "eos": flat.get("material.eos", "linear"),
                "thermal_softening": flat.get("material.thermal_softening", True),
                "kernels": flat.get("numerics.kernels", "auto"),
-               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller")}
+               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller"),
+               "impact": True}
     extra = {}
     param_defaults = {}
     if plastic:
@@ -279,8 +315,11 @@ def _plastic_defaults(flat) -> dict:
 
 
 def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dict:
-    """Impact fields: rebound velocity (impactor centre-of-mass velocity along the impact axis,
-    positive away from the target), its history extremes, and the contact/plastic fields."""
+    """Impact fields: rebound velocity (impactor centre-of-mass velocity along the impact axis in
+    the lab frame, positive away from the target), its history extremes, the motion relative to
+    the substrate, spin, energy split and outcome (`jsph.outcome.summarize`), and the
+    contact/plastic fields."""
+    from . import outcome
     com = np.asarray(series["com_velocity"])[:, 0, -1]
     out = {"rebound_velocity": float(com[-1]),
            "impactor_velocity_min": float(com.min()),
@@ -288,6 +327,7 @@ def summarize_impact(sim: Simulation, params, state: State, series: dict) -> dic
     if sim.model.has("contact"):
         from . import contact
         out.update(contact.summarize(sim, params, state, series))
+    out.update(outcome.summarize(sim, params, state, series))
     if sim.model.option("material") == "johnson_cook":
         from . import plasticity
         out.update(plasticity.summarize(sim, params, state, series))

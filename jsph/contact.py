@@ -650,10 +650,15 @@ def observe(model: Model, params, state: State) -> dict:
 
 
 def summarize(sim, params, state: State, series: dict) -> dict:
-    """Sticking and energy fields (§3.3, §4.4): stuck_fraction (impactor nodes still linked at the
-    end / impactor nodes), stuck_fraction_of_max (/ the largest stuck count of the run), sticks
-    (stuck_fraction > 1 %, the paper's rule), adhesion energies [J] and the consumed fraction of
-    the energy of every link that formed, plus solver and capacity figures."""
+    """Sticking and energy fields (§3.3, §4.4): stuck_nodes (the per-record count of impactor nodes
+    in an active link) at the record times stuck_nodes_t [s], so that the stuck share can be read
+    at any end time; stuck_nodes_end and stuck_nodes_max (its last and largest values);
+    stuck_fraction (stuck_nodes_end / impactor nodes) and sticks (stuck_fraction > 1 %: §4.4's
+    1 % read as a share of the impactor's nodes); stuck_fraction_of_max (stuck_nodes_end /
+    stuck_nodes_max) and sticks_paper (stuck_fraction_of_max > 1 %: §4.4's rule read as "more
+    than 1 % of the most nodes ever stuck are still stuck at the end", the reading under which
+    Table 3's percentages fit the impactor's surface); adhesion energies [J] and the consumed
+    fraction of the energy of every link that formed, plus solver and capacity figures."""
     model = sim.model
     n_imp = int(np.sum(np.asarray(model.body) == model.impactor)) if model.impactor >= 0 else 0
     stuck = np.asarray(series["stuck_nodes"])
@@ -663,9 +668,12 @@ def summarize(sim, params, state: State, series: dict) -> dict:
     formed = float(np.asarray(series["adhesion_formed"])[-1])
     frac = s_end / n_imp if n_imp else 0.0
     sub = state.terms["contact"]
-    return {"stuck_nodes": int(s_end), "stuck_nodes_max": int(s_max),
-            "stuck_fraction": frac, "stuck_fraction_of_max": s_end / s_max if s_max > 0 else 0.0,
-            "sticks": bool(frac > 0.01),
+    of_max = s_end / s_max if s_max > 0 else 0.0
+    return {"stuck_nodes": stuck.astype(int).tolist(),
+            "stuck_nodes_t": np.asarray(series["t"], float).tolist(),
+            "stuck_nodes_end": int(s_end), "stuck_nodes_max": int(s_max),
+            "stuck_fraction": frac, "stuck_fraction_of_max": of_max,
+            "sticks": bool(frac > 0.01), "sticks_paper": bool(of_max > 0.01),
             "adhesion_energy_consumed": consumed,
             "adhesion_energy_available": float(np.asarray(series["adhesion_available"])[-1]),
             "adhesion_energy_formed": formed,

@@ -9,7 +9,9 @@
 - ``momentum``   sum m v per body [kg m/s]
 - ``com_velocity`` momentum / body mass [m/s]
 - ``work``       dict of the work done on the system by each non-conservative term [J]
-plus whatever the active terms add (``contact``, ``adhesion``, ``plastic`` ...).
+plus whatever the active terms add (``contact``, ``adhesion``, ``plastic`` ...), and for impact
+scenes (model option ``impact``) the impactor's motion relative to the substrate beneath it, its
+spin and rotational energy (`jsph.outcome.observe`).
 """
 from __future__ import annotations
 
@@ -28,6 +30,9 @@ def make_observe(model: Model):
     if model.option("material", "elastic") != "elastic":
         from . import plasticity
         extra.append(plasticity.observe)
+    if model.option("impact", False):
+        from . import outcome
+        extra.append(outcome.observe)
 
     def observe(params, state: State):
         m = masses(model, params)

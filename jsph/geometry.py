@@ -205,6 +205,38 @@ def concat(*parts: ParticleSet) -> ParticleSet:
         sets=sets, spacing=min(p.spacing for p in parts))
 
 
+def symmetric_sites(top, lattice: str, spacing: float):
+    """Lateral points over which a body can land on the lattice surface `top` without a preferred
+    sideways direction: (points (k, d-1) [m], hollow (k,) bool).
+
+    top: (n, d-1) lateral positions of the surface layer's particles (the last axis is the
+    normal). The points are the rotation axes of the lattice normal to that surface that also lie
+    on one of its vertical mirror planes through the lattice rows (x = multiples of s/2):
+    - "hcp", 3D: the surface sites themselves ("atop") and the centroids of their triangles
+      (the two 3-fold hollows, t + (0, +-s/sqrt(3)) for the rows along x): axes of C3v symmetry of
+      the whole ABAB stack (the A, B and C columns);
+    - "sc", 3D: the sites and the centres of their squares, t + (+-s/2, +-s/2) (C4v);
+    - 2D, either lattice: the sites and the midpoints t +- s/2 between neighbours (a mirror line).
+    A body that is itself symmetric under the same rotation and mirror about its centre of mass
+    (a sphere or cylinder cut about a lattice site, `lattice_points`) and lands with that centre
+    over one of these points feels no net lateral force and no torque by symmetry, up to the
+    target's finite outline."""
+    top = np.asarray(top, dtype=np.float64)
+    s = spacing
+    if top.shape[1] == 2:
+        if lattice == "hcp":
+            shifts = [(0.0, s / math.sqrt(3.0)), (0.0, -s / math.sqrt(3.0))]
+        elif lattice == "sc":
+            shifts = [(0.5 * s * a, 0.5 * s * b) for a in (-1, 1) for b in (-1, 1)]
+        else:
+            raise ValueError(f"discretization.lattice must be one of {LATTICES}, got {lattice!r}")
+    else:
+        shifts = [(-0.5 * s,), (0.5 * s,)]
+    hollows = np.concatenate([top + np.asarray(d) for d in shifts])
+    pts = np.concatenate([top, hollows])
+    return pts, np.concatenate([np.zeros(len(top), bool), np.ones(len(hollows), bool)])
+
+
 def body_extent(p: ParticleSet, body: int, axis: int = -1):
     """(min, max) of the particle centres of one body along an axis."""
     c = p.x[p.body == body, axis]

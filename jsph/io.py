@@ -87,6 +87,12 @@ _UNITS = {
     "series/com_velocity": ("m/s", "centre-of-mass velocity per body"),
     "series/impactor_velocity": ("m/s", "impactor centre-of-mass velocity along the impact axis "
                                         "(positive: away from the target)"),
+    "series/substrate_velocity": ("m/s", "mass-weighted velocity of the target material beneath "
+                                         "the impactor (jsph.outcome)"),
+    "series/substrate_gap": ("m", "lowest impactor particle minus the top of the substrate "
+                                  "column beneath it, along the impact axis"),
+    "series/impactor_spin": ("rad/s", "impactor angular velocity about its centre of mass"),
+    "series/impactor_kinetic_rotational": ("J", "kinetic energy of the impactor's rigid spin"),
     "series/total_energy": ("J", "kinetic + stored - work done on the system (constant if exact)"),
 }
 

@@ -70,6 +70,7 @@ KEYS: dict[str, Key] = {
     "geometry.target_height": Key(float, "m", "target height (cylinder)", **POS),
     "geometry.target_size": Key(list, "m", "target box size [x, y(, z)]; the last axis is the impact axis"),
     "geometry.target_inset": Key(float, "spacings", "as impactor_inset, for the target", lo=0.0, hi=1.0),
+    "geometry.placement": Key(str, "", "impact: 'symmetric' moves the impactor sideways (less than a spacing) so that its centre of mass lies over a symmetric point of the target's top layer (a lattice site or hollow: no lateral force or torque on a symmetric body by symmetry); 'centred' keeps both bodies centred on the axis as the lattice cuts them", choices=("symmetric", "centred")),
     "geometry.gap": Key(float, "spacings", "initial surface-to-surface gap between the bodies", lo=0.0, open_lo=True),
     "geometry.length": Key(float, "m", "bar / plate length", **POS),
     "geometry.width": Key(float, "m", "bar / plate width (thickness direction in 2D plates)", **POS),

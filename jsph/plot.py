@@ -1,7 +1,9 @@
 """PNG plots of a run file (`jsph run --out`) or of a sweep JSON (`jsph sweep --summary`).
 
 Run file RUN.h5 -> beside it (or in out_dir):
-- ``RUN_velocity.png``  impactor centre-of-mass velocity along the impact axis over time;
+- ``RUN_velocity.png``  impactor centre-of-mass velocity along the impact axis over time, in the
+                        lab frame and relative to the substrate beneath it, titled with the
+                        run's outcome (bounce / stick / not_separated, `jsph.outcome`);
 - ``RUN_energy.png``    energy partition over time: kinetic and internal energy per body, the
                         stored energies the terms report (``stored_*``: contact, adhesion), minus
                         the work of each non-conservative term, and the total (its drift is the
@@ -10,7 +12,8 @@ Run file RUN.h5 -> beside it (or in out_dir):
 
 Sweep JSON {"runs": [{"impact.velocity": ..., "adhesion.G_c": ..., "stuck_fraction": ...,
 "sticks": ...}, ...]} -> ``SWEEP_stuck.png``: the stuck fraction over impact velocity x G_C as a
-heatmap annotated in percent (the layout of Table 3 of Profizi et al. 2016), and
+heatmap annotated in percent and with each run's outcome (the layout of Table 3 of Profizi et
+al. 2016), and
 ``SWEEP_window.png``: the sticking window (the velocities that stick) for each G_C.
 
 Matplotlib with the Agg backend: no display needed.
@@ -23,6 +26,8 @@ import pathlib
 import numpy as np
 
 BODY_NAMES = {0: "impactor", 1: "target"}
+# a run's outcome (jsph.outcome) as written in a heatmap cell
+OUTCOME_LABELS = {"bounce": "bounce", "stick": "stick", "not_separated": "not sep."}
 
 
 def _plt():
@@ -75,10 +80,15 @@ def plot_run(path, out_dir=None) -> list[str]:
     # 1. impactor velocity
     fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
     if "impactor_velocity" in s:
-        ax.plot(t_us, s["impactor_velocity"], color="C0")
+        ax.plot(t_us, s["impactor_velocity"], color="C0", label="lab frame")
+        if "substrate_velocity" in s:
+            rel = np.asarray(s["impactor_velocity"]) - np.asarray(s["substrate_velocity"])[:, -1]
+            ax.plot(t_us, rel, color="C1", ls="--", label="relative to the substrate beneath")
+            ax.legend(fontsize=8)
     ax.axhline(0.0, color="0.6", lw=0.8)
+    outcome = (run.get("summary") or {}).get("outcome")
     ax.set(xlabel="time [µs]", ylabel="impactor velocity [m/s]  (+: away from the target)",
-           title=title)
+           title=f"{title}: {outcome}" if outcome else title)
     p = _out(path, out_dir, "velocity")
     fig.savefig(p, dpi=120)
     plt.close(fig)
@@ -149,6 +159,7 @@ def plot_sweep(path, out_dir=None) -> list[str]:
     gcs = sorted({float(r.get(gkey, np.nan)) for r in runs}, key=lambda x: (np.isnan(x), x))
     grid = np.full((len(vels), len(gcs)), np.nan)
     sticks = np.zeros_like(grid, dtype=bool)
+    outcomes = np.full(grid.shape, "", dtype=object)
     for r in runs:
         i = vels.index(float(r[vkey]))
         g = float(r.get(gkey, np.nan))
@@ -157,6 +168,7 @@ def plot_sweep(path, out_dir=None) -> list[str]:
             continue
         grid[i, j] = float(r["stuck_fraction"])
         sticks[i, j] = bool(r.get("sticks", r["stuck_fraction"] > 0.01))
+        outcomes[i, j] = OUTCOME_LABELS.get(r.get("outcome"), "")
     written = []
 
     # Heatmap: rows velocity (as Table 3), columns G_C, cells in percent.
@@ -167,7 +179,8 @@ def plot_sweep(path, out_dir=None) -> list[str]:
     for i in range(len(vels)):
         for j in range(len(gcs)):
             if np.isfinite(grid[i, j]):
-                ax.text(j, i, f"{100.0 * grid[i, j]:.0f}%", ha="center", va="center", fontsize=8,
+                text = f"{100.0 * grid[i, j]:.0f}%" + (f"\n{outcomes[i, j]}" if outcomes[i, j] else "")
+                ax.text(j, i, text, ha="center", va="center", fontsize=7 if outcomes[i, j] else 8,
                         color="w" if grid[i, j] < 0.5 * np.nanmax(grid) else "k",
                         fontweight="bold" if sticks[i, j] else "normal")
             else:
@@ -176,7 +189,8 @@ def plot_sweep(path, out_dir=None) -> list[str]:
     ax.set_xticks(range(len(gcs)), glabels)
     ax.set_yticks(range(len(vels)), [f"{v:g}" for v in vels])
     ax.set(xlabel="G_C [J/m²]", ylabel="impact velocity [m/s]",
-           title="stuck particles at the end (bold: sticks)")
+           title="stuck particles at the end (bold: sticks)"
+           + ("; outcome below" if np.any(outcomes != "") else ""))
     fig.colorbar(im, ax=ax, label="stuck fraction [%]")
     p = _out(path, out_dir, "stuck")
     fig.savefig(p, dpi=120)

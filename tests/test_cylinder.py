@@ -64,7 +64,7 @@ def test_energy_closes(elastic):
 
 def test_size_effect_with_adhesion(sticky):
     s1, s10 = sticky[1.0][1].summary, sticky[10.0][1].summary
-    assert s1["stuck_nodes"] > s10["stuck_nodes"]
+    assert s1["stuck_nodes_end"] > s10["stuck_nodes_end"]
     assert s1["sticks"] and not s10["sticks"]
     assert s1["rebound_velocity"] < s10["rebound_velocity"]
     assert s1["adhesion_energy_consumed_fraction"] < s10["adhesion_energy_consumed_fraction"]

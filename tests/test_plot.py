@@ -38,7 +38,8 @@ def test_plot_sweep_json(tmp_path, capsys):
                 runs.append({"impact.velocity": v, "adhesion.G_c": g, "error": "step 9: overflow"})
                 continue
             runs.append({"impact.velocity": v, "adhesion.G_c": g, "stuck_fraction": frac,
-                         "sticks": frac > 0.01, "rebound_velocity": -1.0})
+                         "sticks": frac > 0.01, "rebound_velocity": -1.0,
+                         "outcome": "stick" if frac > 0.01 else "bounce"})
     path = tmp_path / "sweep.json"
     path.write_text(json.dumps({"wall_seconds": 1.0, "runs": runs}))
     assert cli.main(["plot", str(path)]) == 0
