@@ -117,7 +117,7 @@ def plot_run(path, out_dir=None) -> list[str]:
 
     # 3. contact: stuck count and mean gap
     stuck = _find(s, "stuck")
-    gap = _find(s, "gap")
+    gap = _find(s, "mean_gap")      # the linked pairs' gap (substrate_gap is an impact scene's, always there)
     if stuck or gap:
         fig, ax = plt.subplots(figsize=(6.4, 4.0), layout="constrained")
         if stuck:
