@@ -223,7 +223,7 @@ def _execute(args, sim, params, writer, state, chunk, record_every, resumed=Fals
                           summary=summary, error=str(e),
                           wall_seconds=summary.get("wall_seconds", 0.0))
         if args.summary:
-            write_atomic(args.summary, json.dumps(summary, indent=2, default=float))
+            write_atomic(args.summary, summary_json(summary))
         raise
     except BaseException as e:      # Ctrl-C while compiling, a second Ctrl-C, or a bug
         if writer is not None:
@@ -246,7 +246,7 @@ def _execute(args, sim, params, writer, state, chunk, record_every, resumed=Fals
     if writer is not None:
         summary["output"] = str(writer.path)
         writer.finish(result.state, status, summary=summary, wall_seconds=summary["wall_seconds"])
-    text = json.dumps(summary, indent=2, default=float)
+    text = summary_json(summary)
     if args.summary:
         write_atomic(args.summary, text)
     print(text)
@@ -256,6 +256,26 @@ def _execute(args, sim, params, writer, state, chunk, record_every, resumed=Fals
               file=sys.stderr)
         return 130
     return 0
+
+
+def summary_json(summary: dict) -> str:
+    """The summary as indented JSON with each list of numbers on one line (a per-record series
+    such as stuck_nodes would otherwise take a line per record)."""
+    packed = {}
+
+    def pack(o):
+        if isinstance(o, dict):
+            return {k: pack(v) for k, v in o.items()}
+        if isinstance(o, list) and o and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                             for x in o):
+            key = f"@@list{len(packed)}@@"
+            packed[key] = json.dumps(o, default=float)
+            return key
+        return o
+    text = json.dumps(pack(summary), indent=2, default=float)
+    for key, value in packed.items():
+        text = text.replace(f'"{key}"', value, 1)
+    return text
 
 
 def write_atomic(path, text):

@@ -42,7 +42,6 @@ active contact impulses:
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
