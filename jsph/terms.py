@@ -44,7 +44,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from . import contact, elastic, plasticity, softstick
+from . import contact, elastic, outcome, plasticity, softstick
 from .errors import CAPACITY_BITS
 
 
@@ -87,8 +87,13 @@ CONTACT = Term("contact", enabled=lambda model: model.has("contact"),
                particle_fields=_contact_particle_fields, describe_error=contact.describe_overflow,
                error_bits=CAPACITY_BITS)
 
+# The impact outcome (bounce / stick / not_separated relative to the substrate, spin, energy
+# split): records and summary fields of every impact scene (`jsph.outcome`).
+OUTCOME = Term("outcome", enabled=lambda model: bool(model.option("impact", False)),
+               observe=outcome.observe, summarize=outcome.summarize)
+
 # In the order their records, summary fields and outcomes are merged.
-TERMS: tuple[Term, ...] = (CONTACT,)
+TERMS: tuple[Term, ...] = (CONTACT, OUTCOME)
 
 
 ELASTIC = Material("elastic", stress_update=elastic.stress_update, first_piola=elastic.first_piola)
