@@ -7,7 +7,7 @@ the step is relative, and theta is clipped after every step to the physical boun
 cosine-decayed learning rate (to 5 % of `learning_rate`).
 
 Window loss (`window` = (lo, hi), hi may be inf): for every impact velocity v_k the run's signed
-sticking margin m_k (`contact.sticking_margin`: log of the bond reserve over the rebound energy
+sticking margin m_k (`outcome.sticking_margin`: log of the bond reserve over the rebound energy
 relative to the substrate; positive sticks) is scored against y_k = +1 inside the window and -1
 outside with the logistic loss
 

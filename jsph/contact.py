@@ -853,58 +853,7 @@ def summarize(sim, params, state: State, series: dict) -> dict:
             "contact_active_capacity": model.option("contact.active_capacity"),
             "contact_active_needed": int(sub["need_active"]),
             "link_capacity": model.option("adhesion.capacity"),
-            "link_capacity_needed": int(sub["need_links"]),
-            **_margin_summary(model, params, state)}
-
-
-def _margin_summary(model: Model, params, state: State) -> dict:
-    """sticking_margin, bond_reserve [J], rebound_energy [J] of an impact (`sticking_margin`)."""
-    if params is None or "impact.velocity" not in params or model.n_bodies < 2:
-        return {}
-    margin, B, R = sticking_margin(model, params, state)
-    return {"sticking_margin": float(margin), "bond_reserve": float(B), "rebound_energy": float(R)}
-
-
-def relative_velocity(model, params, state):
-    """(d,) velocity [m/s] of the impactor's centre of mass relative to the substrate beneath it:
-    minus the mass-weighted mean velocity of the target particles within 1.5 impactor radii of
-    the impactor's centre of mass (the material it presses on and drags along; an absorbing,
-    free-based target drifts as a whole, which the lab-frame velocity would count as rebound).
-    The set of particles is fixed by the final positions (no derivative through it)."""
-    m = masses(model, params)
-    imp = model.body == model.impactor
-    X = np.asarray(model.X)
-    on = np.asarray(model.body) == model.impactor
-    r_imp = float(np.max(np.linalg.norm(X[on] - X[on].mean(0), axis=1))) if on.any() else 0.0
-    mi = jnp.where(imp, m, 0.0)
-    c = jnp.sum(mi[:, None] * state.x, axis=0) / jnp.sum(mi)
-    v_imp = jnp.sum(mi[:, None] * state.v, axis=0) / jnp.sum(mi)
-    near = jax.lax.stop_gradient(jnp.sum((state.x - c) ** 2, axis=1) < (1.5 * r_imp) ** 2) & ~imp
-    ms = jnp.where(near, m, 0.0)
-    v_sub = jnp.sum(ms[:, None] * state.v, axis=0) / jnp.maximum(jnp.sum(ms), jnp.finfo(m.dtype).tiny)
-    return v_imp - v_sub, jnp.sum(mi)
-
-
-def sticking_margin(model, params, state):
-    """Signed, continuous sticking margin (dimensionless) of a finished impact:
-
-        margin = log(B + eps) - log(R + eps)
-
-    B [J]: bond reserve, sum over active links of E - W (what the links can still absorb);
-    R [J]: rebound energy, 1/2 M u_n^2 with u_n the impactor's normal velocity relative to the
-    substrate when it moves away (`relative_velocity`), 0 otherwise; eps = 1e-6 of the impact
-    energy 1/2 M v^2. Positive: the bonds hold more than the particle carries away (sticks);
-    negative: it leaves. It does not saturate on either side: a bounced particle (B = 0) keeps
-    the derivative of its rebound energy, a stuck one (R = 0) that of its reserve. Returns
-    (margin, B, R)."""
-    sub = state.terms["contact"]
-    act = sub["link_active"]
-    B = jnp.sum(jnp.where(act, sub["link_E"] - sub["link_W"], 0.0))
-    u, M = relative_velocity(model, params, state)
-    un = jnp.maximum(u[-1], 0.0)
-    R = 0.5 * M * un**2
-    eps = 1e-6 * 0.5 * M * params["impact.velocity"] ** 2
-    return jnp.log(B + eps) - jnp.log(R + eps), B, R
+            "link_capacity_needed": int(sub["need_links"])}
 
 
 def describe_overflow(model: Model, state: State) -> str:

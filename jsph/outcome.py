@@ -78,6 +78,39 @@ def substrate_patch(model: Model, x, imp, c):
     return column & (z >= top - 2.0 * model.h), top
 
 
+def relative_velocity(model: Model, params, state: State):
+    """((d,) velocity [m/s] of the impactor's centre of mass relative to the substrate patch, the
+    impactor's mass [kg]) of one state, differentiable in the velocities (the patch itself is a
+    set of particles: no derivative through it)."""
+    m, imp, c, vc, M = _impactor_frame(model, params, state)
+    patch, _ = substrate_patch(model, state.x, imp, c)
+    w = jnp.where(patch, m, 0.0)
+    W = jnp.sum(w)
+    v_sub = jnp.where(W > 0, jnp.sum(w[:, None] * state.v, axis=0) / jnp.where(W > 0, W, 1.0), 0.0)
+    return vc - v_sub, M
+
+
+def sticking_margin(model: Model, params, state: State):
+    """Signed, continuous sticking margin (dimensionless) of a finished impact, the smooth
+    counterpart of the "stick" test of `decide`:
+
+        margin = log(B + eps) - log(R + eps)
+
+    B [J]: bond reserve, sum over active links of G_c S - W (what the links can still absorb,
+    Eq. (13)); R [J]: rebound energy 1/2 M max(u, 0)^2, u the impactor's normal velocity relative
+    to the substrate patch (positive away); eps = 1e-6 of the impact energy 1/2 M v^2. Positive:
+    the links can absorb more than the impactor carries away; negative: it leaves. It does not
+    saturate on either side: a bounced impactor (B = 0) keeps the derivative of its rebound
+    energy, a held one (R = 0) that of its reserve. Returns (margin, B, R)."""
+    sub = state.terms["contact"]
+    act = sub["link_active"]
+    B = jnp.sum(jnp.where(act, sub["link_E"] - sub["link_W"], 0.0))
+    u, M = relative_velocity(model, params, state)
+    R = 0.5 * M * jnp.maximum(u[-1], 0.0) ** 2
+    eps = 1e-6 * 0.5 * M * params["impact.velocity"] ** 2
+    return jnp.log(B + eps) - jnp.log(R + eps), B, R
+
+
 def observe(model: Model, params, state: State) -> dict:
     """Per-step impact diagnostics (module docstring): substrate_velocity (d,), substrate_gap,
     impactor_spin (3,), impactor_kinetic_rotational. O(n) reductions."""
@@ -145,8 +178,9 @@ def summarize(sim, params, state: State, series: dict) -> dict:
     substrate_velocity (d,); impactor_spin (3,) [rad/s];
     impactor_kinetic_translational 1/2 M |v_c|^2, impactor_kinetic_rotational 1/2 omega . L,
     impactor_kinetic_other (kinetic energy not in the centre-of-mass motion: spin and ringing),
-    impactor_internal (stored strain energy) [J]; separating (the gap test of `gap_opening`) and
-    outcome."""
+    impactor_internal (stored strain energy) [J]; separating (the gap test of `gap_opening`),
+    outcome, and with contact sticking_margin, bond_reserve and rebound_energy [J]
+    (`sticking_margin`)."""
     model = sim.model
     b = model.impactor
     vc = np.asarray(series["com_velocity"])[-1, b].astype(float)
@@ -166,8 +200,12 @@ def summarize(sim, params, state: State, series: dict) -> dict:
         touching = g <= 0.0
         links_end, available = 0, 0.0
     opening = gap_opening(g, touching)
-    v0 = float(sim.scene.get("impact.velocity", 0.0))
-    return {"rebound_vector": vc.tolist(), "rebound_vector_relative": rel.tolist(),
+    v0 = float(params["impact.velocity"]) if "impact.velocity" in params else 0.0
+    margin = {}
+    if "contact" in state.terms:
+        mg, B, R = sticking_margin(model, params, state)
+        margin = {"sticking_margin": float(mg), "bond_reserve": float(B), "rebound_energy": float(R)}
+    return {**margin, "rebound_vector": vc.tolist(), "rebound_vector_relative": rel.tolist(),
             "rebound_velocity_relative": float(rel[-1]),
             "substrate_velocity": v_sub.tolist(),
             "impactor_spin": np.asarray(series["impactor_spin"])[-1].astype(float).tolist(),

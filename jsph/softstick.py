@@ -26,7 +26,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .contact import relative_velocity, rows_to_surface, sticking_margin
+from .contact import rows_to_surface
+from .outcome import relative_velocity, sticking_margin
 
 
 def _smoothstep(z):

@@ -20,7 +20,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jsph
-import jsph.step
+import jsph.model
 from jsph import calibrate, contact, driver
 from jsph.diagnostics import make_observe
 from jsph.scene import SceneError
@@ -293,19 +293,21 @@ DISC = ["discretization.spacing=5e-6", "run.t_end=8e-8", "numerics.precision=flo
 def test_sticking_margin_is_its_formula_of_the_final_state():
     """The summary's margin, recomputed here with numpy from the final state: log(B + eps) -
     log(R + eps), B = sum over active links of E - W, R = 1/2 M max(u_n, 0)^2 with u_n the normal
-    velocity of the impactor's centre of mass minus that of the target particles within 1.5
-    impactor radii of it, eps = 1e-6 of 1/2 M v^2."""
+    velocity of the impactor's centre of mass minus that of the substrate patch (target particles
+    within the impactor's footprint about its axis and 2h of the column's top), eps = 1e-6 of
+    1/2 M v^2; and its sign agrees with a stick or bounce outcome."""
     r = driver.run(jsph.build(jsph.load_scene("disc2d", DISC)), progress=False)
     s, st, model = r.summary, r.state, r.sim.model
     body = np.asarray(model.body)
-    m = np.asarray(jsph.step.masses(model, r.sim.params))
+    m = np.asarray(jsph.model.masses(model, r.sim.params))
     x, v = np.asarray(st.x), np.asarray(st.v)
     imp = body == 0
     c = (m[imp, None] * x[imp]).sum(0) / m[imp].sum()
-    X = np.asarray(model.X)[imp]
-    r_imp = np.linalg.norm(X - X.mean(0), axis=1).max()
-    near = (~imp) & (np.linalg.norm(x - c, axis=1) < 1.5 * r_imp)
-    u = (m[imp, None] * v[imp]).sum(0) / m[imp].sum() - (m[near, None] * v[near]).sum(0) / m[near].sum()
+    rho2 = ((x - c)[:, :-1] ** 2).sum(1)
+    column = (~imp) & (rho2 <= rho2[imp].max())
+    top = x[column, -1].max()
+    patch = column & (x[:, -1] >= top - 2 * model.h)
+    u = (m[imp, None] * v[imp]).sum(0) / m[imp].sum() - (m[patch, None] * v[patch]).sum(0) / m[patch].sum()
     sub = st.terms["contact"]
     act = np.asarray(sub["link_active"])
     B = float(np.sum(np.where(act, np.asarray(sub["link_E"]) - np.asarray(sub["link_W"]), 0.0)))
@@ -315,6 +317,11 @@ def test_sticking_margin_is_its_formula_of_the_final_state():
     assert s["bond_reserve"] == pytest.approx(B, rel=1e-9, abs=1e-30)
     assert s["rebound_energy"] == pytest.approx(R, rel=1e-9, abs=1e-30)
     assert s["sticking_margin"] == pytest.approx(math.log(B + eps) - math.log(R + eps), rel=1e-9)
+    # a stuck impactor's links can absorb what it carries away; a bounced one has no link left
+    if s["outcome"] == "stick":
+        assert s["sticking_margin"] > 0
+    if s["outcome"] == "bounce":
+        assert s["sticking_margin"] < 0
 
 
 def test_sticking_margin_gradient_matches_finite_differences():
