@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 
+from _common import machine
+
 PAPER = {"rebound_no_adhesion": 12.0, "consumed_fraction": {"1": 0.055, "10": 0.55},
          "rebound_x100_adhesion": 1.64, "sticks": {"1": True, "10": True, "100": False}}
 
@@ -154,7 +156,7 @@ def main(argv=None):
             results[f"x{scale:g}_{'adhesion' if adhesion else 'free'}"] = r
             tmp = f"{out}.tmp"
             with open(tmp, "w") as f:
-                json.dump({"paper": PAPER, "quick": args.quick, "sets": args.sets,
+                json.dump({"machine": machine(), "paper": PAPER, "quick": args.quick, "sets": args.sets,
                            "command": " ".join(["python benchmarks/paper_cylinder.py"] + sys.argv[1:]),
                            "cases": results}, f, default=float)
             os.replace(tmp, out)

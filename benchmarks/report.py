@@ -376,6 +376,7 @@ def scenes() -> str:
 def paper_cases() -> str:
     """The README's one-line-per-case summary."""
     cyl = load("paper_cylinder_autodt.json")["cases"]
+    gapc = load("paper_cylinder_autodt_work_gap.json")["cases"]
     t3 = load("paper_sphere_table3.json")
     f8 = load("paper_sphere_fig8.json")["fig8"]
     a = t3["agreement_with_paper"]
@@ -393,6 +394,10 @@ def paper_cases() -> str:
         ("Cylinder, G_C = 0.02 (Figs. 4–6)", "×1, ×10 stick; ×100 leaves at 1.64 m/s",
          f"{' / '.join(f'{v:.2f}' for v in adh)} m/s, {stuck} of 3 stick", "size trend: yes; sticking: no",
          "validation.md#cylinder"),
+        ("Cylinder, G_C = 0.02, `adhesion.work = \"gap\"`", "×1, ×10 stick with 5.5 / 55 % consumed; ×100 leaves at 1.64 m/s",
+         f"×1, ×10 stick with {100 * gapc['x1_adhesion']['adhesion_energy_consumed_fraction']:.1f} / "
+         f"{100 * gapc['x10_adhesion']['adhesion_energy_consumed_fraction']:.0f} % consumed; ×100 leaves at "
+         f"{gapc['x100_adhesion']['rebound_velocity']:.2f} m/s", "yes", "validation.md#readings-of-eq-13"),
         ("Sphere, Table 3 (80 cells, §4.4)", "sticks in 36 cells",
          f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} finish, none sticks",
          f"{a['same_stick_or_bounce']} of {a['cells'] + len(a['failed_cells'])} cells (every bounce)", "validation.md#sphere-table-3"),
@@ -407,8 +412,66 @@ def paper_cases() -> str:
     return "\n".join(out)
 
 
+def work_rules() -> str:
+    """The readings of Eq. (13) (adhesion.work) and re-linking on the paper's cylinder, Fig. 8 and
+    a Table 3 subset."""
+    imp = load("paper_cylinder_autodt.json")["cases"]
+    gap = load("paper_cylinder_autodt_work_gap.json")["cases"]
+    rel = load("paper_cylinder_autodt_relink.json")["cases"]
+    paper = load("paper_cylinder_autodt.json")["paper"]
+
+    def cyl(r):
+        if r["sticks"]:
+            return f"stuck ({100 * r['stuck_fraction']:.0f} %), {100 * r['adhesion_energy_consumed_fraction']:.1f} % consumed"
+        return f"leaves at {r['rebound_velocity']:.2f} m/s"
+    out = ["| case | paper | `impulse` (default) | `impulse` + `relink` | `gap` |", "|---|---|---|---|---|"]
+    for s_ in ("1", "10", "100"):
+        p = (f"stuck, {100 * paper['consumed_fraction'][s_]:g} % consumed" if paper["sticks"][s_]
+             else f"leaves at {paper['rebound_x100_adhesion']:g} m/s")
+        k = f"x{s_}_adhesion"
+        out.append(f"| cylinder ×{s_}, G_C 0.02, 2.5 µm | {p} | {cyl(imp[k])} | {cyl(rel[k])} | {cyl(gap[k])} |")
+    qi = load("paper_sphere_quick_work_impulse.json")
+    qg = load("paper_sphere_quick_work_gap.json")
+    f8g = load("paper_sphere_quick_fig8_work_gap.json")["fig8"]
+
+    def f8(rows, absorbing):
+        by = sorted((r["sigma_c"], r) for r in rows if r["absorbing"] == absorbing)
+        return ", ".join("stuck" if r["sticks"] else f"{r['rebound_over_impact']:.3f}" for _, r in by)
+    sig = ", ".join(f"{sc / 1e6:g}" for sc in sorted({r["sigma_c"] for r in f8g}))
+    for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
+        out.append(f"| Fig. 8, 5 µm, {name}, σ_c = {sig} MPa: rebound / 20 m/s | falls to ≈0.30 | "
+                   f"{f8(qi['fig8'], absorbing)} | — | {f8(f8g, absorbing)} |")
+
+    def t3(d):
+        cells = d["table3"]
+        a = d["agreement_with_paper"]
+        paper_rule = sum(r["stuck_fraction_of_max"] > 0.01 for r in cells)
+        return (f"sticks in {sum(bool(r['sticks']) for r in cells)} of {len(cells)} "
+                f"(paper's reading of the 1 % rule: {paper_rule}); agrees with the paper in "
+                f"{a['same_stick_or_bounce']} of {a['cells']}")
+    vel = sorted({int(r["velocity"]) for r in qg["table3"]})
+    gcs = sorted({r["G_c"] for r in qg["table3"]})
+    out.append(f"| Table 3, 5 µm, {'/'.join(map(str, vel))} m/s × G_C {'/'.join(f'{g:g}' for g in gcs)} | "
+               f"sticks in {sum(1 for r in qg['table3'] if _paper_cell(qg, r) > 1)} of {len(qg['table3'])} | "
+               f"{t3(qi)} | — | {t3(qg)} |")
+    walls = [r["wall_seconds"] for d in (gap, rel) for r in d.values()]
+    out += ["", "Cylinder: float64, run.cfl 0.2 for the paper's 0.14 µs × size, "
+            f"{min(walls):.0f}–{max(walls):.0f} s per run; sphere: `--quick` (81 + 338 particles), "
+            "`geometry.placement = \"centred\"`."]
+    return "\n".join(out)
+
+
+def _paper_cell(d, r):
+    pt = d["paper_table3"]
+    return pt["percent"][pt["velocities"].index(int(r["velocity"]))][pt["G_c"].index(r["G_c"])]
+
+
 TABLES = {
-    "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_sphere_table3.json", "paper_sphere_fig8.json"]),
+    "work_rules": (work_rules, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
+                                "paper_cylinder_autodt_relink.json", "paper_sphere_quick_work_impulse.json",
+                                "paper_sphere_quick_work_gap.json", "paper_sphere_quick_fig8_work_gap.json"]),
+    "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
+                                  "paper_sphere_table3.json", "paper_sphere_fig8.json"]),
     "table3": (table3, ["paper_sphere_table3.json"]),
     "table3_default": (table3_default, ["paper_sphere_table3_default_hourglass.json"]),
     "cylinder": (cylinder, ["paper_cylinder_autodt.json"]),
