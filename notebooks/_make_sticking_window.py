@@ -34,10 +34,7 @@ import jsph
 from jsph import calibrate, driver
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
-ROOT = pathlib.Path.cwd()
-while not (ROOT / "benchmarks").exists() and ROOT != ROOT.parent:
-    ROOT = ROOT.parent
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = pathlib.Path(jsph.__file__).resolve().parents[1] / "benchmarks" / "results"
 print("quick" if QUICK else "full", "settings; JAX", jax.__version__)""")
 md("## 1. The bond law and its pull-off energy")
 code("""sigma_c, G_c = 0.5, 0.2            # the two-mass problem's units: force cap F_c, link energy (S = 1)
@@ -86,8 +83,8 @@ else:
     fig.tight_layout(); plt.show()""")
 md("## 3. A fit you can rerun here")
 code("""if QUICK:
-    base = ["discretization.spacing=5e-6", "run.t_end=1.5e-7"]
-    scene, velocities, check, iterations = "disc2d", [200.0, 500.0, 800.0], [650.0], 3
+    base = ["discretization.spacing=5e-6", "run.t_end=1.2e-7"]
+    scene, velocities, check, iterations = "disc2d", [300.0, 800.0], [650.0], 2
 else:
     base = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]", "run.t_end=2e-7"]
     scene, velocities, check, iterations = "sphere", [300.0, 400.0, 500.0, 600.0, 700.0, 800.0, 900.0, 1000.0], [650.0, 750.0], 10

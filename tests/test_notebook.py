@@ -33,6 +33,10 @@ def test_sphere_table3_notebook_runs(tmp_path, monkeypatch):
     _execute("sphere_table3.ipynb", tmp_path, monkeypatch)
 
 
+def test_sticking_window_notebook_runs(tmp_path, monkeypatch):
+    _execute("sticking_window.ipynb", tmp_path, monkeypatch)
+
+
 def test_notebooks_open_with_what_they_show_and_how_long():
     for path in sorted(NOTEBOOKS.glob("*.ipynb")):
         first = nbformat.read(path, as_version=4).cells[0]
