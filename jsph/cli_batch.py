@@ -2,7 +2,8 @@
 
     jsph sweep SCENE --vary impact.velocity=100:1000:100 [--vary adhesion.G_c=0.002,0.01]
                [--set K=V ...] [--batch B] [--devices N] [--summary sweep.json]
-    jsph grad SCENE --wrt adhesion.G_c --of rebound_velocity [--mode forward|reverse] [--set ...]
+    jsph grad SCENE --wrt adhesion.G_c [--wrt adhesion.sigma_c ...] --of rebound_velocity
+              [--mode forward|reverse] [--set ...] [--summary g.json]
     jsph calibrate SCENE --window 400:700 --velocities 200:900:100 --param adhesion.G_c
                [--param adhesion.sigma_c] [--iterations N] [--lr 0.1] [--devices N]
                [--summary calib.json]
@@ -35,7 +36,9 @@ def add_parsers(sub):
 
     g = sub.add_parser("grad", help="derivative of a run outcome: AD against central finite differences")
     g.add_argument("scene")
-    g.add_argument("--wrt", required=True, help="a differentiable parameter, e.g. adhesion.G_c")
+    g.add_argument("--wrt", required=True, action="append",
+                   help="a differentiable parameter, e.g. adhesion.G_c; repeat for several "
+                        "(forward mode pushes them all in one batched pass)")
     g.add_argument("--of", required=True, help="a scalar outcome, e.g. rebound_velocity")
     g.add_argument("--mode", choices=("forward", "reverse"), default="forward")
     g.add_argument("--fd-step", type=float, default=1e-4, help="relative finite-difference step")
@@ -103,7 +106,8 @@ def cmd_grad(args):
         # The contact solve's early exit (a while_loop) has no reverse-mode derivative.
         sets.append("contact.fixed_iterations=true")
     flat = scene_mod.load(args.scene, sets)
-    out = check(build(flat), args.of, args.wrt, mode=args.mode, rel_step=args.fd_step)
+    wrt = args.wrt[0] if len(args.wrt) == 1 else args.wrt
+    out = check(build(flat), args.of, wrt, mode=args.mode, rel_step=args.fd_step)
     print(_write(args.summary, out))
     return 0
 

@@ -112,56 +112,132 @@ def available(sim) -> list[str]:
     return cache[key]
 
 
-def scalar_fn(sim, of: str, wrt: str, checkpoint=False):
-    if wrt not in sim.params:
-        raise ValueError(f"--wrt {wrt!r}: not a differentiable parameter of this scene; allowed: "
-                         f"{', '.join(sorted(sim.params))}")
+def _check_names(sim, of: str, wrts) -> None:
+    for wrt in wrts:
+        if wrt not in sim.params:
+            raise ValueError(f"--wrt {wrt!r}: not a differentiable parameter of this scene; "
+                             f"allowed: {', '.join(sorted(sim.params))}")
+    if len(set(wrts)) != len(wrts):
+        raise ValueError(f"--wrt {', '.join(wrts)}: each parameter may be named once")
     names = available(sim)
     if of not in names:
         raise ValueError(f"--of {of!r}: not a differentiable outcome of this scene; allowed: "
                          f"{', '.join(names)}")
+
+
+def scalar_fn(sim, of: str, wrt: str, checkpoint=False):
+    """x -> the outcome `of` of a full run with the parameter `wrt` set to x."""
+    _check_names(sim, of, [wrt])
 
     def f(x):
         return outcomes(sim, {**sim.params, wrt: x}, checkpoint=checkpoint)[of]
     return f
 
 
-def value_and_derivative(sim, of: str, wrt: str, mode: str = "forward"):
-    """(value, d value / d wrt) by forward (jvp) or reverse (sqrt-checkpointed vjp) mode."""
-    x0 = sim.params[wrt]
+def dict_fn(sim, of: str, wrts, checkpoint=False):
+    """{key: x} -> the outcome `of` of a full run with the parameters `wrts` set to those x."""
+    _check_names(sim, of, list(wrts))
+
+    def f(xs):
+        return outcomes(sim, {**sim.params, **xs}, checkpoint=checkpoint)[of]
+    return f
+
+
+def derivative_fn(sim, of: str, wrts, mode: str = "forward"):
+    """A function {key: x} -> (value, {key: d value / d key}) of the parameters `wrts` (not yet
+    jitted). Forward mode pushes all the directions through one run: the primal is computed
+    once and the tangents carry a leading direction axis (`jax.vmap` of `jax.jvp`, the primal
+    being unbatched), so m parameters cost one pass with m tangents, not m runs. Reverse mode
+    is one sqrt-checkpointed `jax.value_and_grad` for all of them."""
+    wrts = list(wrts)
     if mode == "forward":
-        f = scalar_fn(sim, of, wrt)
-        val, der = jax.jit(lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),)))(x0)
-    elif mode == "reverse":
+        f = dict_fn(sim, of, wrts)
+
+        def fwd(xs):
+            if len(wrts) == 1:
+                k = wrts[0]
+                val, der = jax.jvp(f, (xs,), ({k: jnp.ones_like(xs[k])},))
+                return val, {k: der}
+            basis = {k: jnp.stack([jnp.full_like(xs[k], float(i == r)) for r in range(len(wrts))])
+                     for i, k in enumerate(wrts)}
+            val, der = jax.vmap(lambda t: jax.jvp(f, (xs,), (t,)), out_axes=(None, 0))(basis)
+            return val, {k: der[i] for i, k in enumerate(wrts)}
+        return fwd
+    if mode == "reverse":
         if sim.model.has("contact") and not sim.model.option("contact.fixed_iterations"):
             raise ValueError("reverse mode needs contact.fixed_iterations = true (the contact "
                              "solve's early exit is a while_loop, which has no reverse-mode "
                              "derivative); rebuild with --set contact.fixed_iterations=true")
-        f = scalar_fn(sim, of, wrt, checkpoint=True)
-        val, der = jax.jit(jax.value_and_grad(f))(x0)
-    else:
-        raise ValueError(f"mode {mode!r}: allowed 'forward' or 'reverse'")
-    return float(val), float(der)
+        f = dict_fn(sim, of, wrts, checkpoint=True)
+        return jax.value_and_grad(f)
+    raise ValueError(f"mode {mode!r}: allowed 'forward' or 'reverse'")
 
 
-def check(sim, of: str, wrt: str, mode: str = "forward", rel_step: float = 1e-4) -> dict:
-    """AD derivative against a central finite difference with step rel_step * |x| (or rel_step
-    if x = 0). Returns the dict printed by `jsph grad`."""
-    t0 = time.perf_counter()
-    val, ad = value_and_derivative(sim, of, wrt, mode)
-    t_ad = time.perf_counter() - t0
-    x0 = float(sim.params[wrt])
-    hstep = rel_step * (abs(x0) if x0 != 0 else 1.0)
-    f = jax.jit(scalar_fn(sim, of, wrt))
-    dtype = sim.params[wrt].dtype
-    fp = float(f(jnp.asarray(x0 + hstep, dtype)))
-    fm = float(f(jnp.asarray(x0 - hstep, dtype)))
-    fd = (fp - fm) / (2 * hstep)
-    # Relative error against the larger of the two; when both vanish (an outcome that does not
-    # depend on the parameter) it is zero rather than 0/0.
-    scale = max(abs(ad), abs(fd))
-    tiny = 1e-12 * max(abs(val), 1e-300) / max(abs(x0), 1e-300)
-    rel = abs(ad - fd) / scale if scale > tiny else 0.0
-    return {"of": of, "wrt": wrt, "at": x0, "value": val, "ad": ad, "fd": fd, "fd_step": hstep,
-            "relative_error": rel, "mode": mode, "ad_seconds": t_ad,
-            "precision": str(np.dtype(dtype))}
+def value_and_derivative(sim, of: str, wrt: str, mode: str = "forward"):
+    """(value, d value / d wrt) by forward (jvp) or reverse (sqrt-checkpointed vjp) mode."""
+    _check_names(sim, of, [wrt])
+    fn = derivative_fn(sim, of, [wrt], mode)
+    val, der = jax.jit(fn)({wrt: sim.params[wrt]})
+    return float(val), float(der[wrt])
+
+
+def _compiled(fn, *args):
+    """(compiled fn, compile seconds) of jax.jit(fn) for these arguments."""
+    t = time.perf_counter()
+    comp = jax.jit(fn).lower(*args).compile()
+    return comp, time.perf_counter() - t
+
+
+def _timed(comp, *args):
+    t = time.perf_counter()
+    out = jax.block_until_ready(comp(*args))
+    return out, time.perf_counter() - t
+
+
+def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> dict:
+    """AD derivatives against central finite differences with step rel_step * |x| (or rel_step
+    if x = 0), with the timings of each part. `wrt` is a key or a list of keys; with one key the
+    fields are numbers, with several `at`, `ad`, `fd`, `fd_step` and `relative_error` are
+    objects keyed by parameter. Returns the dict printed by `jsph grad`:
+
+    - forward_seconds: one run of the compiled forward program (the outcome alone);
+    - compile_seconds: compiling the derivative program; ad_seconds: running it once;
+    - fd_seconds: the 2 m runs of the finite differences (with the compiled forward program)."""
+    wrts = [wrt] if isinstance(wrt, str) else list(wrt)
+    if not wrts:
+        raise ValueError("--wrt: name at least one differentiable parameter")
+    _check_names(sim, of, wrts)
+    xs = {k: sim.params[k] for k in wrts}
+    fwd_comp, fwd_compile = _compiled(dict_fn(sim, of, wrts), xs)
+    _timed(fwd_comp, xs)                 # the first call of a program also allocates its buffers
+    _, t_fwd = _timed(fwd_comp, xs)
+    ad_comp, t_compile = _compiled(derivative_fn(sim, of, wrts, mode), xs)
+    (val, ad), t_ad = _timed(ad_comp, xs)
+    val = float(val)
+    out = {k: {} for k in ("at", "ad", "fd", "fd_step", "relative_error")}
+    t_fd = 0.0
+    for k in wrts:
+        x0 = float(xs[k])
+        hstep = rel_step * (abs(x0) if x0 != 0 else 1.0)
+        dtype = xs[k].dtype
+        fp, t1 = _timed(fwd_comp, {**xs, k: jnp.asarray(x0 + hstep, dtype)})
+        fm, t2 = _timed(fwd_comp, {**xs, k: jnp.asarray(x0 - hstep, dtype)})
+        t_fd += t1 + t2
+        fd = (float(fp) - float(fm)) / (2 * hstep)
+        a = float(ad[k])
+        # Relative error against the larger of the two; when both vanish (an outcome that does
+        # not depend on the parameter) it is zero rather than 0/0.
+        scale = max(abs(a), abs(fd))
+        tiny = 1e-12 * max(abs(val), 1e-300) / max(abs(x0), 1e-300)
+        rel = abs(a - fd) / scale if scale > tiny else 0.0
+        for name, v in (("at", x0), ("ad", a), ("fd", fd), ("fd_step", hstep),
+                        ("relative_error", rel)):
+            out[name][k] = v
+    if isinstance(wrt, str):
+        out = {name: v[wrt] for name, v in out.items()}
+    return {"of": of, "wrt": wrt if isinstance(wrt, str) else wrts, **out, "value": val,
+            "mode": mode, "directions": len(wrts), "forward_seconds": t_fwd,
+            "forward_compile_seconds": fwd_compile, "compile_seconds": t_compile,
+            "ad_seconds": t_ad, "fd_seconds": t_fd,
+            "ad_over_forward": t_ad / t_fwd if t_fwd > 0 else None,
+            "precision": str(np.dtype(xs[wrts[0]].dtype))}

@@ -167,3 +167,46 @@ def test_missing_output_folder_is_found_before_the_run(tmp_path, capsys):
     assert code == 2 and "does not exist" in err
     code, _, err = _run(["run", "cylinder", *TINY, "--out", str(tmp_path / "no" / "r.h5")], capsys)
     assert code == 2 and "does not exist" in err
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_grad_several_parameters_with_timings(tmp_path, capsys, mode):
+    """`jsph grad` with two --wrt on the two-mass link (k = 0.5, F_c = 0.5: the link breaks
+    at t ~ 1.3 and the masses part, before any second contact): `ad`, `fd`, `fd_step` and
+    `relative_error` keyed by parameter, AD within 1e-6 of the central differences for both
+    (the outcome depends on both: dV/dG_c < 0, dV/dsigma_c > 0), and the timings of each part."""
+    path = tmp_path / "g.json"
+    code, out, _ = _run(["grad", "two-mass", "--wrt", "adhesion.G_c", "--wrt", "adhesion.sigma_c",
+                         "--of", "rebound_velocity", "--mode", mode, "--set", "run.t_end=2.0",
+                         "--set", "spring.k=0.5", "--set", "adhesion.sigma_c=0.5",
+                         "--summary", str(path)], capsys)
+    assert code == 0
+    g = json.loads(path.read_text())
+    assert g == json.loads(out)
+    keys = ["adhesion.G_c", "adhesion.sigma_c"]
+    assert g["mode"] == mode and g["wrt"] == keys
+    for field in ("ad", "fd", "fd_step", "relative_error"):
+        assert sorted(g[field]) == keys, field
+    assert g["ad"]["adhesion.G_c"] < 0 < g["ad"]["adhesion.sigma_c"]
+    for k in keys:
+        assert g["relative_error"][k] < 1e-6, g
+    for field in ("forward_seconds", "ad_seconds", "fd_seconds", "compile_seconds"):
+        assert g[field] > 0, field
+
+
+def test_grad_one_parameter_keeps_numbers_and_bad_key_is_named(tmp_path, capsys):
+    """One --wrt: the fields stay numbers, dV/dG_c of the k = 0 link equals the closed form
+    -(2/3) c / sqrt(1 - 2 G_c c), c = 1/M + 1/m (tests/test_two_mass.py); an unknown --wrt is
+    refused with exit code 2 and the allowed names."""
+    code, out, _ = _run(["grad", "two-mass", "--wrt", "adhesion.G_c", "--of", "rebound_velocity",
+                         "--set", "run.t_end=0.6", "--set", "adhesion.sigma_c=0.5"], capsys)
+    assert code == 0
+    g = json.loads(out)
+    c = 1.0 / 1.0 + 1.0 / 2.0
+    assert g["wrt"] == "adhesion.G_c" and isinstance(g["ad"], float)
+    assert g["ad"] == pytest.approx(-(2 / 3) * c / np.sqrt(1 - 2 * 0.2 * c), rel=1e-8)
+    assert g["relative_error"] < 1e-6 and g["forward_seconds"] > 0
+    code, _, err = _run(["grad", "two-mass", "--wrt", "adhesion.nope", "--of", "rebound_velocity",
+                         "--summary", str(tmp_path / "bad.json")], capsys)
+    assert code == 2 and "adhesion.nope" in err and "allowed" in err
+    assert not (tmp_path / "bad.json").exists()

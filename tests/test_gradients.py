@@ -43,6 +43,21 @@ def test_reverse_ad_matches_finite_differences(small_reverse, wrt):
     assert out["relative_error"] < 1e-3, out
 
 
+def test_forward_several_directions_in_one_pass(small):
+    """Two parameters pushed through one forward run (a leading direction axis on the tangents):
+    each derivative matches its central finite difference, and the batched pass gives the
+    single-direction jvp's derivative to round-off. The timings of each part are reported."""
+    keys = ["adhesion.G_c", "adhesion.sigma_c"]
+    out = gradients.check(small, "soft_stuck_fraction", keys, mode="forward", rel_step=1e-5)
+    assert out["directions"] == 2 and sorted(out["ad"]) == keys
+    for k in keys:
+        assert out["ad"][k] != 0.0 and out["relative_error"][k] < 1e-3, out
+    _, one = gradients.value_and_derivative(small, "soft_stuck_fraction", "adhesion.sigma_c")
+    assert out["ad"]["adhesion.sigma_c"] == pytest.approx(one, rel=1e-10)
+    for field in ("forward_seconds", "ad_seconds", "fd_seconds", "compile_seconds"):
+        assert out[field] > 0, field
+
+
 def test_reverse_mode_without_fixed_iterations_is_refused_with_the_fix(small):
     """The contact solve's early exit (while_loop) has no reverse-mode derivative: the library
     names the key that fixes it instead of failing deep inside JAX."""
