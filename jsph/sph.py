@@ -217,7 +217,7 @@ def deformation_gradient(model: Model, x):
     """F (n, d, d) from current positions x (n, d)."""
     pr = model.pairs
     grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x), n_pure=3,
-                         native_attrs={"h": model.h})
+                         native_attrs={"h": model.h}, linear_in=(0,))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
 
@@ -231,7 +231,7 @@ def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
-                          n_pure=5, native_attrs={"h": model.h})
+                          n_pure=5, native_attrs={"h": model.h}, linear_in=(0,))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
 
@@ -262,7 +262,7 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
     vol = model.volume.astype(x.dtype)
     sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
                          lambda x, *_: (_like(x), _tensor(x)), n_pure=5,
-                         native_attrs={"h": model.h})
+                         native_attrs={"h": model.h}, linear_in=(0, 1))
     s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
 
@@ -332,8 +332,21 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
 
     def pure(x, v, m, j, g, dwdr, *, h):
         return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
+
+    def jvp(primals, tangents):
+        """F's tangent from the native F loop on dx (F is linear in x), the viscosity's from
+        the pure-JAX jvp (it is not linear); the pure rule where the weights have tangents."""
+        x, v, m, j, g, dwdr, X, V, L = primals
+        if not all(native.is_zero(t) for t in tangents[3:]):
+            return None
+        dx, dv, dm = (native.instantiate(t, p) for t, p in zip(tangents[:3], primals[:3]))
+        grad = native.linear("grad", _grad_sum, lambda x, *_: _tensor(x), (0,), 3, h=model.h)
+        _, (dA, dB) = jax.jvp(lambda x, v, m: _viscosity_sums(x, v, m, j, dwdr, h=model.h),
+                              (x, v, m), (dx, dv, dm))
+        return grad(dx, j, g, X, V, L), dA, dB
     sums = native.kernel(model, "grad_viscosity", pure,
-                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h)
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h,
+                         jvp=jvp)
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))

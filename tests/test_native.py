@@ -334,3 +334,118 @@ def test_outcome_derivative_native_equals_jax(mode):
     assert abs(float(da)) > 0
     assert abs(float(vb) - float(va)) <= 1e-10 * max(abs(float(va)), 1e-12)
     assert abs(float(db) - float(da)) <= 1e-8 * abs(float(da))
+
+
+def _irregular_models(dim):
+    """float64 models on a perturbed lattice (reference positions moved by up to 15 % of the
+    spacing, volumes +-30 %): every particle has its own L and pair weights."""
+    import dataclasses
+    rng = np.random.default_rng(11 + dim)
+    ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], 1e-3, "hcp")
+    ps = dataclasses.replace(ps, x=ps.x + 1.5e-4 * rng.uniform(-1, 1, ps.x.shape),
+                             volume=ps.volume * rng.uniform(0.7, 1.3, ps.n))
+    a = build_model(ps, 1.2e-3, ("sph", "hourglass", "viscosity"), options={"kernels": "jax"},
+                    dtype=jnp.float64)
+    return a, with_option(a, "kernels", "native")
+
+
+def _op_inputs(model, seed):
+    r = np.random.default_rng(seed)
+    n, d = model.n, model.dim
+    x = model.X + 2e-5 * r.standard_normal((n, d))
+    F = np.eye(d) + 0.01 * r.standard_normal((n, d, d))
+    return [jnp.asarray(q) for q in (x, 30.0 * r.standard_normal((n, d)),
+                                     1e-6 * (1 + r.random(n)), 1e8 * r.standard_normal((n, d, d)),
+                                     F)]
+
+
+# Each op of jsph.sph as a function of (x, v, m, P, F); the linear ones (F, force, the energy-form
+# hourglass sums, and F inside the fused op) get native tangents, the others the pure-JAX ones.
+OPS = {
+    "F": lambda M, x, v, m, P, F: sph.deformation_gradient(M, x),
+    "force": lambda M, x, v, m, P, F: sph.internal_force(M, P),
+    "hourglass": lambda M, x, v, m, P, F: sph.hourglass_force(M, x, F, 7e10, 1.0),
+    "hourglass_energy": lambda M, x, v, m, P, F: sph.hourglass_energy_split(M, x, F, 7e10, 1.0),
+    "viscosity": lambda M, x, v, m, P, F: sph.viscosity_force(M, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+    "fused": lambda M, x, v, m, P, F: sph.deformation_gradient_and_viscosity(
+        M, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+}
+
+
+def _max_rel(u, z):
+    return max(float(jnp.max(jnp.abs(b - a)) / jnp.max(jnp.abs(a)))
+               for a, b in zip(jax.tree.leaves(u), jax.tree.leaves(z)))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("name", list(OPS))
+def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
+    """Per op, float64, on an irregular reference: the JVP through the native op (the native
+    loop on the tangents where the op is linear) equals the pure-JAX JVP to 1e-10, for one
+    direction and for three directions at once (vmap over a leading direction axis), and the
+    reverse-mode gradient (the pure transpose) equals the pure-JAX one."""
+    a, b = _irregular_models(dim)
+    p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
+    t0[0] = t0[0] - a.X                       # tangents of the size of the fields' variations
+    t0[4] = t0[4] - jnp.eye(dim)
+    fa, fb = (lambda *p: OPS[name](a, *p)), (lambda *p: OPS[name](b, *p))
+    ja = jax.jit(lambda p, t: jax.jvp(fa, p, t)[1])(p0, t0)
+    jb = jax.jit(lambda p, t: jax.jvp(fb, p, t)[1])(p0, t0)
+    assert all(float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(ja))
+    assert _max_rel(ja, jb) < 1e-10, name
+    T = [jnp.stack([t, -0.5 * t, t * t]) for t in t0]       # three different directions
+    va = jax.jit(jax.vmap(lambda t: jax.jvp(fa, p0, t)[1]))(T)
+    vb = jax.jit(jax.vmap(lambda t: jax.jvp(fb, p0, t)[1]))(T)
+    for r in range(3):
+        assert _max_rel(jax.tree.map(lambda u: u[r], va), jax.tree.map(lambda u: u[r], vb)) < 1e-10
+    w = [jnp.asarray(np.random.default_rng(3).standard_normal(u.shape)) for u in jax.tree.leaves(ja)]
+    loss = lambda f: (lambda *p: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(f(*p)))))
+    used = [i for i, g in enumerate(jax.grad(loss(fa), argnums=(0, 1, 2, 3, 4))(*p0))
+            if float(jnp.max(jnp.abs(g))) > 0]
+    ga = jax.jit(jax.grad(loss(fa), argnums=tuple(used)))(*p0)
+    gb = jax.jit(jax.grad(loss(fb), argnums=tuple(used)))(*p0)
+    assert _max_rel(ga, gb) < 1e-10, name
+
+
+def test_linear_ops_take_the_native_tangent():
+    """The tangent programs of the linear ops call the native loop (the linear primitive of
+    jsph.native), once per direction, and no pure-JAX pair gather; the nonlinear hourglass
+    keeps the pure-JAX tangent (gathers)."""
+    a, b = _irregular_models(3)
+    p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
+    T = [jnp.stack([t, 2 * t, 3 * t]) for t in t0]
+    for name, n_lin, gathers in (("F", 3, False), ("force", 3, False),
+                                 ("hourglass_energy", 3, False), ("hourglass", 0, True)):
+        fb = lambda *p: OPS[name](b, *p)
+        text = str(jax.make_jaxpr(jax.vmap(lambda t: jax.jvp(fb, p0, t)[1]))(T))
+        assert text.count("jsph_native_linear") == n_lin, name
+        assert ("gather" in text) == gathers, name
+
+
+def test_impact_tangents_native_equal_jax():
+    """A whole short impact (the 2-D disc at 300 m/s: Johnson-Cook, contact, adhesion, 30 steps,
+    float64): the tangents of the final positions and velocities with respect to the impact
+    velocity and the Johnson-Cook A, pushed in one batched pass, are the same with the native
+    kernels (native tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX
+    loops, to 1e-10."""
+    from jsph.step import make_step, rollout
+    keys = ("impact.velocity", "material.A")
+    out = {}
+    for k in ("jax", "native"):
+        sim = jsph.build(jsph.load_scene("disc2d", [
+            "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
+            "adhesion.relaxation=0.5", f"numerics.kernels={k}"]))
+        step = make_step(sim.model)
+
+        def final(xs):
+            p = {**sim.params, **xs}
+            s = rollout(step, p, sim.init(p), 30)[0]
+            return s.x, s.v
+        xs = {key: sim.params[key] for key in keys}
+        basis = {key: jnp.stack([jnp.ones_like(xs[key]) * (i == r) for r in range(2)])
+                 for i, key in enumerate(keys)}
+        out[k] = jax.jit(jax.vmap(lambda t: jax.jvp(final, (xs,), (t,))[1]))(basis)
+    for r in range(2):
+        for u, z in zip(out["jax"], out["native"]):
+            assert float(jnp.max(jnp.abs(u[r]))) > 0, keys[r]
+            assert float(jnp.max(jnp.abs(z[r] - u[r])) / jnp.max(jnp.abs(u[r]))) < 1e-10, keys[r]
