@@ -1,16 +1,22 @@
-"""Cost of gradients: a forward run, a forward-mode derivative (jvp) and a reverse-mode gradient
-(sqrt-checkpointed) of the rebound velocity with respect to adhesion.G_c, and the compiled
-temporary memory of reverse mode against the step count, with and without checkpointing.
+"""Cost of gradients against a forward run: forward mode with one direction (jvp) and with three
+directions in one batched pass (vmap of jvp), and a reverse-mode gradient (sqrt-checkpointed),
+of the rebound velocity; each with the native tangents of the linear pair sums (the library's
+rule, jsph.native) and, interleaved on the same machine, with every tangent taken from the
+pure-JAX functions (the rule before native tangents), so that the two are compared under the
+same load. Also the compiled temporary memory of reverse mode against the step count, with and
+without checkpointing.
 
-    python benchmarks/gradients.py [--scene sphere] [--quick]
+    python benchmarks/gradients.py [--scene sphere] [--quick] [--steps 200]
 
-Writes benchmarks/results/gradients.json.
+Writes benchmarks/results/gradients.json (or --out NAME.json).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import subprocess
 import sys
 import time
 
@@ -23,6 +29,7 @@ def timed(fn, *args, repeats=3):
     t = time.perf_counter()
     comp = lowered.compile()
     compile_s = time.perf_counter() - t
+    jax.block_until_ready(comp(*args))          # first call: buffers allocated
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -31,7 +38,21 @@ def timed(fn, *args, repeats=3):
     mem = comp.memory_analysis()
     temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
     return {"compile_seconds": compile_s, "seconds": sorted(times)[len(times) // 2],
-            "temp_bytes": temp}
+            "all_seconds": times, "temp_bytes": temp}
+
+
+@contextlib.contextmanager
+def pure_tangents(on: bool):
+    """With on: every native op takes its tangent from the pure-JAX function (no native tangents),
+    by dropping wrap's linear_in / jvp arguments while the programs are traced."""
+    from jsph import native
+    orig = native.wrap
+    if on:
+        native.wrap = lambda *a, linear_in=None, jvp=None, **k: orig(*a, **k)
+    try:
+        yield
+    finally:
+        native.wrap = orig
 
 
 def main():
@@ -41,9 +62,11 @@ def main():
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=30,
                     help="contact sweeps per step in the reverse-mode program")
+    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each derivative program")
+    ap.add_argument("--no-memory", action="store_true", help="skip the memory-vs-steps table")
+    ap.add_argument("--out", default="gradients.json")
     args = ap.parse_args()
     import jax
-    import jax.numpy as jnp
     import jsph
     from jsph import gradients
     sets = ["material.plastic=false"] + (["discretization.spacing=5e-6"] if args.quick else [])
@@ -56,38 +79,63 @@ def main():
     fixed = sets + ["contact.fixed_iterations=true", f"contact.iterations={args.iterations}"]
     sim_fixed = jsph.build(jsph.load_scene(args.scene, fixed))
     sim_fixed.n_steps = args.steps
-    wrt, of = "adhesion.G_c", "rebound_velocity"
-    x0 = sim.params[wrt]
-    f_plain = gradients.scalar_fn(sim, of, wrt)
-    f_fixed = gradients.scalar_fn(sim_fixed, of, wrt)
-    f_ckpt = gradients.scalar_fn(sim_fixed, of, wrt, checkpoint=True)
+    of = "rebound_velocity"
+    # sigma_c is inf (Griffith) in this scene, where it has no derivative: the three directions
+    # are G_c, the impact velocity and Young's modulus.
+    three = ["adhesion.G_c", "impact.velocity", "material.E"]
+    one = three[:1]
+    xs1 = {k: sim.params[k] for k in one}
+    xs3 = {k: sim.params[k] for k in three}
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        model = next(ln.split(":", 1)[1].strip() for ln in lscpu.splitlines()
+                     if ln.startswith("Model name"))
+    except (OSError, StopIteration):
+        model = "unknown"
     out = {"scene": args.scene, "overrides": sets, "reverse_overrides": fixed,
-           "particles": sim.model.n, "steps": args.steps, "wrt": wrt, "of": of,
-           "load_average_start": os.getloadavg()}
-    out["forward_run"] = timed(f_plain, x0)
-    out["jvp"] = timed(lambda x: jax.jvp(f_plain, (x,), (jnp.ones_like(x),)), x0)
-    out["forward_run_fixed_iterations"] = timed(f_fixed, x0)
-    out["reverse_sqrt_checkpoint"] = timed(jax.grad(f_ckpt), x0)
-    out["jvp_over_forward"] = out["jvp"]["seconds"] / out["forward_run"]["seconds"]
-    out["reverse_over_forward"] = (out["reverse_sqrt_checkpoint"]["seconds"]
-                                   / out["forward_run_fixed_iterations"]["seconds"])
-    print(json.dumps({k: out[k] for k in ("forward_run", "jvp", "forward_run_fixed_iterations",
-                                          "reverse_sqrt_checkpoint")}), flush=True)
-    mem = []
-    for n in ((16, 64, 256) if args.quick else (16, 64, 256, 1024)):
-        row = {"steps": n}
-        for name, ck in (("plain", False), ("sqrt_checkpoint", True)):
-            sim_fixed.n_steps = n
-            f = gradients.scalar_fn(sim_fixed, of, wrt, checkpoint=ck)
-            comp = jax.jit(jax.grad(f)).lower(x0).compile()
-            m = comp.memory_analysis()
-            row[name + "_temp_bytes"] = getattr(m, "temp_size_in_bytes", None) if m is not None else None
-        mem.append(row)
-        print(json.dumps(row), flush=True)
-    out["reverse_memory_vs_steps"] = mem
+           "particles": sim.model.n, "steps": args.steps, "of": of, "one_direction": one,
+           "three_directions": three, "kernels": sim.model.option("kernels"),
+           "lscpu_model": model, "load_average_start": os.getloadavg()}
+    log = lambda k, v: print(json.dumps({k: {"seconds": v["seconds"],
+                                             "compile_seconds": v["compile_seconds"]}}), flush=True)
+    f_plain = gradients.dict_fn(sim, of, one)
+    f_fixed = gradients.dict_fn(sim_fixed, of, one)
+    out["forward_run"] = timed(f_plain, xs1, repeats=3)
+    log("forward_run", out["forward_run"])
+    out["forward_run_fixed_iterations"] = timed(f_fixed, xs1, repeats=3)
+    log("forward_run_fixed_iterations", out["forward_run_fixed_iterations"])
+    progs = {"jvp_1": (sim, one, xs1, "forward"), "jvp_3": (sim, three, xs3, "forward"),
+             "reverse_sqrt_checkpoint": (sim_fixed, one, xs1, "reverse")}
+    for name, (s, keys, xs, mode) in progs.items():
+        for rule in ("native_tangents", "pure_tangents"):      # interleaved: same load
+            with pure_tangents(rule == "pure_tangents"):
+                fn = gradients.derivative_fn(s, of, keys, mode)
+                out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
+            log(f"{name}/{rule}", out[name][rule])
+    fwd, fwd_fixed = out["forward_run"]["seconds"], out["forward_run_fixed_iterations"]["seconds"]
+    out["ratios"] = {rule: {"jvp_1_over_forward": out["jvp_1"][rule]["seconds"] / fwd,
+                            "jvp_3_over_forward": out["jvp_3"][rule]["seconds"] / fwd,
+                            "reverse_over_forward":
+                                out["reverse_sqrt_checkpoint"][rule]["seconds"] / fwd_fixed}
+                     for rule in ("native_tangents", "pure_tangents")}
+    out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
+    print(json.dumps(out["ratios"]), flush=True)
+    if not args.no_memory:
+        mem = []
+        for n in ((16, 64) if args.quick else (16, 64, 256)):
+            row = {"steps": n}
+            for name, ck in (("plain", False), ("sqrt_checkpoint", True)):
+                sim_fixed.n_steps = n
+                f = gradients.scalar_fn(sim_fixed, of, one[0], checkpoint=ck)
+                comp = jax.jit(jax.grad(f)).lower(xs1[one[0]]).compile()
+                m = comp.memory_analysis()
+                row[name + "_temp_bytes"] = getattr(m, "temp_size_in_bytes", None) if m is not None else None
+            mem.append(row)
+            print(json.dumps(row), flush=True)
+        out["reverse_memory_vs_steps"] = mem
     out["load_average_end"] = os.getloadavg()
     from _common import write
-    print(write("gradients.json", out))
+    print(write(args.out, out))
 
 
 if __name__ == "__main__":

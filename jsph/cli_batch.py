@@ -101,11 +101,7 @@ def cmd_sweep(args):
 def cmd_grad(args):
     from .build import build
     from .gradients import check
-    sets = list(args.sets)
-    if args.mode == "reverse":
-        # The contact solve's early exit (a while_loop) has no reverse-mode derivative.
-        sets.append("contact.fixed_iterations=true")
-    flat = scene_mod.load(args.scene, sets)
+    flat = scene_mod.load(args.scene, list(args.sets))
     wrt = args.wrt[0] if len(args.wrt) == 1 else args.wrt
     out = check(build(flat), args.of, wrt, mode=args.mode, rel_step=args.fd_step)
     print(_write(args.summary, out))

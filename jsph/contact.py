@@ -406,6 +406,64 @@ def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, f
     return vs, P, res, it
 
 
+def _jacobi_tangent(primals, tangents, out, *, iters):
+    """Tangent of the converged solve of `_jacobi` (its implicit derivative), from its optimality
+    conditions instead of its sweeps. At the fixed point each constraint k is in one of three
+    states: P_k > 0 (pushing: u_k = ulo_k), P_k < 0 below the cap (pulling: u_k = uhi_k), capped
+    (P_k = -cap_k) or free (P_k = 0), with u_k = n_k.(v_a - v_b) of the solved velocities
+    vs + ims J^T P. Holding that active set, dP is zero on free constraints, -dcap on capped
+    ones, and on the equality set E solves the linear system (J M^-1 J^T)_EE dP_E = dtarget_E -
+    (the change of u_E with P held), solved by the same mass-split Jacobi sweeps as the primal
+    (`iters` of them, a static trip count: transposable, so reverse mode works through it with
+    the primal's early exit). The split weights w, wt and vref only steer the iteration: they
+    do not move the fixed point and have no tangent here. Returns the tangents of (vs, P, res,
+    sweeps)."""
+    vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref = primals
+    dvs, _, _, dnrm, dulo, duhi, dcap, _, _, _, dims, _ = (
+        native.instantiate(t, p) for t, p in zip(tangents, primals))
+    vs_out, P = out[0], out[1]
+    okb = ok > 0
+    nk = lambda nrm: _cols(nrm)
+
+    def rel_u(v, nrm):
+        vp = _pad(v)
+        return sum(nc * (vp[:, c][a] - vp[:, c][b]) for c, nc in enumerate(nk(nrm)))
+
+    u_base = rel_u(vs_out, nrm) - P * w
+    capped = okb & (P < 0) & (jnp.maximum(u_base - uhi, 0.0) / w >= cap)
+    push = okb & (P > 0)
+    eq = push | (okb & (P < 0) & ~capped)
+    dtarget = jnp.where(push, dulo, duhi)
+    dP0 = jnp.where(capped, -dcap, 0.0)
+    # the change of u_k with the impulses' tangent fixed at dP0 (vs, normals, masses moving)
+    post = lambda vs, nrm, ims, P: rel_u(_apply(vs, ims, P, nrm, a, b), nrm)
+    _, r0 = jax.jvp(post, (vs, nrm, ims, P), (dvs, dnrm, dims, dP0))
+    rhs = jnp.where(eq, dtarget - r0, 0.0)
+    zero_v = jnp.zeros_like(vs)
+
+    def sweep(_, dPe):
+        du = rel_u(_apply(zero_v, ims, dPe, nrm, a, b), nrm)       # (J M^-1 J^T) dP_E
+        return jnp.where(eq, dPe + (rhs - du) / w, 0.0)
+    dPe = jax.lax.fori_loop(0, iters, sweep, jnp.zeros_like(P))
+    dP = dP0 + dPe
+    _, dvs_out = jax.jvp(lambda vs, nrm, ims, P: _apply(vs, ims, P, nrm, a, b),
+                         (vs, nrm, ims, P), (dvs, dnrm, dims, dP))
+    return dvs_out, dP, jnp.zeros_like(out[2]), np.zeros(out[3].shape, jax.dtypes.float0)
+
+
+def _jacobi_implicit(*arrays, tol, iters, fixed):
+    """`_jacobi` with the implicit derivative of `_jacobi_tangent` (the pure-JAX path)."""
+    @jax.custom_jvp
+    def solve(*arrays):
+        return _jacobi(*arrays, tol=tol, iters=iters, fixed=fixed)
+
+    @solve.defjvp
+    def _(primals, tangents):
+        out = solve(*primals)
+        return out, _jacobi_tangent(primals, tangents, out, iters=iters)
+    return solve(*arrays)
+
+
 def contact_stage(model: Model, params, state: State, v_half, m):
     """Correct v_half (n, d) [m/s] by the contact and link impulses of this step; update the
     candidate list, the link table, the diagnostics and state.work["contact"]."""
@@ -503,10 +561,11 @@ def contact_stage(model: Model, params, state: State, v_half, m):
                                 jax.ShapeDtypeStruct((ka,), vs.dtype),
                                 jax.ShapeDtypeStruct((), vs.dtype),
                                 jax.ShapeDtypeStruct((), jnp.int32))
-    pure = functools.partial(_jacobi, fixed=model.option("contact.fixed_iterations"))
+    pure = functools.partial(_jacobi_implicit, fixed=model.option("contact.fixed_iterations"))
+    iters = int(model.option("contact.iterations"))
     solve = native.kernel(model, "jacobi", pure, shapes,
-                          tol=float(model.option("contact.tolerance")),
-                          iters=int(model.option("contact.iterations")))
+                          tol=float(model.option("contact.tolerance")), iters=iters,
+                          jvp=lambda p, t, out: _jacobi_tangent(p, t, out, iters=iters))
     i32 = lambda t: t.astype(jnp.int32)
     args = (vs, i32(a), i32(b), nrm_k, ulo_k, uhi_k, cap_k, ws_safe, wt_k, i32(ok), ims, vref)
     vs, Pk, res, it = solve(*args)

@@ -148,7 +148,9 @@ def derivative_fn(sim, of: str, wrts, mode: str = "forward"):
     jitted). Forward mode pushes all the directions through one run: the primal is computed
     once and the tangents carry a leading direction axis (`jax.vmap` of `jax.jvp`, the primal
     being unbatched), so m parameters cost one pass with m tangents, not m runs. Reverse mode
-    is one sqrt-checkpointed `jax.value_and_grad` for all of them."""
+    is one sqrt-checkpointed `jax.value_and_grad` for all of them; the contact solve's early exit
+    does not stand in its way, since the solve is differentiated through its optimality
+    conditions (`contact._jacobi_tangent`), not through its sweeps."""
     wrts = list(wrts)
     if mode == "forward":
         f = dict_fn(sim, of, wrts)
@@ -164,10 +166,6 @@ def derivative_fn(sim, of: str, wrts, mode: str = "forward"):
             return val, {k: der[i] for i, k in enumerate(wrts)}
         return fwd
     if mode == "reverse":
-        if sim.model.has("contact") and not sim.model.option("contact.fixed_iterations"):
-            raise ValueError("reverse mode needs contact.fixed_iterations = true (the contact "
-                             "solve's early exit is a while_loop, which has no reverse-mode "
-                             "derivative); rebuild with --set contact.fixed_iterations=true")
         f = dict_fn(sim, of, wrts, checkpoint=True)
         return jax.value_and_grad(f)
     raise ValueError(f"mode {mode!r}: allowed 'forward' or 'reverse'")

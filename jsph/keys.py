@@ -115,7 +115,7 @@ KEYS: dict[str, Key] = {
     "contact.rebuild_every": Key(int, "steps", "rebuild the candidate list at least this often", lo=1),
     "contact.iterations": Key(int, "", "projected Gauss–Seidel/Jacobi iterations per step", lo=1),
     "contact.tolerance": Key(float, "", "relative residual tolerance of the contact solve", **POS),
-    "contact.fixed_iterations": Key(bool, "", "always run contact.iterations sweeps (needed for reverse-mode AD; false: stop at the tolerance)"),
+    "contact.fixed_iterations": Key(bool, "", "always run contact.iterations sweeps (false: stop at the tolerance; either way the solve is differentiated through its optimality conditions, in forward and reverse mode)"),
     "contact.active_capacity": Key(int, "", "engaged contact constraints per step (0: automatic)", lo=0),
     "adhesion.enabled": Key(bool, "", "cohesive-zone adhesion of contacting pinballs, §2.5"),
     "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),

@@ -15,10 +15,15 @@ natively it is one pass per particle with a converged exit. Per-call figures (2-
 17,007 particles, float32, pure-JAX -> native) are in results/step_terms.json
 (`benchmarks/throughput.py --terms`).
 
-Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
-rule is the JAX derivative of the pure-JAX function of `jsph.sph` (so forward and reverse mode
-give exactly the pure-JAX derivatives, at the pure-JAX speed), and `vmap` runs the batch members
-one after the other through the native loop (`vmap_method="sequential"`).
+Differentiation and batching keep working: each native op is a `jax.custom_jvp`. The ops that
+are linear in their differentiated inputs for the model's fixed reference data (F in x, the
+internal force in P, the energy-form hourglass sums in (x, F)) take as tangent the native loop
+applied to the tangents (`linear`), with the pure-JAX transpose for reverse mode; the others
+(viscosity and the fused F + viscosity op, Ganzenmüller's hourglass force, the Johnson–Cook
+update) take the JAX derivative of the pure-JAX function, at the pure-JAX speed, and the
+contact solve its implicit derivative (`contact._jacobi_tangent`). Both give the pure-JAX derivatives to round-off
+(tests/test_native.py). `vmap` runs the batch members one after the other through the native
+loop (`vmap_method="sequential"`), tangent directions included.
 
 Choosing (`numerics.kernels`):
 - ``"auto"`` (default): native if the default JAX backend is the CPU and the library builds,
@@ -220,7 +225,7 @@ def instantiate(t, p):
 # the internal force in P, the energy-form hourglass sums in (x, F) together, for the fixed
 # reference data of the model (neighbours, weights, X, V, L). For those ops the JVP is the native
 # op applied to the tangent, and the transpose (reverse mode) is the pure-JAX transpose of the
-# pure function (`jax.linear_transpose`), the adjoint pair sum. A primitive carries that pair of
+# pure function (its vjp), the adjoint pair sum. A primitive carries that pair of
 # rules (jvp: linear; transpose: pure; vmap: one native call per batch member, e.g. per tangent
 # direction, each at the native speed), because an FFI call by itself has neither.
 # ---------------------------------------------------------------------------------------------
@@ -342,9 +347,9 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     the op is linear, jointly, for fixed values of the others. Where the others' tangents are
     zero (the model's reference data, constant in a run) the tangent is the native op on the
     tangents of those arguments (`linear`); otherwise it is `jax.jvp(pure)`. `jvp(primals,
-    tangents)`, where given, is tried first: it gets the tangents with symbolic zeros
-    (`jax.custom_derivatives.SymbolicZero`) and returns the output tangents, or None for the
-    pure rule."""
+    tangents, out)`, where given, is tried first: it gets the tangents with symbolic zeros
+    (`jax.custom_derivatives.SymbolicZero`) and the native outputs, and returns the output
+    tangents, or None for the pure rule."""
     reason = _load()            # registers the targets (a model may say 'native' without resolve)
     if reason:
         raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
@@ -360,9 +365,10 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     def _jvp(primals, tangents):
         k = len(primals) if n_pure is None else n_pure
         if jvp is not None:
-            got = jvp(primals, tangents)
+            out = call(*primals)
+            got = jvp(primals, tangents, out)
             if got is not None:
-                return call(*primals), got
+                return out, got
         if lin_fn is not None and all(is_zero(t) for i, t in enumerate(tangents[:k])
                                       if i not in linear_in):
             if all(is_zero(tangents[i]) for i in linear_in):

@@ -333,20 +333,8 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
     def pure(x, v, m, j, g, dwdr, *, h):
         return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
 
-    def jvp(primals, tangents):
-        """F's tangent from the native F loop on dx (F is linear in x), the viscosity's from
-        the pure-JAX jvp (it is not linear); the pure rule where the weights have tangents."""
-        x, v, m, j, g, dwdr, X, V, L = primals
-        if not all(native.is_zero(t) for t in tangents[3:]):
-            return None
-        dx, dv, dm = (native.instantiate(t, p) for t, p in zip(tangents[:3], primals[:3]))
-        grad = native.linear("grad", _grad_sum, lambda x, *_: _tensor(x), (0,), 3, h=model.h)
-        _, (dA, dB) = jax.jvp(lambda x, v, m: _viscosity_sums(x, v, m, j, dwdr, h=model.h),
-                              (x, v, m), (dx, dv, dm))
-        return grad(dx, j, g, X, V, L), dA, dB
     sums = native.kernel(model, "grad_viscosity", pure,
-                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h,
-                         jvp=jvp)
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h)
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))

@@ -146,3 +146,71 @@ def test_broken_pair_does_not_relink():
     assert float(s.v[0, 2]) == pytest.approx(v_common, rel=1e-12)
     assert float(s.v[1, 2]) == pytest.approx(v_common, rel=1e-12)
     assert float(s.terms["contact"]["link_W"].sum()) == pytest.approx(W0, rel=1e-12)
+
+
+def _solve_problem(s, rng_seed=0):
+    """A small projected-Jacobi problem, moved along a direction by s: six particles, eight
+    constraints sharing them, with pushing, pulling, capped (Dugdale), free and empty slots;
+    velocities, normals, bounds, caps and inverse masses all move with s."""
+    rng = np.random.default_rng(rng_seed)
+    ns, d = 6, 3
+    pairs = [(0, 1), (1, 2), (2, 3), (0, 3), (3, 4), (4, 5), (1, 5), (2, 4)]
+    a = np.array([p[0] for p in pairs] + [ns, ns], np.int32)
+    b = np.array([p[1] for p in pairs] + [ns, ns], np.int32)
+    ok = np.array([1] * len(pairs) + [0, 0], np.int32)
+    ka = len(a)
+    nrm = rng.standard_normal((ka, d))
+    ims = 1.0 / (1 + rng.random(ns))
+    vs = rng.standard_normal((ns, d))
+    linked = np.array([0, 1, 0, 1, 1, 0, 1, 0, 0, 0], bool)
+    ulo = 0.5 * rng.standard_normal(ka)
+    cap = np.where(linked, [0, 0.3, 0, 5, 0.05, 0, 2, 0, 0, 0], 0.0)
+    cnt = np.zeros(ns + 1)
+    np.add.at(cnt, a[ok > 0], 1)
+    np.add.at(cnt, b[ok > 0], 1)
+    imsp = np.append(ims, 0)
+    w = np.where(ok > 0, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)
+    wt = np.where(ok > 0, imsp[a] + imsp[b], 0.0)
+    dv, dulo = rng.standard_normal((ns, d)), 0.3 * rng.standard_normal(ka)
+    dcap, dn, dims = np.where(linked, rng.random(ka), 0.0), 0.1 * rng.standard_normal((ka, d)), \
+        0.1 * rng.standard_normal(ns)
+    okc = ok[:, None] > 0
+    nr = jnp.where(okc, nrm + s * dn, 0.0)
+    nr = nr / jnp.sqrt(jnp.where(okc, jnp.sum(nr * nr, axis=1, keepdims=True), 1.0))
+    lo = ulo + s * dulo
+    hi = jnp.where(linked, jnp.maximum(lo, 0.0), jnp.inf)
+    return (vs + s * dv, a, b, nr, lo, hi, jnp.where(linked, cap + s * dcap, 0.0), w, wt, ok,
+            ims + s * dims, np.max(np.abs(vs)))
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed):
+    """The contact solve's implicit derivative (contact._jacobi_tangent: the linear system of the
+    active set, solved by the same Jacobi sweeps) against (1) central finite differences of the
+    converged solve and (2) forward- and reverse-mode AD through its 400 unrolled sweeps, on a
+    problem with every kind of constraint; with the early exit (a while_loop) and with the
+    fixed trip count. float64."""
+    from jsph import contact
+    P = contact._jacobi(*_solve_problem(0.0), tol=1e-15, iters=400, fixed=True)[1]
+    P = np.asarray(P)
+    assert (P > 0).sum() >= 2 and (P < 0).sum() >= 3 and (P == 0).sum() >= 3   # all kinds
+    assert np.isclose(P, -0.3).any() and np.isclose(P, -0.05).any()            # capped links
+
+    def implicit(s):
+        return contact._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed)[:2]
+
+    def unrolled(s):
+        return contact._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
+    h = 1e-6
+    fd = [(p - m) / (2 * h) for p, m in zip(unrolled(h), unrolled(-h))]
+    ji = jax.jit(lambda s: jax.jvp(implicit, (s,), (1.0,))[1])(0.0)
+    ju = jax.jit(lambda s: jax.jvp(unrolled, (s,), (1.0,))[1])(0.0)
+    for i in range(2):
+        scale = float(jnp.max(jnp.abs(fd[i])))
+        assert scale > 0
+        assert float(jnp.max(jnp.abs(ji[i] - fd[i]))) < 1e-8 * scale
+        assert float(jnp.max(jnp.abs(ji[i] - ju[i]))) < 1e-12 * scale
+    loss = lambda f: (lambda s: jnp.sum(f(s)[0] ** 2) + jnp.sum(jnp.sin(f(s)[1])))
+    gi = jax.jit(jax.grad(loss(implicit)))(0.0)
+    gu = jax.jit(jax.grad(loss(unrolled)))(0.0)
+    assert float(gi) == pytest.approx(float(gu), rel=1e-12)

@@ -58,11 +58,19 @@ def test_forward_several_directions_in_one_pass(small):
         assert out[field] > 0, field
 
 
-def test_reverse_mode_without_fixed_iterations_is_refused_with_the_fix(small):
-    """The contact solve's early exit (while_loop) has no reverse-mode derivative: the library
-    names the key that fixes it instead of failing deep inside JAX."""
-    with pytest.raises(ValueError, match="contact.fixed_iterations = true"):
-        gradients.value_and_derivative(small, "rebound_velocity", "adhesion.G_c", mode="reverse")
+def test_reverse_mode_through_the_early_exit_solve():
+    """The contact solve's early exit (a while_loop) has no reverse-mode derivative of its own;
+    its implicit derivative (contact._jacobi_tangent) makes reverse mode work without
+    contact.fixed_iterations. Two-mass link (k = 0, F_c = 0.5): dV/dG_c equals the closed form
+    -(2/3) c / sqrt(1 - 2 G_c c), c = 1/M + 1/m, and the forward-mode value."""
+    import math
+    sim = jsph.build(jsph.load_scene("two-mass", ["run.t_end=0.6", "adhesion.sigma_c=0.5"]))
+    assert not sim.model.option("contact.fixed_iterations")
+    _, rev = gradients.value_and_derivative(sim, "rebound_velocity", "adhesion.G_c", "reverse")
+    _, fwd = gradients.value_and_derivative(sim, "rebound_velocity", "adhesion.G_c", "forward")
+    c = 1.0 / 1.0 + 1.0 / 2.0
+    assert rev == pytest.approx(-(2 / 3) * c / math.sqrt(1 - 2 * 0.2 * c), rel=1e-8)
+    assert rev == pytest.approx(fwd, rel=1e-10)
 
 
 def test_rebound_velocity_gradient(small):

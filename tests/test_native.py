@@ -360,7 +360,7 @@ def _op_inputs(model, seed):
 
 
 # Each op of jsph.sph as a function of (x, v, m, P, F); the linear ones (F, force, the energy-form
-# hourglass sums, and F inside the fused op) get native tangents, the others the pure-JAX ones.
+# hourglass sums) get native tangents, the others the pure-JAX ones.
 OPS = {
     "F": lambda M, x, v, m, P, F: sph.deformation_gradient(M, x),
     "force": lambda M, x, v, m, P, F: sph.internal_force(M, P),
@@ -423,29 +423,28 @@ def test_linear_ops_take_the_native_tangent():
 
 
 def test_impact_tangents_native_equal_jax():
-    """A whole short impact (the 2-D disc at 300 m/s: Johnson-Cook, contact, adhesion, 30 steps,
-    float64): the tangents of the final positions and velocities with respect to the impact
-    velocity and the Johnson-Cook A, pushed in one batched pass, are the same with the native
-    kernels (native tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX
-    loops, to 1e-10."""
+    """A whole short stretch of an impact (the 2-D disc at 300 m/s: Johnson-Cook, contact,
+    adhesion; 30 steps, float64, from the state of step 120, as the disc meets the substrate):
+    the tangents of the final positions and velocities with respect to log E and to a scaling of
+    the velocities, pushed in one batched pass, are the same with the native kernels (native
+    tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX loops, to 1e-10."""
+    import dataclasses
     from jsph.step import make_step, rollout
-    keys = ("impact.velocity", "material.A")
+    sims = {k: jsph.build(jsph.load_scene("disc2d", [
+        "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
+        "adhesion.relaxation=0.5", f"numerics.kernels={k}"])) for k in ("jax", "native")}
+    s0 = simulate(sims["native"], n_steps=120)[0]
     out = {}
-    for k in ("jax", "native"):
-        sim = jsph.build(jsph.load_scene("disc2d", [
-            "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
-            "adhesion.relaxation=0.5", f"numerics.kernels={k}"]))
+    for k, sim in sims.items():
         step = make_step(sim.model)
 
-        def final(xs):
-            p = {**sim.params, **xs}
-            s = rollout(step, p, sim.init(p), 30)[0]
+        def final(z):
+            p = {**sim.params, "material.E": sim.params["material.E"] * jnp.exp(z[0])}
+            s = rollout(step, p, dataclasses.replace(s0, v=s0.v * (1 + z[1])), 30)[0]
             return s.x, s.v
-        xs = {key: sim.params[key] for key in keys}
-        basis = {key: jnp.stack([jnp.ones_like(xs[key]) * (i == r) for r in range(2)])
-                 for i, key in enumerate(keys)}
-        out[k] = jax.jit(jax.vmap(lambda t: jax.jvp(final, (xs,), (t,))[1]))(basis)
+        z0 = jnp.zeros(2, jnp.float64)
+        out[k] = jax.jit(jax.vmap(lambda t: jax.jvp(final, (z0,), (t,))[1]))(jnp.eye(2))
     for r in range(2):
         for u, z in zip(out["jax"], out["native"]):
-            assert float(jnp.max(jnp.abs(u[r]))) > 0, keys[r]
-            assert float(jnp.max(jnp.abs(z[r] - u[r])) / jnp.max(jnp.abs(u[r]))) < 1e-10, keys[r]
+            assert float(jnp.max(jnp.abs(u[r]))) > 1e-12, r      # round-off alone is ~1e-31
+            assert float(jnp.max(jnp.abs(z[r] - u[r])) / jnp.max(jnp.abs(u[r]))) < 1e-10, r

@@ -1,0 +1,79 @@
+"""Per-op cost of the tangents of the native pair sums: the JVP (one direction, and three
+directions in one vmapped pass) of each op of jsph.sph with the native tangent rule (the native
+loop on the tangents where the op is linear) against the pure-JAX tangent rule, and the native
+forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median.
+
+    python benchmarks/tangents.py [--spacing 5e-4] [--rounds 7]
+
+Writes benchmarks/results/tangents.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--spacing", type=float, default=8e-4)
+    ap.add_argument("--rounds", type=int, default=7)
+    args = ap.parse_args()
+    import numpy as np
+    import jax
+    import jax.numpy as jnp
+    from jsph import geometry, sph
+    from jsph.model import build_model
+    from gradients import pure_tangents
+    ps = geometry.box((1e-2, 1e-2, 1e-2), args.spacing, "hcp")
+    model = build_model(ps, 1.2 * args.spacing, ("sph", "hourglass", "viscosity"),
+                        options={"kernels": "native"}, dtype=jnp.float32)
+    r = np.random.default_rng(0)
+    n, d = model.n, model.dim
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    p0 = [f32(model.X + 1e-5 * r.standard_normal((n, d))), f32(30 * r.standard_normal((n, d))),
+          f32(1e-6 * (1 + r.random(n))), f32(1e8 * r.standard_normal((n, d, d))),
+          f32(np.eye(d) + 0.01 * r.standard_normal((n, d, d)))]
+    t0 = [f32(r.standard_normal(a.shape)) for a in p0]
+    ops = {
+        "F": lambda x, v, m, P, F: sph.deformation_gradient(model, x),
+        "force": lambda x, v, m, P, F: sph.internal_force(model, P),
+        "hourglass_energy": lambda x, v, m, P, F: sph.hourglass_energy_split(model, x, F, 7e10, 1.0),
+        "F_and_viscosity": lambda x, v, m, P, F: sph.deformation_gradient_and_viscosity(
+            model, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+    }
+    T3 = [jnp.stack([t, -t, 2 * t]) for t in t0]
+    out = {"particles": n, "neighbour_slots": int(model.pairs["j"].shape[0]),
+           "load_average_start": os.getloadavg(), "ops": {}}
+    for name, op in ops.items():
+        progs = {"forward": (jax.jit(lambda p: op(*p)), (p0,))}
+        for rule in ("native", "pure"):
+            with pure_tangents(rule == "pure"):
+                progs[f"jvp1_{rule}"] = (jax.jit(lambda p, t: jax.jvp(op, p, t)), (p0, t0))
+                progs[f"jvp3_{rule}"] = (jax.jit(jax.vmap(lambda t: jax.jvp(op, p0, t)[1])), (T3,))
+                for k in (f"jvp1_{rule}", f"jvp3_{rule}"):
+                    fn, a = progs[k]
+                    progs[k] = (fn.lower(*a).compile(), a)
+        times = {k: [] for k in progs}
+        for _ in range(args.rounds):
+            for k, (fn, a) in progs.items():
+                jax.block_until_ready(fn(*a))
+                t = time.perf_counter()
+                jax.block_until_ready(fn(*a))
+                times[k].append(time.perf_counter() - t)
+        med = {k: float(np.median(v)) for k, v in times.items()}
+        out["ops"][name] = {"median_seconds": med,
+                            "jvp1_native_over_pure": med["jvp1_native"] / med["jvp1_pure"],
+                            "jvp3_native_over_pure": med["jvp3_native"] / med["jvp3_pure"]}
+        print(name, json.dumps(out["ops"][name]), flush=True)
+    out["load_average_end"] = os.getloadavg()
+    from _common import write
+    print(write("tangents.json", out))
+
+
+if __name__ == "__main__":
+    main()
