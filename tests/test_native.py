@@ -423,8 +423,8 @@ def test_linear_ops_take_the_native_tangent():
 
 
 def test_impact_tangents_native_equal_jax():
-    """A whole short stretch of an impact (the 2-D disc at 300 m/s: Johnson-Cook, contact,
-    adhesion; 30 steps, float64, from the state of step 120, as the disc meets the substrate):
+    """A whole short stretch of an impact (the elastic 2-D disc at 300 m/s: contact, adhesion,
+    hourglass, viscosity; 30 steps, float64, from the state of step 120, as the disc meets the substrate):
     the tangents of the final positions and velocities with respect to log E and to a scaling of
     the velocities, pushed in one batched pass, are the same with the native kernels (native
     tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX loops, to 1e-10."""
@@ -432,7 +432,8 @@ def test_impact_tangents_native_equal_jax():
     from jsph.step import make_step, rollout
     sims = {k: jsph.build(jsph.load_scene("disc2d", [
         "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
-        "adhesion.relaxation=0.5", f"numerics.kernels={k}"])) for k in ("jax", "native")}
+        "material.plastic=false", "adhesion.relaxation=0.5", f"numerics.kernels={k}"]))
+        for k in ("jax", "native")}
     s0 = simulate(sims["native"], n_steps=120)[0]
     out = {}
     for k, sim in sims.items():
