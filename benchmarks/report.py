@@ -300,17 +300,23 @@ def pair_loops() -> str:
 
 def gradients() -> str:
     d = load("gradients.json")
-    fw, jvp, rev = d["forward_run"], d["jvp"], d["reverse_sqrt_checkpoint"]
-    out = ["| | run [s] | compile [s] | / forward run |", "|---|---|---|---|",
-           f"| forward run | {fw['seconds']:.2f} | {fw['compile_seconds']:.1f} | 1 |",
-           f"| forward mode (jax.jvp) | {jvp['seconds']:.2f} | {jvp['compile_seconds']:.1f} | {d['jvp_over_forward']:.1f}× |",
-           f"| reverse mode, √n checkpoints | {rev['seconds']:.2f} | {rev['compile_seconds']:.1f} | {d['reverse_over_forward']:.1f}× |",
-           "", "| steps | " + " | ".join(str(r["steps"]) for r in d["reverse_memory_vs_steps"]) + " |",
-           "|---" * (1 + len(d["reverse_memory_vs_steps"])) + "|",
-           "| reverse, plain [GB] | " + " | ".join(f"{r['plain_temp_bytes'] / 1e9:.2f}" for r in d["reverse_memory_vs_steps"]) + " |",
-           "| reverse, √n checkpoints [GB] | " + " | ".join(f"{r['sqrt_checkpoint_temp_bytes'] / 1e9:.2f}" for r in d["reverse_memory_vs_steps"]) + " |",
-           "", f"d {d['of']} / d {d['wrt']}, {d['scene']} at 5 µm ({d['particles']} particles), {d['steps']} steps; "
-               f"{cpu(d['machine'])}."]
+    fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
+    out = ["| | native tangents [s] | × forward | pure-JAX tangents [s] | × forward | goal |",
+           "|---|---|---|---|---|---|",
+           f"| forward run | {fw['seconds']:.2f} | 1 | {fw['seconds']:.2f} | 1 | |"]
+    for key, label, base in (("jvp_1", f"forward mode, 1 direction ({', '.join(d['one_direction'])})", fw),
+                             ("jvp_3", f"forward mode, {len(d['three_directions'])} directions in one pass", fw),
+                             ("reverse_sqrt_checkpoint", "reverse mode, √n checkpoints", fwi)):
+        r = d[key]
+        goal = d["goals"][{"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
+                           "reverse_sqrt_checkpoint": "reverse_over_forward"}[key]]
+        n, p_ = r["native_tangents"]["seconds"], r["pure_tangents"]["seconds"]
+        out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {p_:.2f} | "
+                   f"{p_ / base['seconds']:.1f}× | ≤ {goal:g}× |")
+    la, lb = d["load_average_start"], d["load_average_end"]
+    out += ["", f"d {d['of']} / d the parameters, {d['scene']} ({d['particles']} particles), "
+            f"{d['steps']} steps; one timed run each, native and pure interleaved; "
+            f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
     return "\n".join(out)
 
 
