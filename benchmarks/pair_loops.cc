@@ -1,9 +1,9 @@
 // Interleaved A/B timing of the native pair loops (benchmarks/pair_loops.py compiles and runs it).
 //
-// It includes jsph/native_pairs.cc itself, so both implementations of each float32 3-D loop are
-// the library's own: the portable one (one hardware gather per neighbour value, stored pair
-// weights) and, where the compiler targets AVX-512, the packed-row one (native_simd.h, including
-// its packing pass, the pair weights recomputed from X, V and L).
+// It includes jsph/native_pairs.cc itself, so every implementation of each float32 3-D loop is
+// the library's own: the portable one (one gather per neighbour value, stored pair weights) and
+// the packed-row ones this CPU runs, AVX2 and AVX-512 (native_packed.h on native_simd.h, including
+// the packing pass, the pair weights recomputed from X, V and L).
 // Each repetition calls every variant once in turn, so the machine's drift (tens of percent
 // from hour to hour here) hits all variants alike; the medians are compared.
 //
@@ -127,7 +127,7 @@ int main(int argc, char** argv) {
              gsum = load<float>(dir, "gsum", n * 3),
              hg = load<float>(dir, "hg", K * n), dwdr = load<float>(dir, "dwdr", K * n),
              vol = load<float>(dir, "vol", n), hv = load<float>(dir, "h", 1),
-             L = load<float>(dir, "L", n * 9);
+             L_ = load<float>(dir, "L", n * 9);
   const auto j = load<int32_t>(dir, "j", K * n);
   const float h = hv[0];
 
@@ -179,64 +179,70 @@ int main(int argc, char** argv) {
                                 o.out2.data(), o.out3.data(), n, K, a, b);
     });
   }, 3);
-  bool packed = false;
-#if defined(__AVX512F__)
-  packed = true;
+  // The packed variants this CPU runs (each ISA's own copy of native_packed.h).
+  std::vector<std::string> packed;
   simd::Packed pk;
   if (!simd::packed(n, true, pk)) return 3;
   auto pack = [&](auto&& fill) {
     blocks([&](int64_t a, int64_t b) { fill(a, b); });
     simd::zero_tail(pk, n);
   };
-  add("internal_force", "packed", 3, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_force(pk, P.data(), L.data(), X.data(), vol.data(), h, a, b);
+  auto add_packed = [&](const char* impl, auto Lp) {
+    using L = decltype(Lp);
+    packed.push_back(impl);
+    add("internal_force", impl, 3, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_force(pk, P.data(), L_.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) { L::force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b); });
     });
-    blocks([&](int64_t a, int64_t b) {
-      force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+    add("hourglass", impl, 3, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+      });
     });
-  });
-  add("hourglass", "packed", 3, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+    add("hourglass_energy", impl, 3, 9, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+      });
     });
-    blocks([&](int64_t a, int64_t b) {
-      hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+    add("viscosity", impl, 3, 3, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_viscosity(pk, x.data(), v.data(), m.data(), X.data(), a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::viscosity_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+      });
     });
-  });
-  add("hourglass_energy", "packed", 3, 9, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+    add("deformation_gradient", impl, 9, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_grad(pk, x.data(), X.data(), vol.data(), h, nullptr, nullptr, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::template grad_block16<false>(pk, j.data(), L_.data(), h, o.out1.data(), nullptr,
+                                        nullptr, n, K, a, b);
+      });
     });
-    blocks([&](int64_t a, int64_t b) {
-      hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
-    });
-  });
-  add("viscosity", "packed", 3, 3, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_viscosity(pk, x.data(), v.data(), m.data(), X.data(), a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      viscosity_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
-    });
-  });
-  add("deformation_gradient", "packed", 9, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), h, nullptr, nullptr, a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      grad_block16<false>(pk, j.data(), L.data(), h, o.out1.data(), nullptr, nullptr, n, K, a, b);
-    });
-  });
-  add("grad_viscosity", "packed", 9, 3, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), h, v.data(), m.data(), a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      grad_block16<true>(pk, j.data(), L.data(), h, o.out1.data(), o.out2.data(), o.out3.data(),
-                         n, K, a, b);
-    });
-  }, 3);
+    add("grad_viscosity", impl, 9, 3, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_grad(pk, x.data(), X.data(), vol.data(), h, v.data(), m.data(), a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::template grad_block16<true>(pk, j.data(), L_.data(), h, o.out1.data(), o.out2.data(),
+                                       o.out3.data(), n, K, a, b);
+      });
+    }, 3);
+  };
+#if JSPH_SIMD_X86
+  const simd::Isa best = simd::supported();
+  if (best >= simd::Isa::kAvx2) add_packed("avx2", simd::avx2::Loops{});
+  if (best >= simd::Isa::kAvx512) add_packed("avx512", simd::avx512::Loops{});
 #endif
   for (auto& o : vs) o.run(o);                       // warm-up
   for (int r = 0; r < reps; ++r)
@@ -246,8 +252,11 @@ int main(int argc, char** argv) {
       o.t.push_back(seconds() - t0);
     }
   std::printf("{\"particles\": %lld, \"slots\": %lld, \"threads\": %d, \"reps\": %d, "
-              "\"packed_available\": %s, \"variants\": [",
-              (long long)n, (long long)K, threads, reps, packed ? "true" : "false");
+              "\"packed_available\": [",
+              (long long)n, (long long)K, threads, reps);
+  for (size_t q = 0; q < packed.size(); ++q)
+    std::printf("%s\"%s\"", q ? ", " : "", packed[q].c_str());
+  std::printf("], \"variants\": [");
   for (size_t q = 0; q < vs.size(); ++q) {
     auto& o = vs[q];
     std::vector<double> t = o.t;

@@ -1,11 +1,17 @@
-"""Interleaved A/B timing of the native pair loops: the portable C++ loops (one hardware gather
-per neighbour value, the stored pair weights read) against the AVX-512 packed-row loops of
-`jsph/native_simd.h` (the pair weights recomputed from X, V and L; F and the viscosity also in one
-fused pass, term `grad_viscosity`, against the two portable loops back to back), on the state
-of the paper's sphere during the 500 m/s Johnson-Cook impact (the state of
-`throughput.py --terms`: 60 steps in).
+"""Interleaved A/B timing of the native pair loops: the portable C++ loops (one gather per
+neighbour value, the stored pair weights read) against the packed-row loops of
+`jsph/native_packed.h` in each variant this CPU runs, AVX2 and AVX-512 (the pair weights
+recomputed from X, V and L; F and the viscosity also in one fused pass, term `grad_viscosity`,
+against the two portable loops back to back), on the state of the paper's sphere during the
+500 m/s Johnson-Cook impact (the state of `throughput.py --terms`: 60 steps in).
 
     python benchmarks/pair_loops.py [--reps 150] [--threads 2] [--out pair_loops.json]
+                                    [--extra-flags=-march=native]
+
+The library is built for the baseline target (`native.FLAGS`, no -march), so its portable loops
+are what a CPU without a packed variant runs; `--extra-flags=-march=native` compiles the harness
+for this CPU instead, so that the portable loops are those of a -march=native build (the packed
+variants are the same code either way: their target regions set their own ISA).
 
 It writes the state's arrays to a temporary directory, compiles `benchmarks/pair_loops.cc` (which
 includes `jsph/native_pairs.cc` itself, so both variants are the library's own code) with the
@@ -66,6 +72,7 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=150)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="pair_loops.json")
+    ap.add_argument("--extra-flags", default="", help="more compiler flags for the harness")
     a = ap.parse_args(argv)
     arrays = impact_state(a.spacing, a.warm)
     cxx = native._compiler()
@@ -73,7 +80,7 @@ def main(argv=None):
         for k, v in arrays.items():
             v.tofile(os.path.join(tmp, f"{k}.bin"))
         exe = os.path.join(tmp, "pair_loops")
-        flags = [f for f in native.FLAGS if f not in ("-shared", "-fPIC")]
+        flags = [f for f in native.FLAGS if f not in ("-shared", "-fPIC")] + a.extra_flags.split()
         cmd = [cxx, *flags, "-pthread", "-I", jax.ffi.include_dir(), str(HERE / "pair_loops.cc"),
                "-o", exe]
         built = subprocess.run(cmd, capture_output=True, text=True)
@@ -85,8 +92,8 @@ def main(argv=None):
                              capture_output=True, text=True)
     r = json.loads(res.stdout)
     med = {(v["term"], v["impl"]): v["median_ms"] for v in r["variants"]}
-    r["speedup_median"] = {t: med[(t, "portable")] / med[(t, "packed")]
-                           for t, impl in med if impl == "packed"}
+    r["speedup_median"] = {f"{t} {impl}": med[(t, "portable")] / med[(t, impl)]
+                           for t, impl in med if impl != "portable"}
     for v in r["variants"]:
         print(f"{v['term']:22s} {v['impl']:9s} median {v['median_ms']:.3f} ms  "
               f"(min {v['min_ms']:.3f}, p90 {v['p90_ms']:.3f})  "
@@ -94,7 +101,8 @@ def main(argv=None):
     print("speed-up (median):", {k: round(s, 2) for k, s in r["speedup_median"].items()})
     payload = {"case": f"sphere JC+contact+adhesion 500 m/s, float32, spacing {a.spacing:g} m, "
                        f"state after {a.warm} steps", "compiler": cxx,
-               "flags": list(native.FLAGS), **r,
+               "flags": list(native.FLAGS) + a.extra_flags.split(),
+               "library_simd_path": native.simd_path(), **r,
                "load_average_before": load0, "load_average_after": os.getloadavg(),
                "unit": "wall ms per call, both variants interleaved within each repetition"}
     print(f"wrote {_common.write(a.out, payload)}")

@@ -57,6 +57,15 @@ smd = _load_smd()
 
 
 # --------------------------------------------------------------------------- machine
+def _simd_path():
+    """The native pair-loop variant jsph runs here (jsph.native.simd_path), or why none."""
+    try:
+        from jsph import native
+        return native.simd_path()
+    except Exception as e:  # pragma: no cover
+        return f"unavailable: {e}"
+
+
 def machine_info(shared_note: str | None = None) -> dict:
     """Cores, CPU model, memory, load and versions; `shared_note` says whether others ran."""
     cpu = "unknown"
@@ -91,7 +100,8 @@ def machine_info(shared_note: str | None = None) -> dict:
     except Exception:
         commit = None
     return {"cpu_model": cpu, "logical_cores": os.cpu_count(), "memory_gib": mem,
-            "avx512": "avx512f" in flags.split(), "platform": platform.platform(),
+            "avx512": "avx512f" in flags.split(), "avx2": "avx2" in flags.split(),
+            "jsph_simd_path": _simd_path(), "platform": platform.platform(),
             "python": platform.python_version(), "jax": jax_version, "jsph_commit": commit,
             "load_average_at_start": list(os.getloadavg()),
             "shared": shared_note is not None, "shared_note": shared_note,

@@ -7,13 +7,24 @@ reference-configuration data (`native_reference.cc`, a plain C function called t
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
-once and split the particles into blocks over XLA's intra-op thread pool (and, where the compiler
-targets AVX-512, the float32 3-D loops read neighbour values from packed 64-byte rows instead of
-one gather per value: `native_simd.h`, `benchmarks/pair_loops.py`). The material update is
-~40 small XLA kernels over (n, 3, 3) arrays plus 24 fixed Newton iterations on every particle;
-natively it is one pass per particle with a converged exit. Per-call figures (2-core Xeon,
-17,007 particles, float32, pure-JAX -> native) are in results/step_terms.json
+once and split the particles into blocks over XLA's intra-op thread pool (and, for float32 in
+3-D on a CPU with AVX-512 or AVX2+FMA, read neighbour values from packed 64-byte rows instead of
+one gather per value: `native_simd.h`, `native_packed.h`, `benchmarks/pair_loops.py`). The
+material update is ~40 small XLA kernels over (n, 3, 3) arrays plus 24 fixed Newton iterations
+on every particle; natively it is one pass per particle with a converged exit. Per-call figures
+(2-core Xeon, 17,007 particles, float32, pure-JAX -> native) are in results/step_terms.json
 (`benchmarks/throughput.py --terms`).
+
+Which pair-loop variant runs (`simd_path()`): the library holds the packed loops twice, compiled
+for AVX-512 (x86-64-v4) and for AVX2+FMA (x86-64-v3) in target regions of one translation unit,
+and the rest for the compiler's baseline target (no `-march`), so one build serves every x86-64
+CPU. At the first call the library takes the best variant the CPU and the OS support
+(`__builtin_cpu_supports`): "avx512", else "avx2", else "portable" (also float64 and 2-D
+everywhere, and every non-x86 CPU). ``$JSPH_SIMD`` = "portable" | "avx2" | "avx512" picks a
+lower variant (benchmarks, tests); a value the CPU cannot run or an unknown one is refused with
+a ValueError. Variants differ in the last bits of the recomputed pair weights (the reciprocal
+square root estimate, `native_simd.h`), so a scene gives the same trajectory wherever it runs on
+the same variant.
 
 Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
 rule is the JAX derivative of the pure-JAX function of `jsph.sph` (so forward and reverse mode
@@ -28,8 +39,9 @@ Choosing (`numerics.kernels`):
 
 Building: ``$JSPH_CXX`` or ``$CXX`` or the first of g++/c++/clang++ on the PATH compiles the source
 with jaxlib's FFI headers (``jax.ffi.include_dir()``) into ``$JSPH_CACHE_DIR`` (default
-``~/.cache/jsph``), keyed by a hash of the source, the flags, the jaxlib version and the CPU, and
-written atomically (parallel processes may build at the same time). About 7 s, once per machine.
+``~/.cache/jsph``), keyed by a hash of the source, the flags, the compiler and the jaxlib version
+(not the CPU: the build is the same for every CPU), and written atomically (parallel processes
+may build at the same time). About 30 s of one core, once per machine and source.
 """
 from __future__ import annotations
 
@@ -50,8 +62,10 @@ from .keys import KEYS
 _HERE = pathlib.Path(__file__).parent
 SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one library
            _HERE / "native_reference.cc")
-HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h")
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h", _HERE / "native_packed.h")
+# No -march: the baseline target, with the packed loops' ISA variants chosen at run time.
+FLAGS = ("-O3", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+SIMD_PATHS = ("portable", "avx2", "avx512")     # jsph::simd::Isa order (native_simd.h)
 OPS = ("grad", "grad_viscosity", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi",
        "material")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
@@ -68,16 +82,6 @@ def _compiler() -> str:
     raise NativeUnavailable("no C++ compiler found (set JSPH_CXX or CXX, or install g++)")
 
 
-def _cpu_id() -> str:
-    try:
-        text = pathlib.Path("/proc/cpuinfo").read_text()
-    except OSError:
-        import platform
-        return platform.processor() or platform.machine()
-    lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))]
-    return "\n".join(lines[:2])
-
-
 def _cache_dir() -> pathlib.Path:
     base = os.environ.get("JSPH_CACHE_DIR") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "jsph")
@@ -85,12 +89,13 @@ def _cache_dir() -> pathlib.Path:
 
 
 def build() -> pathlib.Path:
-    """Path of the compiled library, compiling it if this source/flags/jaxlib/CPU has none yet."""
+    """Path of the compiled library, compiling it if this source/flags/compiler/jaxlib has none
+    yet."""
     cxx = _compiler()
     import jaxlib
     texts = [f.read_text() for f in (*SOURCES, *HEADERS)]
-    key = hashlib.sha256("\n".join([*texts, cxx, " ".join(FLAGS), jaxlib.__version__,
-                                    _cpu_id()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256("\n".join([*texts, cxx, " ".join(FLAGS),
+                                    jaxlib.__version__]).encode()).hexdigest()[:16]
     out = _cache_dir() / f"libjsph_pairs-{key}.so"
     if out.exists():
         return out
@@ -135,12 +140,46 @@ def _load() -> str:
     lib, reason = _library()
     if lib is None:
         return reason
+    simd_path()                 # a bad $JSPH_SIMD is refused before any loop runs
     for op in OPS:
         for sfx in ("F32", "F64"):
             fn = getattr(lib, f"Jsph{''.join(w.capitalize() for w in op.split('_'))}{sfx}")
             jax.ffi.register_ffi_target(f"jsph_{op}_{sfx.lower()}", jax.ffi.pycapsule(fn),
                                         platform="cpu")
     return ""
+
+
+def _simd_request() -> str | None:
+    """$JSPH_SIMD if set (not empty), checked against SIMD_PATHS."""
+    want = os.environ.get("JSPH_SIMD") or None
+    if want is not None and want not in SIMD_PATHS:
+        raise ValueError(f"JSPH_SIMD = {want!r}: must be one of {', '.join(SIMD_PATHS)} "
+                         f"(or unset for the best this CPU runs)")
+    return want
+
+
+def simd_supported() -> str:
+    """The best pair-loop variant this CPU runs ("avx512", "avx2" or "portable"), whatever
+    $JSPH_SIMD says. Raises NativeUnavailable where the library cannot be built or loaded."""
+    lib, reason = _library()
+    if lib is None:
+        raise NativeUnavailable(reason)
+    lib.jsph_simd_supported.restype = ctypes.c_int64
+    return SIMD_PATHS[lib.jsph_simd_supported()]
+
+
+def simd_path() -> str:
+    """The pair-loop variant the native float32 3-D loops of this process run: "avx512" or
+    "avx2" (packed neighbour rows) or "portable" (see the module docstring). Raises ValueError
+    where $JSPH_SIMD names an unknown variant or one this CPU cannot run, NativeUnavailable where
+    the library cannot be built or loaded."""
+    want, best = _simd_request(), simd_supported()
+    if want is not None and SIMD_PATHS.index(want) > SIMD_PATHS.index(best):
+        raise ValueError(f"JSPH_SIMD = {want!r}: this CPU runs at most {best!r} "
+                         f"(allowed: {', '.join(SIMD_PATHS[:SIMD_PATHS.index(best) + 1])})")
+    lib, _ = _library()
+    lib.jsph_simd_isa.restype = ctypes.c_int64
+    return SIMD_PATHS[lib.jsph_simd_isa()]
 
 
 def available() -> bool:

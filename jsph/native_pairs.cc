@@ -24,8 +24,9 @@
 //                   delta = 1/2 (F_i + F_j) X_ij - x_ij (the energy-form hourglass control)
 //   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
-//   (float32 in 3-D on an AVX-512 build: force, hourglass, hourglass_energy and viscosity read
-//   the neighbours' values from packed 64-byte rows, see native_simd.h and the *_block16 loops)
+//   (float32 in 3-D on a CPU with AVX-512 or AVX2+FMA, chosen at run time: grad,
+//   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
+//   from packed 64-byte rows, see native_simd.h and native_packed.h)
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.contact._jacobi): on
 //                   the compacted list of engaged constraints, until the relative residual is
 //                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
@@ -209,342 +210,63 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
     }
 }
 
-#if defined(__AVX512F__)
-// The same four loops for float32 in 3-D with packed neighbour rows (native_simd.h): per slot,
-// 16 particles i at a time, their 16 neighbour rows loaded and transposed. Same formulas and
-// order of additions as the portable loops above, except that the force adds its three products
-// straight into the accumulator (results differ from the portable loop by ~1e-7 relative).
+}  // namespace
+
+// The packed loops of native_packed.h, once per ISA, each in its own target region and namespace
+// (native_simd.h says how the variant is chosen at run time).
+#if JSPH_SIMD_X86
+JSPH_SIMD_BEGIN(JSPH_SIMD_TARGET_AVX512)
+#define JSPH_SIMD_NS avx512
+#define JSPH_SIMD_ISA_AVX512
+#include "native_simd.h"
+#include "native_packed.h"
+#undef JSPH_SIMD_ISA_AVX512
+#undef JSPH_SIMD_NS
+JSPH_SIMD_END
+
+JSPH_SIMD_BEGIN(JSPH_SIMD_TARGET_AVX2)
+#define JSPH_SIMD_NS avx2
+#define JSPH_SIMD_ISA_AVX2
+#include "native_simd.h"
+#include "native_packed.h"
+#undef JSPH_SIMD_ISA_AVX2
+#undef JSPH_SIMD_NS
+JSPH_SIMD_END
+#endif
+
+namespace {
+
 namespace simd = jsph::simd;
 
-// The skeleton the four packed loops share: for each used slot k and each group of up to 16
-// particles i..i+m-1 of the block (offset l in the block's accumulators), the neighbours' packed
-// rows as 16 component vectors r, handed to body(k, i, l, m, r).
-template <class Body>
-inline void for_each_group16(const simd::Packed& p, const int32_t* __restrict j, int64_t n,
-                             int64_t K, int64_t i0, int64_t i1, Body&& body) {
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
-  for (int64_t k = 0; k < Kb; ++k) {
-    const int32_t* jk = j + k * n;
-    for (int64_t i = i0; i < i1; i += simd::W) {
-      const int64_t m = std::min<int64_t>(simd::W, i1 - i);
-      __m512 r[simd::W];
-      simd::neighbour_cols(p.rows, jk + i, m, r);
-      body(k, i, i - i0, m, r);
-    }
-  }
-}
-
-// The packed loops do not read the stored per-pair weights (g, c, hg, dwdr of sph.pair_arrays):
-// they recompute them from the reference positions X and volumes V in the neighbour rows, with
-// the correction L applied per particle (simd::spline16 says why). The portable loops read them.
-// Pair (i, j), X_ij = X_i - X_j, R = |X_ij|:
-//   gw_ij = V_j dW/dR(R) X_ij / R,  g = L_i gw,  c = L_j gw,  hg = V_i V_j W(R) / R^2,  dwdr = dW/dR
-// Volumes are packed in units of V_ref and the kernel in units of 1/V_ref (simd::volume_unit);
-// the pack functions and the loops derive V_ref from the same float h argument.
-// Lanes of empty slots (j = i, R = 0) and past the block's end are masked to zero.
-inline __mmask16 real_pairs(__m512 R2, int64_t m) {
-  return _mm512_cmp_ps_mask(R2, _mm512_setzero_ps(), _CMP_GT_OQ) & simd::lanes(m);
-}
-// R2 with the masked lanes set to 1, so the spline stays finite there.
-inline __m512 safe_r2(__mmask16 ok, __m512 R2) {
-  return _mm512_mask_blend_ps(ok, _mm512_set1_ps(1.f), R2);
-}
-
-// Row layout of the deformation-gradient loop: x (0-2), X (3-5), V (6), and with the viscosity
-// v (7-9), m (10).
-inline void pack_grad(const simd::Packed& p, const float* x, const float* X, const float* V,
-                      float h, const float* v, const float* m, int64_t i0, int64_t i1) {
-  const float inv_vref = 1.f / simd::volume_unit(h);
-  for (int64_t i = i0; i < i1; ++i) {
-    float r[11] = {};
-    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = X[i * 3 + a];
-    r[6] = V[i] * inv_vref;
-    if (v)
-      for (int a = 0; a < 3; ++a) r[7 + a] = v[i * 3 + a];
-    if (m) r[10] = m[i];
-    simd::pack_row(p, i, r, 11);
-  }
-}
-
-// F_i = [sum_j (x_j - x_i) (x) gw_ij] L_i^T (= sum_j (x_j - x_i) (x) g_ij), and with kVisc the
-// viscosity sums A, B of viscosity_block from the same rows and the same dW/dR: one pass over
-// the pairs instead of two (sph.deformation_gradient_and_viscosity).
-template <bool kVisc>
-void grad_block16(const simd::Packed& p, const int32_t* __restrict j, const float* __restrict L,
-                  float h, float* __restrict F, float* __restrict A, float* __restrict B,
-                  int64_t n, int64_t K, int64_t i0, int64_t i1) {
-  alignas(64) float M[9][kBlock] = {}, accA[kVisc ? 3 : 1][kBlock] = {},
-                    accB[kVisc ? 3 : 1][kBlock] = {};
-  const float vref = simd::volume_unit(h);
-  const simd::Spline16 S(h, vref);
-  const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
-               eps2 = _mm512_set1_ps(0.01f * h * h), inv_vref = _mm512_set1_ps(1.f / vref);
-  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                         const __m512* r) {
-    __m512 XX[3], dx[3], R2 = zero;
-    for (int a = 0; a < 3; ++a) {
-      XX[a] = _mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
-      R2 = _mm512_fmadd_ps(XX[a], XX[a], R2);
-      dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));              // x_j - x_i
-    }
-    const __mmask16 ok = real_pairs(R2, m);
-    __m512 dw, dw_r;
-    simd::spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
-    const __m512 s = _mm512_maskz_mul_ps(ok, r[6], dw_r);          // gw = s X_ij
-    for (int b = 0; b < 3; ++b) {
-      const __m512 gwb = _mm512_mul_ps(s, XX[b]);
-      for (int a = 0; a < 3; ++a)
-        _mm512_store_ps(M[a * 3 + b] + l,
-                        _mm512_fmadd_ps(dx[a], gwb, _mm512_load_ps(M[a * 3 + b] + l)));
-    }
-    if constexpr (kVisc) {        // as viscosity_block16, with x_ij = -dx
-      __m512 r2 = zero, vr = zero;
-      for (int a = 0; a < 3; ++a) {
-        r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
-        vr = _mm512_fmadd_ps(_mm512_sub_ps(r[7 + a], simd::col(p, 7 + a, i)), dx[a], vr);
-      }
-      const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
-                           _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & ok;
-      const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
-      const __m512 w = _mm512_maskz_div_ps(on, _mm512_mul_ps(_mm512_mul_ps(r[10], dw), inv_vref),
-                                           _mm512_sqrt_ps(r2));      // dW/dR itself
-      const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
-      for (int a = 0; a < 3; ++a) {
-        _mm512_store_ps(accA[a] + l, _mm512_fnmadd_ps(wm, dx[a], _mm512_load_ps(accA[a] + l)));
-        _mm512_store_ps(accB[a] + l, _mm512_fnmadd_ps(wmm, dx[a], _mm512_load_ps(accB[a] + l)));
-      }
-    }
-  });
-  for (int64_t i = i0; i < i1; ++i) {
-    const float* Li = L + i * 9;
-    const int64_t o = i - i0;
-    for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) {
-        float s = 0;
-        for (int c = 0; c < 3; ++c) s += M[a * 3 + c][o] * Li[b * 3 + c];
-        F[i * 9 + a * 3 + b] = s;
-      }
-    if constexpr (kVisc)
-      for (int a = 0; a < 3; ++a) A[i * 3 + a] = accA[a][o], B[i * 3 + a] = accB[a][o];
-  }
-}
-
-// Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14), V (15).
-inline void pack_hourglass(const simd::Packed& p, const float* x, const float* F, const float* X,
-                           const float* V, float h, int64_t i0, int64_t i1) {
-  const float inv_vref = 1.f / simd::volume_unit(h);
-  for (int64_t i = i0; i < i1; ++i) {
-    float v[16];
-    for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
-    for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
-    v[15] = V[i] * inv_vref;
-    simd::pack_row(p, i, v, 16);
-  }
-}
-
-// hg_ij = V_i V_j W(R) / R^2, from V_i V_j W in units of V_ref (S in units of 1/V_ref; vref
-// restores it): the same number from either end of the pair, so the hourglass pair forces stay
-// exactly antisymmetric.
-inline __m512 hourglass_weight(const simd::Packed& p, const simd::Spline16& S, __m512 vref,
-                               int64_t i, const __m512* r, __mmask16 ok, __m512 R2) {
-  __m512 dw, dw_r, w;
-  const __m512 R2s = safe_r2(ok, R2);
-  simd::spline16(S, R2s, dw, dw_r, &w);
-  const __m512 vv = _mm512_mul_ps(simd::col(p, 15, i), r[15]);
-  return _mm512_mul_ps(_mm512_maskz_div_ps(ok, _mm512_mul_ps(vv, w), R2s), vref);
-}
-
-void hourglass_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
-                       float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
-  alignas(64) float acc[3][kBlock] = {};
-  const float vref = simd::volume_unit(h);
-  const simd::Spline16 S(h, vref);
-  const __m512 zero = _mm512_setzero_ps(), two = _mm512_set1_ps(2.f), vr = _mm512_set1_ps(vref);
-  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                         const __m512* r) {
-    __m512 dx[3], Xij[3], r2 = zero, pd = zero, R2 = zero;
-    for (int a = 0; a < 3; ++a) {
-      dx[a] = _mm512_sub_ps(r[a], simd::col(p, a, i));
-      Xij[a] = _mm512_sub_ps(r[12 + a], simd::col(p, 12 + a, i));
-      r2 = _mm512_fmadd_ps(dx[a], dx[a], r2);
-      R2 = _mm512_fmadd_ps(Xij[a], Xij[a], R2);
-    }
-    for (int a = 0; a < 3; ++a) {
-      __m512 pred = zero;
-      for (int b = 0; b < 3; ++b)
-        pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
-                               Xij[b], pred);
-      pd = _mm512_fmadd_ps(pred, dx[a], pd);
-    }
-    const __mmask16 real = real_pairs(R2, m);
-    const __mmask16 ok = _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & real;
-    const __m512 hw = hourglass_weight(p, S, vr, i, r, real, R2);
-    const __m512 s = _mm512_maskz_mul_ps(ok, hw,
-                                         _mm512_sub_ps(_mm512_maskz_div_ps(ok, pd, r2), two));
-    for (int a = 0; a < 3; ++a)
-      _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(s, dx[a], _mm512_load_ps(acc[a] + l)));
-  });
-  for (int64_t i = i0; i < i1; ++i)
-    for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
-}
-
-void hourglass_energy_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
-                              float* __restrict s, float* __restrict Pi, int64_t n, int64_t K,
-                              int64_t i0, int64_t i1) {
-  alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
-  const float vref = simd::volume_unit(h);
-  const simd::Spline16 S(h, vref);
-  const __m512 zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f), vr = _mm512_set1_ps(vref);
-  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                         const __m512* r) {
-    __m512 Xij[3], R2 = zero;
-    for (int b = 0; b < 3; ++b) {
-      Xij[b] = _mm512_sub_ps(r[12 + b], simd::col(p, 12 + b, i));
-      R2 = _mm512_fmadd_ps(Xij[b], Xij[b], R2);
-    }
-    const __m512 hw = hourglass_weight(p, S, vr, i, r, real_pairs(R2, m), R2);
-    for (int a = 0; a < 3; ++a) {
-      __m512 pred = zero;
-      for (int b = 0; b < 3; ++b)
-        pred = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]),
-                               Xij[b], pred);
-      const __m512 dxa = _mm512_sub_ps(r[a], simd::col(p, a, i));
-      const __m512 w = _mm512_mul_ps(hw, _mm512_fmsub_ps(half, pred, dxa));
-      _mm512_store_ps(acc[a] + l, _mm512_add_ps(_mm512_load_ps(acc[a] + l), w));
-      for (int b = 0; b < 3; ++b)
-        _mm512_store_ps(accP[a * 3 + b] + l,
-                        _mm512_fmadd_ps(w, Xij[b], _mm512_load_ps(accP[a * 3 + b] + l)));
-    }
-  });
-  for (int64_t i = i0; i < i1; ++i) {
-    for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
-    for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
-  }
-}
-
-// Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
-// c_ij = L_j gw_ij and g_ij = L_i gw_ij the force is a sum of pair terms,
-//   f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij] = sum_j V_i V_j dW/dR / R (P_i L_i + P_j L_j) X_ij,
-// each formed here from numbers that are the same from either end of the pair (V_i V_j, R, the
-// sum P_i L_i + P_j L_j) and X_ij = -X_ji, so the pair's two terms are exactly opposite in
-// float32 too and a free body's momentum changes only by the rounding of the per-particle sums
-// (the stored c and g, rounded separately, do not have this property).
-inline void pack_force(const simd::Packed& p, const float* P, const float* L, const float* X,
-                       const float* V, float h, int64_t i0, int64_t i1) {
-  const float inv_vref = 1.f / simd::volume_unit(h);
-  for (int64_t i = i0; i < i1; ++i) {
-    float r[13];
-    const float *Pi = P + i * 9, *Li = L + i * 9;
-    for (int a = 0; a < 3; ++a)
-      for (int b = 0; b < 3; ++b) {
-        float s = 0;
-        for (int c = 0; c < 3; ++c) s += Pi[a * 3 + c] * Li[c * 3 + b];
-        r[a * 3 + b] = s;
-      }
-    for (int a = 0; a < 3; ++a) r[9 + a] = X[i * 3 + a];
-    r[12] = V[i] * inv_vref;
-    simd::pack_row(p, i, r, 13);
-  }
-}
-
-void force_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
-                   float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
-  alignas(64) float acc[3][kBlock] = {};
-  const float vref = simd::volume_unit(h);
-  const simd::Spline16 S(h, vref);          // V_i V_j dW/dR in units of V_ref, restored below
-  const __m512 zero = _mm512_setzero_ps();
-  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                         const __m512* r) {
-    __m512 XX[3], R2 = zero;
-    for (int a = 0; a < 3; ++a) {
-      XX[a] = _mm512_sub_ps(simd::col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
-      R2 = _mm512_fmadd_ps(XX[a], XX[a], R2);
-    }
-    const __mmask16 ok = real_pairs(R2, m);
-    __m512 dw, dw_r;
-    simd::spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
-    const __m512 w = _mm512_maskz_mul_ps(ok, _mm512_mul_ps(simd::col(p, 12, i), r[12]), dw_r);
-    for (int a = 0; a < 3; ++a) {
-      __m512 t = zero;
-      for (int b = 0; b < 3; ++b)
-        t = _mm512_fmadd_ps(_mm512_add_ps(simd::col(p, a * 3 + b, i), r[a * 3 + b]), XX[b], t);
-      _mm512_store_ps(acc[a] + l, _mm512_fmadd_ps(w, t, _mm512_load_ps(acc[a] + l)));
-    }
-  });
-  for (int64_t i = i0; i < i1; ++i)
-    for (int a = 0; a < 3; ++a) f[i * 3 + a] = vref * acc[a][i - i0];
-}
-
-// Row layout of the viscosity loop: x (0-2), v (3-5), m (6), X (7-9).
-inline void pack_viscosity(const simd::Packed& p, const float* x, const float* v, const float* m,
-                           const float* X, int64_t i0, int64_t i1) {
-  for (int64_t i = i0; i < i1; ++i) {
-    float r[10];
-    for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a], r[7 + a] = X[i * 3 + a];
-    r[6] = m[i];
-    simd::pack_row(p, i, r, 10);
-  }
-}
-
-void viscosity_block16(const simd::Packed& p, const int32_t* __restrict j, float h,
-                       float* __restrict A, float* __restrict B, int64_t n, int64_t K,
-                       int64_t i0, int64_t i1) {
-  alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
-  const simd::Spline16 S(h);
-  const __m512 zero = _mm512_setzero_ps(), hv = _mm512_set1_ps(h),
-               eps2 = _mm512_set1_ps(0.01f * h * h);
-  for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                         const __m512* r) {
-    __m512 xij[3], r2 = zero, vr = zero, R2 = zero;
-    for (int a = 0; a < 3; ++a) {
-      xij[a] = _mm512_sub_ps(simd::col(p, a, i), r[a]);
-      r2 = _mm512_fmadd_ps(xij[a], xij[a], r2);
-      vr = _mm512_fmadd_ps(_mm512_sub_ps(simd::col(p, 3 + a, i), r[3 + a]), xij[a], vr);
-      const __m512 Xa = _mm512_sub_ps(simd::col(p, 7 + a, i), r[7 + a]);
-      R2 = _mm512_fmadd_ps(Xa, Xa, R2);
-    }
-    const __mmask16 real = real_pairs(R2, m);
-    __m512 dw, dw_r;
-    simd::spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
-    const __mmask16 on = _mm512_cmp_ps_mask(vr, zero, _CMP_LT_OQ) &
-                         _mm512_cmp_ps_mask(r2, zero, _CMP_GT_OQ) & real;
-    const __m512 mu = _mm512_div_ps(_mm512_mul_ps(hv, vr), _mm512_add_ps(r2, eps2));
-    const __m512 w = _mm512_maskz_div_ps(on, _mm512_mul_ps(r[6], dw), _mm512_sqrt_ps(r2));
-    const __m512 wm = _mm512_mul_ps(w, mu), wmm = _mm512_mul_ps(wm, mu);
-    for (int a = 0; a < 3; ++a) {
-      _mm512_store_ps(accA[a] + l, _mm512_fmadd_ps(wm, xij[a], _mm512_load_ps(accA[a] + l)));
-      _mm512_store_ps(accB[a] + l, _mm512_fmadd_ps(wmm, xij[a], _mm512_load_ps(accB[a] + l)));
-    }
-  });
-  for (int64_t i = i0; i < i1; ++i)
-    for (int a = 0; a < 3; ++a) {
-      A[i * 3 + a] = accA[a][i - i0];
-      B[i * 3 + a] = accB[a][i - i0];
-    }
-}
-
-// The packed loop where it applies (float32 in 3-D): pack(p, i0, i1) in parallel blocks, then
-// body(p, i0, i1) over the blocks, and the call's status; nothing where it does not apply (the
-// caller then runs the portable loop). pack and body take `const auto& p`, so their bodies are
-// compiled for float32 only.
+// The packed loop where it applies (float32 in 3-D on a CPU with a packed variant, see
+// simd::isa()): pack(impl, p, i0, i1) in parallel blocks, then body(impl, p, i0, i1) over the
+// blocks, with impl the variant's simd::<isa>::Loops, and the call's status; nothing where it
+// does not apply (the caller then runs the portable loop). pack and body take
+// `auto impl, const auto& p`, so their bodies are compiled for float32 only.
 template <ffi::DataType DT, class Pack, class Body>
 std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, bool with_cols,
                                       Pack&& pack, Body&& body) {
   if constexpr (DT == ffi::F32) {
-    if (D == 3) {
+#if JSPH_SIMD_X86
+    auto run = [&](auto impl) -> std::optional<ffi::Error> {
       simd::Packed p;
       if (!simd::packed(n, with_cols, p))
         return ffi::Error(ffi::ErrorCode::kResourceExhausted,
                           "jsph: no memory for the packed rows");
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(p, i0, i1); });
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(impl, p, i0, i1); });
       simd::zero_tail(p, n);
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(p, i0, i1); });
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(impl, p, i0, i1); });
       return ffi::Error::Success();
-    }
+    };
+    if (D == 3) switch (simd::isa()) {
+        case simd::Isa::kAvx512: return run(simd::avx512::Loops{});
+        case simd::Isa::kAvx2: return run(simd::avx2::Loops{});
+        case simd::Isa::kPortable: break;
+      }
+#endif
   }
   return std::nullopt;
 }
-#endif
 
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
 ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
@@ -572,17 +294,15 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
   const T *px = x.typed_data(), *pg = g.typed_data();
   const int32_t* pj = j.typed_data();
   T* pF = F->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), nullptr, nullptr, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), nullptr, nullptr, i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.template grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1); });
   });
@@ -604,17 +324,15 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
           *pg = g.typed_data(), *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pF = F->typed_data(), *pA = A->typed_data(), *pB = B->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), pv, pm, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), pv, pm, i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.template grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1);
@@ -636,17 +354,15 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
           *pv = vol.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            force_block16(p, pj, T(h), pf, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.force_block16(p, pj, T(h), pf, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
   });
@@ -665,17 +381,15 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            hourglass_block16(p, pj, T(h), pf, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.hourglass_block16(p, pj, T(h), pf, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
   });
@@ -695,17 +409,15 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
           *ph = hg.typed_data();
   const int32_t* pj = j.typed_data();
   T *ps = s->typed_data(), *pP = Pi->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
@@ -727,17 +439,15 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
-#if defined(__AVX512F__)
   if (auto e = packed_call<DT>(
           pool, n, D, true,
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            pack_viscosity(p, px, pv, pm, X.typed_data(), i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_viscosity(p, px, pv, pm, X.typed_data(), i0, i1);
           },
-          [&](const auto& p, int64_t i0, int64_t i1) {
-            viscosity_block16(p, pj, T(h), pA, pB, n, K, i0, i1);
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.viscosity_block16(p, pj, T(h), pA, pB, n, K, i0, i1);
           }))
     return *e;
-#endif
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
@@ -817,6 +527,11 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
 }
 
 }  // namespace
+
+// The pair-loop variant this process runs (simd::Isa: 0 portable, 1 AVX2, 2 AVX-512) and the
+// best one the CPU supports, for jsph/native.py (simd_path) through ctypes.
+extern "C" int64_t jsph_simd_isa() { return int64_t(jsph::simd::isa()); }
+extern "C" int64_t jsph_simd_supported() { return int64_t(jsph::simd::supported()); }
 
 #define JSPH_HANDLERS(SUFFIX, DT)                                                             \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                               \

@@ -75,7 +75,8 @@ def test_native_equals_jax(dim, dtype, tol):
 
 
 def test_native_packed_rows_equal_jax():
-    """float32 in 3-D, where an AVX-512 build runs the packed-row loops of native_simd.h: 876
+    """float32 in 3-D, where a CPU with AVX2 or AVX-512 runs the packed-row loops of
+    native_packed.h (test_packed_path_runs checks that it does): 876
     particles, so several blocks of 256 (split over threads) and a last block whose final group of
     16 lanes is partly empty (876 = 3 * 256 + 6 * 16 + 12)."""
     _, a, b = _models(3, jnp.float32, size=(12e-3, 9e-3, 7e-3))
@@ -112,6 +113,105 @@ def test_native_recomputed_pair_weights_on_an_irregular_reference():
         scale = float(jnp.max(jnp.abs(ra[k])))
         err = float(jnp.max(jnp.abs(rb[k] - ra[k]))) / scale
         assert err < 2e-5, (k, err)
+
+
+def _cpu_best_simd():
+    """The best packed variant this CPU should run, from /proc/cpuinfo (not from the library):
+    AVX-512 needs the x86-64-v4 set (F, CD, BW, DQ, VL) with AVX2 and FMA, AVX2 needs FMA too."""
+    import platform
+    flags = set()
+    if platform.machine() in ("x86_64", "AMD64") and os.path.exists("/proc/cpuinfo"):
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    if {"avx2", "fma"} <= flags:
+        if {"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"} <= flags:
+            return "avx512"
+        return "avx2"
+    return "portable"
+
+
+def test_simd_path_is_the_best_the_cpu_runs():
+    """The packed loops run wherever the CPU has AVX2+FMA or AVX-512, in the best variant it has
+    (lowered only by $JSPH_SIMD), whatever CPU the library was built on."""
+    best = _cpu_best_simd()
+    assert native.simd_supported() == best
+    want = os.environ.get("JSPH_SIMD") or best
+    order = native.SIMD_PATHS
+    assert native.simd_path() == order[min(order.index(want), order.index(best))]
+    assert "-march=native" not in native.FLAGS
+
+
+def test_packed_path_runs():
+    """Where simd_path() names a packed variant, the float32 3-D native loops really take it: they
+    recompute the pair weights from X, V and L and ignore the stored ones, so doubling every
+    stored weight (g, c, gsum, hg, dwdr) leaves the native sums bit-identical while the pure-JAX
+    ones, which read them, change. On the portable path both change."""
+    import dataclasses
+    _, a, b = _models(3, jnp.float32)
+    args = _fields(a, seed=3)
+    pr = dict(a.pairs)
+    pr.update({k: 2 * pr[k] for k in ("g", "c", "gsum", "hg", "dwdr")})
+    a2, b2 = dataclasses.replace(a, pairs=pr), dataclasses.replace(b, pairs=pr)
+    ra, ra2 = jax.jit(_terms)(a, *args), jax.jit(_terms)(a2, *args)
+    rb, rb2 = jax.jit(_terms)(b, *args), jax.jit(_terms)(b2, *args)
+    packed = native.simd_path() != "portable"
+    for k in ra:
+        assert not np.array_equal(np.asarray(ra[k]), np.asarray(ra2[k])), k
+        assert np.array_equal(np.asarray(rb[k]), np.asarray(rb2[k])) == packed, (k, packed)
+
+
+SIMD_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    import jax, jax.numpy as jnp
+    sys.path.insert(0, sys.argv[1])
+    import test_native as t
+    from jsph import native
+    _, a, b = t._models(3, jnp.float32, size=(12e-3, 9e-3, 7e-3))
+    args = t._fields(a, seed=1)
+    ra, rb = jax.jit(t._terms)(a, *args), jax.jit(t._terms)(b, *args)
+    err = {k: float(jnp.max(jnp.abs(rb[k] - ra[k])) / jnp.max(jnp.abs(ra[k]))) for k in ra}
+    print("RESULT", json.dumps({"path": native.simd_path(), "err": err}))
+""")
+
+
+def _run_simd(tmp_path, value):
+    script = tmp_path / "simd.py"
+    script.write_text(SIMD_SCRIPT)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JSPH_SIMD": value}
+    return subprocess.run([sys.executable, str(script), os.path.dirname(__file__)],
+                          capture_output=True, text=True, env=env, timeout=600)
+
+
+def test_every_simd_path_equals_jax(tmp_path):
+    """Each lower variant this CPU runs ($JSPH_SIMD; the best one is what the other tests run), on
+    the 876-particle case of test_native_packed_rows_equal_jax: the AVX2 loops on an AVX-512 CPU,
+    the portable ones everywhere. Same tolerance."""
+    best = native.simd_supported()
+    lower = native.SIMD_PATHS[:native.SIMD_PATHS.index(best)]
+    assert "portable" in lower or best == "portable"
+    for value in lower:
+        p = _run_simd(tmp_path, value)
+        assert p.returncode == 0, p.stderr[-2000:]
+        res = json.loads(p.stdout.split("RESULT", 1)[1])
+        assert res["path"] == value
+        for k, err in res["err"].items():
+            assert err < 2e-5, (value, k, err)
+
+
+def test_bad_simd_request_is_refused(tmp_path):
+    """$JSPH_SIMD naming no variant, or one this CPU cannot run, stops with a message naming the
+    variable, the value and the allowed ones (no silent fallback to another variant)."""
+    bad = ["sse9"]
+    if native.simd_supported() != "avx512":
+        bad.append("avx512")
+    for value in bad:
+        p = _run_simd(tmp_path, value)
+        assert p.returncode != 0
+        assert "JSPH_SIMD" in p.stderr and repr(value) in p.stderr, p.stderr[-2000:]
+        assert "RESULT" not in p.stdout
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -1,0 +1,315 @@
+// The float32, 3-D pair loops of native_pairs.cc with packed neighbour rows (native_simd.h): per
+// slot, 16 particles i at a time, their 16 neighbour rows loaded and transposed. Same formulas and
+// order of additions as the portable loops of native_pairs.cc, except that the force adds its
+// three products straight into the accumulator (results differ from the portable loop by ~1e-7
+// relative).
+//
+// Written once on the 16-lane layer of native_simd.h and compiled once per ISA: native_pairs.cc
+// includes this file inside each target region with JSPH_SIMD_NS naming the ISA's namespace
+// (jsph::simd::avx512, jsph::simd::avx2), so every function here is that ISA's own copy. The
+// entry points are the static members of Loops (a tag type the FFI handlers dispatch on).
+// No include guard: included once per ISA.
+#if !defined(JSPH_SIMD_NS)
+#error "native_packed.h is included by native_pairs.cc inside a target region"
+#endif
+
+namespace jsph::simd::JSPH_SIMD_NS {
+
+struct Loops {
+  // The skeleton the packed loops share: for each used slot k and each group of up to 16
+  // particles i..i+m-1 of the block (offset l in the block's accumulators), the neighbours'
+  // packed rows as 16 component vectors r, handed to body(k, i, l, m, r).
+  template <class Body>
+  static void for_each_group16(const Packed& p, const int32_t* __restrict j, int64_t n, int64_t K,
+                               int64_t i0, int64_t i1, Body&& body) {
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W;
+        V r[W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        body(k, i, i - i0, m, r);
+      }
+    }
+  }
+
+  // The packed loops do not read the stored per-pair weights (g, c, hg, dwdr of
+  // sph.pair_arrays): they recompute them from the reference positions X and volumes V in the
+  // neighbour rows, with the correction L applied per particle (spline16 says why). The portable
+  // loops read them. Pair (i, j), X_ij = X_i - X_j, R = |X_ij|:
+  //   gw_ij = V_j dW/dR(R) X_ij / R,  g = L_i gw,  c = L_j gw,  hg = V_i V_j W(R) / R^2,
+  //   dwdr = dW/dR
+  // Volumes are packed in units of V_ref and the kernel in units of 1/V_ref (volume_unit); the
+  // pack functions and the loops derive V_ref from the same float h argument.
+  // Lanes of empty slots (j = i, R = 0) and past the block's end are masked to zero.
+  static Mask real_pairs(V R2, int64_t m) { return gt(R2, zero()) & lanes(m); }
+  // R2 with the masked lanes set to 1, so the spline stays finite there.
+  static V safe_r2(Mask ok, V R2) { return blend(ok, set1(1.f), R2); }
+
+  // Row layout of the deformation-gradient loop: x (0-2), X (3-5), V (6), and with the
+  // viscosity v (7-9), m (10).
+  static void pack_grad(const Packed& p, const float* x, const float* X, const float* V_,
+                        float h, const float* v, const float* m, int64_t i0, int64_t i1) {
+    const float inv_vref = 1.f / volume_unit(h);
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[11] = {};
+      for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = X[i * 3 + a];
+      r[6] = V_[i] * inv_vref;
+      if (v)
+        for (int a = 0; a < 3; ++a) r[7 + a] = v[i * 3 + a];
+      if (m) r[10] = m[i];
+      pack_row(p, i, r, 11);
+    }
+  }
+
+  // F_i = [sum_j (x_j - x_i) (x) gw_ij] L_i^T (= sum_j (x_j - x_i) (x) g_ij), and with kVisc the
+  // viscosity sums A, B of viscosity_block from the same rows and the same dW/dR: one pass over
+  // the pairs instead of two (sph.deformation_gradient_and_viscosity).
+  template <bool kVisc>
+  static void grad_block16(const Packed& p, const int32_t* __restrict j,
+                           const float* __restrict L, float h, float* __restrict F,
+                           float* __restrict A, float* __restrict B, int64_t n, int64_t K,
+                           int64_t i0, int64_t i1) {
+    alignas(64) float M[9][kBlock] = {}, accA[kVisc ? 3 : 1][kBlock] = {},
+                      accB[kVisc ? 3 : 1][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), inv_vref = set1(1.f / vref);
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V XX[3], dx[3], R2 = zr;
+      for (int a = 0; a < 3; ++a) {
+        XX[a] = sub(col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
+        R2 = fmadd(XX[a], XX[a], R2);
+        dx[a] = sub(r[a], col(p, a, i));              // x_j - x_i
+      }
+      const Mask ok = real_pairs(R2, m);
+      V dw, dw_r;
+      spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+      const V s = maskz_mul(ok, r[6], dw_r);          // gw = s X_ij
+      for (int b = 0; b < 3; ++b) {
+        const V gwb = mul(s, XX[b]);
+        for (int a = 0; a < 3; ++a)
+          store(M[a * 3 + b] + l, fmadd(dx[a], gwb, load(M[a * 3 + b] + l)));
+      }
+      if constexpr (kVisc) {        // as viscosity_block16, with x_ij = -dx
+        V r2 = zr, vr = zr;
+        for (int a = 0; a < 3; ++a) {
+          r2 = fmadd(dx[a], dx[a], r2);
+          vr = fmadd(sub(r[7 + a], col(p, 7 + a, i)), dx[a], vr);
+        }
+        const Mask on = lt(vr, zr) & gt(r2, zr) & ok;
+        const V mu = div(mul(hv, vr), add(r2, eps2));
+        const V w = maskz_div(on, mul(mul(r[10], dw), inv_vref), sqrt(r2));   // dW/dR itself
+        const V wm = mul(w, mu), wmm = mul(wm, mu);
+        for (int a = 0; a < 3; ++a) {
+          store(accA[a] + l, fnmadd(wm, dx[a], load(accA[a] + l)));
+          store(accB[a] + l, fnmadd(wmm, dx[a], load(accB[a] + l)));
+        }
+      }
+    });
+    for (int64_t i = i0; i < i1; ++i) {
+      const float* Li = L + i * 9;
+      const int64_t o = i - i0;
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) {
+          float s = 0;
+          for (int c = 0; c < 3; ++c) s += M[a * 3 + c][o] * Li[b * 3 + c];
+          F[i * 9 + a * 3 + b] = s;
+        }
+      if constexpr (kVisc)
+        for (int a = 0; a < 3; ++a) A[i * 3 + a] = accA[a][o], B[i * 3 + a] = accB[a][o];
+    }
+  }
+
+  // Row layout of the hourglass loops: x (0-2), F (3-11), X (12-14), V (15).
+  static void pack_hourglass(const Packed& p, const float* x, const float* F, const float* X,
+                             const float* V_, float h, int64_t i0, int64_t i1) {
+    const float inv_vref = 1.f / volume_unit(h);
+    for (int64_t i = i0; i < i1; ++i) {
+      float v[16];
+      for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a], v[12 + a] = X[i * 3 + a];
+      for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
+      v[15] = V_[i] * inv_vref;
+      pack_row(p, i, v, 16);
+    }
+  }
+
+  // hg_ij = V_i V_j W(R) / R^2, from V_i V_j W in units of V_ref (S in units of 1/V_ref; vref
+  // restores it): the same number from either end of the pair, so the hourglass pair forces stay
+  // exactly antisymmetric.
+  static V hourglass_weight(const Packed& p, const Spline16& S, V vref, int64_t i, const V* r,
+                            Mask ok, V R2) {
+    V dw, dw_r, w;
+    const V R2s = safe_r2(ok, R2);
+    spline16(S, R2s, dw, dw_r, &w);
+    const V vv = mul(col(p, 15, i), r[15]);
+    return mul(maskz_div(ok, mul(vv, w), R2s), vref);
+  }
+
+  static void hourglass_block16(const Packed& p, const int32_t* __restrict j, float h,
+                                float* __restrict f, int64_t n, int64_t K, int64_t i0,
+                                int64_t i1) {
+    alignas(64) float acc[3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), two = set1(2.f), vr = set1(vref);
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V dx[3], Xij[3], r2 = zr, pd = zr, R2 = zr;
+      for (int a = 0; a < 3; ++a) {
+        dx[a] = sub(r[a], col(p, a, i));
+        Xij[a] = sub(r[12 + a], col(p, 12 + a, i));
+        r2 = fmadd(dx[a], dx[a], r2);
+        R2 = fmadd(Xij[a], Xij[a], R2);
+      }
+      for (int a = 0; a < 3; ++a) {
+        V pred = zr;
+        for (int b = 0; b < 3; ++b)
+          pred = fmadd(add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]), Xij[b], pred);
+        pd = fmadd(pred, dx[a], pd);
+      }
+      const Mask real = real_pairs(R2, m);
+      const Mask ok = gt(r2, zr) & real;
+      const V hw = hourglass_weight(p, S, vr, i, r, real, R2);
+      const V s = maskz_mul(ok, hw, sub(maskz_div(ok, pd, r2), two));
+      for (int a = 0; a < 3; ++a) store(acc[a] + l, fmadd(s, dx[a], load(acc[a] + l)));
+    });
+    for (int64_t i = i0; i < i1; ++i)
+      for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
+  }
+
+  static void hourglass_energy_block16(const Packed& p, const int32_t* __restrict j, float h,
+                                       float* __restrict s, float* __restrict Pi, int64_t n,
+                                       int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), half = set1(0.5f), vr = set1(vref);
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V Xij[3], R2 = zr;
+      for (int b = 0; b < 3; ++b) {
+        Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
+        R2 = fmadd(Xij[b], Xij[b], R2);
+      }
+      const V hw = hourglass_weight(p, S, vr, i, r, real_pairs(R2, m), R2);
+      for (int a = 0; a < 3; ++a) {
+        V pred = zr;
+        for (int b = 0; b < 3; ++b)
+          pred = fmadd(add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]), Xij[b], pred);
+        const V dxa = sub(r[a], col(p, a, i));
+        const V w = mul(hw, fmsub(half, pred, dxa));
+        store(acc[a] + l, add(load(acc[a] + l), w));
+        for (int b = 0; b < 3; ++b)
+          store(accP[a * 3 + b] + l, fmadd(w, Xij[b], load(accP[a * 3 + b] + l)));
+      }
+    });
+    for (int64_t i = i0; i < i1; ++i) {
+      for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
+      for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
+    }
+  }
+
+  // Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
+  // c_ij = L_j gw_ij and g_ij = L_i gw_ij the force is a sum of pair terms,
+  //   f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij] = sum_j V_i V_j dW/dR / R (P_i L_i + P_j L_j) X_ij,
+  // each formed here from numbers that are the same from either end of the pair (V_i V_j, R, the
+  // sum P_i L_i + P_j L_j) and X_ij = -X_ji, so the pair's two terms are exactly opposite in
+  // float32 too and a free body's momentum changes only by the rounding of the per-particle sums
+  // (the stored c and g, rounded separately, do not have this property).
+  static void pack_force(const Packed& p, const float* P, const float* L, const float* X,
+                         const float* V_, float h, int64_t i0, int64_t i1) {
+    const float inv_vref = 1.f / volume_unit(h);
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[13];
+      const float *Pi = P + i * 9, *Li = L + i * 9;
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) {
+          float s = 0;
+          for (int c = 0; c < 3; ++c) s += Pi[a * 3 + c] * Li[c * 3 + b];
+          r[a * 3 + b] = s;
+        }
+      for (int a = 0; a < 3; ++a) r[9 + a] = X[i * 3 + a];
+      r[12] = V_[i] * inv_vref;
+      pack_row(p, i, r, 13);
+    }
+  }
+
+  static void force_block16(const Packed& p, const int32_t* __restrict j, float h,
+                            float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float acc[3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);          // V_i V_j dW/dR in units of V_ref, restored below
+    const V zr = zero();
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V XX[3], R2 = zr;
+      for (int a = 0; a < 3; ++a) {
+        XX[a] = sub(col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
+        R2 = fmadd(XX[a], XX[a], R2);
+      }
+      const Mask ok = real_pairs(R2, m);
+      V dw, dw_r;
+      spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+      const V w = maskz_mul(ok, mul(col(p, 12, i), r[12]), dw_r);
+      for (int a = 0; a < 3; ++a) {
+        V t = zr;
+        for (int b = 0; b < 3; ++b) t = fmadd(add(col(p, a * 3 + b, i), r[a * 3 + b]), XX[b], t);
+        store(acc[a] + l, fmadd(w, t, load(acc[a] + l)));
+      }
+    });
+    for (int64_t i = i0; i < i1; ++i)
+      for (int a = 0; a < 3; ++a) f[i * 3 + a] = vref * acc[a][i - i0];
+  }
+
+  // Row layout of the viscosity loop: x (0-2), v (3-5), m (6), X (7-9).
+  static void pack_viscosity(const Packed& p, const float* x, const float* v, const float* m,
+                             const float* X, int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[10];
+      for (int a = 0; a < 3; ++a)
+        r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a], r[7 + a] = X[i * 3 + a];
+      r[6] = m[i];
+      pack_row(p, i, r, 10);
+    }
+  }
+
+  static void viscosity_block16(const Packed& p, const int32_t* __restrict j, float h,
+                                float* __restrict A, float* __restrict B, int64_t n, int64_t K,
+                                int64_t i0, int64_t i1) {
+    alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
+    const Spline16 S(h);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h);
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V xij[3], r2 = zr, vr = zr, R2 = zr;
+      for (int a = 0; a < 3; ++a) {
+        xij[a] = sub(col(p, a, i), r[a]);
+        r2 = fmadd(xij[a], xij[a], r2);
+        vr = fmadd(sub(col(p, 3 + a, i), r[3 + a]), xij[a], vr);
+        const V Xa = sub(col(p, 7 + a, i), r[7 + a]);
+        R2 = fmadd(Xa, Xa, R2);
+      }
+      const Mask real = real_pairs(R2, m);
+      V dw, dw_r;
+      spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
+      const Mask on = lt(vr, zr) & gt(r2, zr) & real;
+      const V mu = div(mul(hv, vr), add(r2, eps2));
+      const V w = maskz_div(on, mul(r[6], dw), sqrt(r2));
+      const V wm = mul(w, mu), wmm = mul(wm, mu);
+      for (int a = 0; a < 3; ++a) {
+        store(accA[a] + l, fmadd(wm, xij[a], load(accA[a] + l)));
+        store(accB[a] + l, fmadd(wmm, xij[a], load(accB[a] + l)));
+      }
+    });
+    for (int64_t i = i0; i < i1; ++i)
+      for (int a = 0; a < 3; ++a) {
+        A[i * 3 + a] = accA[a][i - i0];
+        B[i * 3 + a] = accB[a][i - i0];
+      }
+  }
+};
+
+}  // namespace jsph::simd::JSPH_SIMD_NS
