@@ -12,11 +12,11 @@
 // weights (g, c, hg, dwdr) as the JAX functions and differ from them only by the order of
 // floating-point additions; the packed float32 loops recompute those weights from the reference
 // geometry (X, V, L, h: every op gets it after the JAX function's arrays) and agree to float32
-// rounding (see "The packed loops do not read the stored per-pair weights" below).
+// rounding (see "The packed loops do not read the stored per-pair weights" in native_packed.h).
 //
 //   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
 //   jsph_grad_viscosity  F and the viscosity sums A, B below in one pass (packed loops; the
-//                   portable build runs the two loops)
+//                   portable path runs the two loops)
 //   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
 //   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i,
 //                   X_ij = X_j - X_i from the reference positions (cheaper than reading it)
