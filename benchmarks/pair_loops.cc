@@ -15,6 +15,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <ctime>
 #include <fstream>
 #include <functional>
 #include <string>
@@ -94,6 +95,14 @@ double seconds() {
       .count();
 }
 
+// CPU time of the calling thread: with one thread (no workers) the whole call's work, and
+// unlike the wall time blind to the time the thread waits for a core on a shared machine.
+double thread_seconds() {
+  timespec t;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+  return double(t.tv_sec) + 1e-9 * double(t.tv_nsec);
+}
+
 double max_rel_diff(const std::vector<float>& a, const std::vector<float>& b) {
   double d = 0, s = 0;
   for (size_t i = 0; i < a.size(); ++i) {
@@ -135,13 +144,13 @@ int main(int argc, char** argv) {
     std::string term, impl;
     std::vector<float> out1, out2, out3;
     std::function<void(Variant&)> run;
-    std::vector<double> t;
+    std::vector<double> t, cpu;
   };
   std::vector<Variant> vs;
   auto add = [&](const char* term, const char* impl, int64_t w1, int64_t w2,
                  std::function<void(Variant&)> fn, int64_t w3 = 1) {
     vs.push_back({term, impl, std::vector<float>(n * w1), std::vector<float>(n * w2),
-                  std::vector<float>(n * w3), fn, {}});
+                  std::vector<float>(n * w3), fn, {}, {}});
   };
   add("internal_force", "portable", 3, 1, [&](Variant& o) {
     blocks([&](int64_t a, int64_t b) {
@@ -247,9 +256,10 @@ int main(int argc, char** argv) {
   for (auto& o : vs) o.run(o);                       // warm-up
   for (int r = 0; r < reps; ++r)
     for (auto& o : vs) {
-      const double t0 = seconds();
+      const double t0 = seconds(), c0 = thread_seconds();
       o.run(o);
       o.t.push_back(seconds() - t0);
+      o.cpu.push_back(thread_seconds() - c0);
     }
   std::printf("{\"particles\": %lld, \"slots\": %lld, \"threads\": %d, \"reps\": %d, "
               "\"packed_available\": [",
@@ -261,15 +271,18 @@ int main(int argc, char** argv) {
     auto& o = vs[q];
     std::vector<double> t = o.t;
     std::sort(t.begin(), t.end());
+    std::vector<double> c = o.cpu;
+    std::sort(c.begin(), c.end());
     double diff = 0;
     for (auto& p : vs)                               // against the portable loop of the term
       if (p.term == o.term && p.impl == "portable")
         diff = std::max({max_rel_diff(o.out1, p.out1), max_rel_diff(o.out2, p.out2),
                          max_rel_diff(o.out3, p.out3)});
     std::printf("%s{\"term\": \"%s\", \"impl\": \"%s\", \"median_ms\": %.4f, \"min_ms\": %.4f, "
-                "\"p90_ms\": %.4f, \"max_rel_diff_vs_portable\": %.3g}",
+                "\"p90_ms\": %.4f, \"median_thread_cpu_ms\": %.4f, \"min_thread_cpu_ms\": %.4f, "
+                "\"max_rel_diff_vs_portable\": %.3g}",
                 q ? ", " : "", o.term.c_str(), o.impl.c_str(), 1e3 * t[t.size() / 2], 1e3 * t[0],
-                1e3 * t[t.size() * 9 / 10], diff);
+                1e3 * t[t.size() * 9 / 10], 1e3 * c[c.size() / 2], 1e3 * c[0], diff);
   }
   std::printf("]}\n");
   return 0;

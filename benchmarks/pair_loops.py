@@ -94,17 +94,27 @@ def main(argv=None):
     med = {(v["term"], v["impl"]): v["median_ms"] for v in r["variants"]}
     r["speedup_median"] = {f"{t} {impl}": med[(t, "portable")] / med[(t, impl)]
                            for t, impl in med if impl != "portable"}
+    if a.threads == 1:      # the calling thread's CPU time is then the call's whole work
+        cpu = {(v["term"], v["impl"]): v["median_thread_cpu_ms"] for v in r["variants"]}
+        r["speedup_median_thread_cpu"] = {f"{t} {impl}": cpu[(t, "portable")] / cpu[(t, impl)]
+                                          for t, impl in cpu if impl != "portable"}
     for v in r["variants"]:
         print(f"{v['term']:22s} {v['impl']:9s} median {v['median_ms']:.3f} ms  "
-              f"(min {v['min_ms']:.3f}, p90 {v['p90_ms']:.3f})  "
+              f"(min {v['min_ms']:.3f}, p90 {v['p90_ms']:.3f}; thread CPU median "
+              f"{v['median_thread_cpu_ms']:.3f})  "
               f"diff {v['max_rel_diff_vs_portable']:.2g}")
     print("speed-up (median):", {k: round(s, 2) for k, s in r["speedup_median"].items()})
+    if "speedup_median_thread_cpu" in r:
+        print("speed-up (median thread CPU time):",
+              {k: round(s, 2) for k, s in r["speedup_median_thread_cpu"].items()})
     payload = {"case": f"sphere JC+contact+adhesion 500 m/s, float32, spacing {a.spacing:g} m, "
                        f"state after {a.warm} steps", "compiler": cxx,
                "flags": list(native.FLAGS) + a.extra_flags.split(),
                "library_simd_path": native.simd_path(), **r,
                "load_average_before": load0, "load_average_after": os.getloadavg(),
-               "unit": "wall ms per call, both variants interleaved within each repetition"}
+               "unit": "wall ms per call, all variants interleaved within each repetition; "
+                       "thread CPU ms: CPU time of the calling thread (the whole call with "
+                       "--threads 1, insensitive to waiting for a core on a loaded machine)"}
     print(f"wrote {_common.write(a.out, payload)}")
 
 
