@@ -41,7 +41,8 @@ Building: ``$JSPH_CXX`` or ``$CXX`` or the first of g++/c++/clang++ on the PATH 
 with jaxlib's FFI headers (``jax.ffi.include_dir()``) into ``$JSPH_CACHE_DIR`` (default
 ``~/.cache/jsph``), keyed by a hash of the source, the flags, the compiler and the jaxlib version
 (not the CPU: the build is the same for every CPU), and written atomically (parallel processes
-may build at the same time). About 30 s of one core, once per machine and source.
+may build at the same time). About 40 s of CPU time on the 2-core AMD EPYC (the packed loops
+are compiled once per ISA), once per machine and source.
 """
 from __future__ import annotations
 
