@@ -1,9 +1,9 @@
 // Interleaved A/B timing of the native pair loops (benchmarks/pair_loops.py compiles and runs it).
 //
-// It includes jsph/native_pairs.cc itself, so both implementations of each float32 3-D loop are
-// the library's own: the portable one (one hardware gather per neighbour value, stored pair
-// weights) and, where the compiler targets AVX-512, the packed-row one (native_simd.h, including
-// its packing pass, the pair weights recomputed from X, V and L).
+// It includes jsph/native_pairs.cc itself, so every implementation of each float32 3-D loop is
+// the library's own: the portable one (one gather per neighbour value, stored pair weights) and
+// the packed-row ones this CPU runs, AVX2 and AVX-512 (native_packed.h on native_simd.h, including
+// the packing pass, the pair weights recomputed from X, V and L).
 // Each repetition calls every variant once in turn, so the machine's drift (tens of percent
 // from hour to hour here) hits all variants alike; the medians are compared.
 //
@@ -15,6 +15,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <ctime>
 #include <fstream>
 #include <functional>
 #include <string>
@@ -94,6 +95,14 @@ double seconds() {
       .count();
 }
 
+// CPU time of the calling thread: with one thread (no workers) the whole call's work, and
+// unlike the wall time blind to the time the thread waits for a core on a shared machine.
+double thread_seconds() {
+  timespec t;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+  return double(t.tv_sec) + 1e-9 * double(t.tv_nsec);
+}
+
 double max_rel_diff(const std::vector<float>& a, const std::vector<float>& b) {
   double d = 0, s = 0;
   for (size_t i = 0; i < a.size(); ++i) {
@@ -127,7 +136,7 @@ int main(int argc, char** argv) {
              gsum = load<float>(dir, "gsum", n * 3),
              hg = load<float>(dir, "hg", K * n), dwdr = load<float>(dir, "dwdr", K * n),
              vol = load<float>(dir, "vol", n), hv = load<float>(dir, "h", 1),
-             L = load<float>(dir, "L", n * 9);
+             L_ = load<float>(dir, "L", n * 9);
   const auto j = load<int32_t>(dir, "j", K * n);
   const float h = hv[0];
 
@@ -135,13 +144,13 @@ int main(int argc, char** argv) {
     std::string term, impl;
     std::vector<float> out1, out2, out3;
     std::function<void(Variant&)> run;
-    std::vector<double> t;
+    std::vector<double> t, cpu;
   };
   std::vector<Variant> vs;
   auto add = [&](const char* term, const char* impl, int64_t w1, int64_t w2,
                  std::function<void(Variant&)> fn, int64_t w3 = 1) {
     vs.push_back({term, impl, std::vector<float>(n * w1), std::vector<float>(n * w2),
-                  std::vector<float>(n * w3), fn, {}});
+                  std::vector<float>(n * w3), fn, {}, {}});
   };
   add("internal_force", "portable", 3, 1, [&](Variant& o) {
     blocks([&](int64_t a, int64_t b) {
@@ -179,88 +188,101 @@ int main(int argc, char** argv) {
                                 o.out2.data(), o.out3.data(), n, K, a, b);
     });
   }, 3);
-  bool packed = false;
-#if defined(__AVX512F__)
-  packed = true;
+  // The packed variants this CPU runs (each ISA's own copy of native_packed.h).
+  std::vector<std::string> packed;
   simd::Packed pk;
   if (!simd::packed(n, true, pk)) return 3;
   auto pack = [&](auto&& fill) {
     blocks([&](int64_t a, int64_t b) { fill(a, b); });
     simd::zero_tail(pk, n);
   };
-  add("internal_force", "packed", 3, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_force(pk, P.data(), L.data(), X.data(), vol.data(), h, a, b);
+  auto add_packed = [&](const char* impl, auto Lp) {
+    using L = decltype(Lp);
+    packed.push_back(impl);
+    add("internal_force", impl, 3, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_force(pk, P.data(), L_.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) { L::force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b); });
     });
-    blocks([&](int64_t a, int64_t b) {
-      force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+    add("hourglass", impl, 3, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+      });
     });
-  });
-  add("hourglass", "packed", 3, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+    add("hourglass_energy", impl, 3, 9, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+      });
     });
-    blocks([&](int64_t a, int64_t b) {
-      hourglass_block16(pk, j.data(), h, o.out1.data(), n, K, a, b);
+    add("viscosity", impl, 3, 3, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_viscosity(pk, x.data(), v.data(), m.data(), X.data(), a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::viscosity_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+      });
     });
-  });
-  add("hourglass_energy", "packed", 3, 9, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
+    add("deformation_gradient", impl, 9, 1, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_grad(pk, x.data(), X.data(), vol.data(), h, nullptr, nullptr, a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::template grad_block16<false>(pk, j.data(), L_.data(), h, o.out1.data(), nullptr,
+                                        nullptr, n, K, a, b);
+      });
     });
-    blocks([&](int64_t a, int64_t b) {
-      hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
-    });
-  });
-  add("viscosity", "packed", 3, 3, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_viscosity(pk, x.data(), v.data(), m.data(), X.data(), a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      viscosity_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
-    });
-  });
-  add("deformation_gradient", "packed", 9, 1, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), h, nullptr, nullptr, a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      grad_block16<false>(pk, j.data(), L.data(), h, o.out1.data(), nullptr, nullptr, n, K, a, b);
-    });
-  });
-  add("grad_viscosity", "packed", 9, 3, [&](Variant& o) {
-    pack([&](int64_t a, int64_t b) {
-      pack_grad(pk, x.data(), X.data(), vol.data(), h, v.data(), m.data(), a, b);
-    });
-    blocks([&](int64_t a, int64_t b) {
-      grad_block16<true>(pk, j.data(), L.data(), h, o.out1.data(), o.out2.data(), o.out3.data(),
-                         n, K, a, b);
-    });
-  }, 3);
+    add("grad_viscosity", impl, 9, 3, [&](Variant& o) {
+      pack([&](int64_t a, int64_t b) {
+        L::pack_grad(pk, x.data(), X.data(), vol.data(), h, v.data(), m.data(), a, b);
+      });
+      blocks([&](int64_t a, int64_t b) {
+        L::template grad_block16<true>(pk, j.data(), L_.data(), h, o.out1.data(), o.out2.data(),
+                                       o.out3.data(), n, K, a, b);
+      });
+    }, 3);
+  };
+#if JSPH_SIMD_X86
+  const simd::Isa best = simd::supported();
+  if (best >= simd::Isa::kAvx2) add_packed("avx2", simd::avx2::Loops{});
+  if (best >= simd::Isa::kAvx512) add_packed("avx512", simd::avx512::Loops{});
 #endif
   for (auto& o : vs) o.run(o);                       // warm-up
   for (int r = 0; r < reps; ++r)
     for (auto& o : vs) {
-      const double t0 = seconds();
+      const double t0 = seconds(), c0 = thread_seconds();
       o.run(o);
       o.t.push_back(seconds() - t0);
+      o.cpu.push_back(thread_seconds() - c0);
     }
   std::printf("{\"particles\": %lld, \"slots\": %lld, \"threads\": %d, \"reps\": %d, "
-              "\"packed_available\": %s, \"variants\": [",
-              (long long)n, (long long)K, threads, reps, packed ? "true" : "false");
+              "\"packed_available\": [",
+              (long long)n, (long long)K, threads, reps);
+  for (size_t q = 0; q < packed.size(); ++q)
+    std::printf("%s\"%s\"", q ? ", " : "", packed[q].c_str());
+  std::printf("], \"variants\": [");
   for (size_t q = 0; q < vs.size(); ++q) {
     auto& o = vs[q];
     std::vector<double> t = o.t;
     std::sort(t.begin(), t.end());
+    std::vector<double> c = o.cpu;
+    std::sort(c.begin(), c.end());
     double diff = 0;
     for (auto& p : vs)                               // against the portable loop of the term
       if (p.term == o.term && p.impl == "portable")
         diff = std::max({max_rel_diff(o.out1, p.out1), max_rel_diff(o.out2, p.out2),
                          max_rel_diff(o.out3, p.out3)});
     std::printf("%s{\"term\": \"%s\", \"impl\": \"%s\", \"median_ms\": %.4f, \"min_ms\": %.4f, "
-                "\"p90_ms\": %.4f, \"max_rel_diff_vs_portable\": %.3g}",
+                "\"p90_ms\": %.4f, \"median_thread_cpu_ms\": %.4f, \"min_thread_cpu_ms\": %.4f, "
+                "\"max_rel_diff_vs_portable\": %.3g}",
                 q ? ", " : "", o.term.c_str(), o.impl.c_str(), 1e3 * t[t.size() / 2], 1e3 * t[0],
-                1e3 * t[t.size() * 9 / 10], diff);
+                1e3 * t[t.size() * 9 / 10], 1e3 * c[c.size() / 2], 1e3 * c[0], diff);
   }
   std::printf("]}\n");
   return 0;
