@@ -248,19 +248,25 @@ def hourglass() -> str:
 
 
 def vs_lammps() -> str:
-    d = load("vs_lammps_recompute.json")
     names = {"elastic": "elastic, 20 m/s", "jc": "Johnson–Cook, 500 m/s"}
-    out = ["| sphere-on-block, 17,007 particles | steps | jsph float32 | SMD 1 rank | SMD 2 ranks | "
-           "jsph / SMD 1 rank | jsph / SMD 2 ranks |", "|---|---|---|---|---|---|---|"]
-    for n, c in d["cases"].items():
-        r = c["throughput_ratio"]
-        out.append(f"| {names.get(n, n)} | {c['steps']} | {c['jsph']['particle_steps_per_second']:.3g} | "
-                   f"{c['lammps']['1']['particle_steps_per_second']:.3g} | "
-                   f"{c['lammps']['2']['particle_steps_per_second']:.3g} | "
-                   f"{r['jsph_over_lammps_1rank']:.1f}× | {r['jsph_over_lammps_2rank']:.1f}× |")
-    m = d["machine"]
-    out += ["", f"Particle-steps per second, same particles, time step and steps in both codes, one "
-            f"invocation; {cpu(m)}, load average {m['load_average_at_start'][0]:.1f} at the start."]
+    out = ["| CPU (packed loops) | sphere-on-block, 17,007 particles | steps | jsph float32 | SMD 1 rank | "
+           "SMD 2 ranks | jsph / SMD 1 rank | jsph / SMD 2 ranks |", "|---|---|---|---|---|---|---|---|"]
+    notes = []
+    for name in ("vs_lammps_recompute.json", "vs_lammps_avx2.json"):
+        d = load(name)
+        m = d["machine"]
+        for n, c in d["cases"].items():
+            r = c["throughput_ratio"]
+            out.append(f"| {cpu(m)} | {names.get(n, n)} | {c['steps']} | "
+                       f"{c['jsph']['particle_steps_per_second']:.3g} | "
+                       f"{c['lammps']['1']['particle_steps_per_second']:.3g} | "
+                       f"{c['lammps']['2']['particle_steps_per_second']:.3g} | "
+                       f"{r['jsph_over_lammps_1rank']:.1f}× | {r['jsph_over_lammps_2rank']:.1f}× |")
+        notes.append(f"{cpu(m)}: load average {m['load_average_at_start'][0]:.1f} at the start"
+                     + (" (shared machine)" if m.get("shared") else ""))
+    out += ["", "Particle-steps per second, same particles, time step and steps in both codes, one "
+            "invocation per CPU (`results/" + "`, `results/".join(("vs_lammps_recompute.json", "vs_lammps_avx2.json"))
+            + "`); " + "; ".join(notes) + "."]
     return "\n".join(out)
 
 
@@ -485,7 +491,7 @@ TABLES = {
     "stability": (stability, ["stability.json"]),
     "time_step": (time_step, ["time_step.json"]),
     "hourglass": (hourglass, ["hourglass.json"]),
-    "vs_lammps": (vs_lammps, ["vs_lammps_recompute.json"]),
+    "vs_lammps": (vs_lammps, ["vs_lammps_recompute.json", "vs_lammps_avx2.json"]),
     "scaling": (scaling, ["scaling.json"]),
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
     "gradients": (gradients, ["gradients.json"]),
