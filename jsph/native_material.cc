@@ -3,8 +3,8 @@
 //
 // Why: the pure-JAX update is ~40 small elementwise kernels over (n, 3, 3) arrays whose minor
 // axis of 3 does not vectorise, plus 24 fixed Newton iterations on every particle (fixed so that
-// it traces and differentiates). Measured on the 2-core Xeon, 17,007 particles, float32: 13 ms
-// per step, the largest term of the impact step. Here one pass per particle keeps everything in
+// it traces and differentiates): the largest term of the pure-JAX impact step
+// (results/step_terms.json). Here one pass per particle keeps everything in
 // registers, and the Newton iteration of the radial return stops when it has converged (elastic
 // particles, most of them, never enter it).
 //
