@@ -318,21 +318,8 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
         p = _figure("fig8", suffix)
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
     if states:
-        from jsph import plasticity
-        vs = sorted(states)
-        fig, ax = plt.subplots(3, len(vs), figsize=(4 * len(vs), 9), constrained_layout=True, squeeze=False)
-        for j, v in enumerate(vs):
-            r = states[v]
-            x = np.asarray(r.state.x) * 1e6
-            sub = r.state.terms["sph"]
-            fields = {"plastic strain p": np.asarray(sub["p"]),
-                      "von Mises [MPa]": np.asarray(plasticity.von_mises(plasticity._dev(sub["sigma"]))) / 1e6,
-                      "temperature [K]": np.asarray(sub["T"])}
-            sl = np.abs(x[:, 1]) < r.sim.model.spacing * 1e6
-            for i, (name, f) in enumerate(fields.items()):
-                sc = ax[i, j].scatter(x[sl, 0], x[sl, 2], c=f[sl], s=6, cmap="jet")
-                ax[i, j].set_aspect("equal"); ax[i, j].set_title(f"{v} m/s: {name}, max {f.max():.3g}")
-                fig.colorbar(sc, ax=ax[i, j], shrink=0.8)
+        from jsph.plot import deformed_shapes
+        fig = deformed_shapes(states)
         p = _figure("shapes", suffix)
         fig.savefig(p, dpi=110); plt.close(fig); paths.append(str(p))
     return paths

@@ -25,7 +25,7 @@ import pathlib
 
 import numpy as np
 
-from . import contact
+from . import contact, plasticity
 from .io import load
 
 BODY_NAMES = {0: "impactor", 1: "target"}
@@ -219,3 +219,26 @@ def plot_sweep(path, out_dir=None) -> list[str]:
     plt.close(fig)
     written.append(str(p))
     return written
+
+
+def deformed_shapes(runs: dict):
+    """Figs. 9–11 style figure: for each run of `runs` ({impact velocity [m/s]: driver result}),
+    the slice |y| < spacing of its final state coloured by accumulated plastic strain, von Mises
+    stress [MPa] and temperature [K], one column per velocity. Returns the matplotlib figure."""
+    plt = _plt()
+    vs = sorted(runs)
+    fig, ax = plt.subplots(3, len(vs), figsize=(4 * len(vs), 9), constrained_layout=True, squeeze=False)
+    for j, v in enumerate(vs):
+        r = runs[v]
+        x = np.asarray(r.state.x) * 1e6
+        sub = r.state.terms["sph"]
+        fields = {"plastic strain p": np.asarray(sub["p"]),
+                  "von Mises [MPa]": np.asarray(plasticity.von_mises(plasticity._dev(sub["sigma"]))) / 1e6,
+                  "temperature [K]": np.asarray(sub["T"])}
+        sl = np.abs(x[:, 1]) < r.sim.model.spacing * 1e6
+        for i, (name, f) in enumerate(fields.items()):
+            sc = ax[i, j].scatter(x[sl, 0], x[sl, 2], c=f[sl], s=6, cmap="jet")
+            ax[i, j].set_aspect("equal")
+            ax[i, j].set_title(f"{v:g} m/s: {name}, max {f.max():.3g}", fontsize=9)
+            fig.colorbar(sc, ax=ax[i, j], shrink=0.8)
+    return fig

@@ -37,7 +37,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import jsph
-from jsph import driver, plasticity
+from jsph import driver
+from jsph.plot import deformed_shapes
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
 RESULTS = pathlib.Path(jsph.__file__).resolve().parents[1] / "benchmarks" / "results"
@@ -116,19 +117,8 @@ for v in (300, 600, 700):
           f"stuck {100 * s['stuck_fraction']:.1f} %, balance {100 * s['energy']['balance_error']:+.3f} %")
 print(f"{time.perf_counter() - t0:.1f} s")""")
 
-code("""fig, ax = plt.subplots(3, 3, figsize=(12, 9), constrained_layout=True)
-for j, v in enumerate(sorted(states)):
-    r = states[v]
-    x = np.asarray(r.state.x) * 1e6
-    sub = r.state.terms["sph"]
-    fields = {"plastic strain p": np.asarray(sub["p"]),
-              "von Mises [MPa]": np.asarray(plasticity.von_mises(plasticity._dev(sub["sigma"]))) / 1e6,
-              "temperature [K]": np.asarray(sub["T"])}
-    sl = np.abs(x[:, 1]) < r.sim.model.spacing * 1e6
-    for i, (name, f) in enumerate(fields.items()):
-        sc = ax[i, j].scatter(x[sl, 0], x[sl, 2], c=f[sl], s=6, cmap="jet")
-        ax[i, j].set_aspect("equal"); ax[i, j].set_title(f"{v} m/s: {name}, max {f.max():.3g}", fontsize=9)
-        fig.colorbar(sc, ax=ax[i, j], shrink=0.8)""")
+code("""fig = deformed_shapes(states)
+plt.show()""")
 
 md("""**Checks.** Every run closes its energy balance (the work of every term is booked), and a
 faster impact deforms and heats the particle more: peak plastic strain and temperature grow with
