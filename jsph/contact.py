@@ -252,6 +252,9 @@ def static_options(ps, flat: dict, radius=None) -> dict:
             "contact.active_capacity": int(flat.get("contact.active_capacity", 0)
                                            or min(len(surf) * (kc + kl), _ceil4(2 * len(surf) + 16))),
             "contact.tolerance": float(flat.get("contact.tolerance", 1e-6)),
+            "contact.solver": str(flat.get("contact.solver", "accelerated")),
+            "contact.warm_start": bool(flat.get("contact.warm_start", True))
+            and warm_start_possible(len(surf)),
             "contact.n_surface": int(len(surf))}
 
 
@@ -397,8 +400,41 @@ def initial_substate(model: Model, params) -> dict:
             "link_j": link_j, "link_active": used, "link_broken": jnp.zeros((nr, kl), bool),
             "link_W": z, "link_lam": z, "link_E": E, "link_dmax": z, "link_hidden": z,
             "residual": jnp.zeros((), dtype), "iterations": jnp.zeros((), jnp.int32),
+            "unconverged": jnp.zeros((), jnp.int32),
+            **_warm_init(model, dtype),
             "n_contacts": jnp.zeros((), jnp.int32),
             "min_gap": jnp.full((), jnp.inf, dtype), "mean_gap": jnp.zeros((), dtype)}
+
+
+# Warm start of the contact solve: the last step's multipliers, keyed by the unordered pair of
+# surface indices (lo (n_s + 1) + hi, int32), sorted by key so a lookup is a binary search. Pairs
+# keep their key through candidate-list rebuilds and link creation, where slots move.
+_NO_KEY = np.iinfo(np.int32).max
+
+
+def warm_start_possible(n_surface: int) -> bool:
+    """Whether every pair key (n_s + 1)^2 fits an int32 (n_s up to 46,339)."""
+    return (n_surface + 1) ** 2 < _NO_KEY
+
+
+def _warm_init(model: Model, dtype) -> dict:
+    ka = model.option("contact.active_capacity")
+    return {"warm_key": jnp.full((ka,), _NO_KEY, jnp.int32), "warm_P": jnp.zeros((ka,), dtype)}
+
+
+def _pair_key(a, b, ok, ns: int):
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    return jnp.where(ok, lo * (ns + 1) + hi, _NO_KEY).astype(jnp.int32)
+
+
+def warm_start(sub: dict, key, ok, cap_k):
+    """(ka,) starting multipliers: the last step's for the same pair, projected on this step's
+    bounds (P >= -cap; a pair no longer linked cannot pull), zero for a new pair. No derivative:
+    the converged solve does not depend on its starting point."""
+    keys, P_old = sub["warm_key"], sub["warm_P"]
+    pos = jnp.minimum(jnp.searchsorted(keys, key), keys.shape[0] - 1)
+    hit = ok & (keys[pos] == key)
+    return jax.lax.stop_gradient(jnp.where(hit, jnp.maximum(P_old[pos], -cap_k), 0.0))
 
 
 def initial_work(model: Model) -> dict:
@@ -475,14 +511,27 @@ def _apply(vs, ims, dP, nrm, i, j):
     return vs + ims[:, None] * dv
 
 
-def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, fixed):
+def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, P0, *, tol, iters, fixed,
+            accel=False):
     """Projected Jacobi sweeps with mass splitting on the compacted engaged constraints
     (module docstring, "Contact"): each sweep re-solves every constraint k exactly on the same
     velocities vs (n_s, d) with its own impulse removed, u_base = n_k.(v_a - v_b) - P_k w_k, so
-    that ulo_k <= u <= uhi_k with a pull of at most cap_k, then applies all changes. Stops when
-    max|dP| wt / vref < tol or after `iters` sweeps; `fixed` runs the static trip count (frozen
-    after convergence, same result) that reverse-mode AD needs. Returns (vs, P (k,), final
-    relative residual, sweeps). The native kernel jsph_jacobi does exactly this."""
+    that ulo_k <= u <= uhi_k with a pull of at most cap_k, then applies all changes. The sweeps
+    start from the impulses P0 (k,) applied to vs (the warm start; zeros for a cold one): the
+    fixed point does not depend on where they start, only the number of sweeps to reach it.
+    Stops when max|dP| wt / vref < tol or after `iters` sweeps; `fixed` runs the static trip
+    count (frozen after convergence, same result) that reverse-mode AD needs. Returns (vs, P
+    (k,), final relative residual, sweeps). The native kernel jsph_jacobi does exactly this.
+
+    `accel` (contact.solver = "accelerated"): the same sweep taken at Nesterov's extrapolated
+    point Y = P + beta_k (P - P_prev), beta_k = (t_k - 1)/t_{k+1}, t_{k+1} = (1 + sqrt(1 + 4
+    t_k^2))/2, with the gradient restart of O'Donoghue & Candes (2015, doi:10.1007/s10208-013-
+    9150-3): t = 1 when sum w dP (P_new - P) < 0, the step against the descent direction. A sweep
+    is a projected gradient step of the dual problem with the diagonal metric w (the mass split
+    makes diag(w) >= J M^-1 J^T, so the step is a majorisation), which the extrapolation turns
+    from rate 1 - 1/kappa into about 1 - 1/sqrt(kappa); the residual is then max|P_new - Y| wt /
+    vref. The velocities are affine in P, so v(Y) = v(P) + beta (v(P) - v(P_prev)) costs no
+    extra gather."""
     okb = ok > 0
     nk = _cols(nrm)
 
@@ -491,31 +540,53 @@ def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, *, tol, iters, f
         return sum(nc * (vsp[:, c][a] - vsp[:, c][b]) for c, nc in enumerate(nk))
 
     def sweep(carry):
-        vs, P, res, it, done = carry
-        u_base = rel_u(vs) - P * w             # this constraint's own impulse removed
+        vs, vm, P, Pm, tk, res, it, done = carry
+        if accel:
+            tn = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * tk * tk))
+            beta = (tk - 1.0) / tn
+            vy, Y = vs + beta * (vs - vm), P + beta * (P - Pm)
+        else:
+            tn, vy, Y = tk, vs, P
+        u_base = rel_u(vy) - Y * w             # this constraint's own impulse removed
         push = jnp.maximum(ulo - u_base, 0.0) / w
         pull = jnp.minimum(jnp.maximum(u_base - uhi, 0.0) / w, cap)
-        P_new = jnp.where(okb & ~done, push - pull, P)
-        dP = P_new - P
+        P_new = jnp.where(okb, push - pull, Y)
+        dP = P_new - Y
         r_now = jnp.max(jnp.abs(dP) * wt) / vref
-        vs = _apply(vs, ims, dP, nrm, a, b)
-        res = jnp.where(done, res, r_now)
-        it = jnp.where(done, it, it + 1)
-        return vs, P_new, res, it, done | (r_now < tol)
+        vs_new = _apply(vy, ims, dP, nrm, a, b)
+        restart = jnp.sum(w * dP * (P_new - P)) < 0.0
+        keep = lambda new, old: jnp.where(done, old, new)    # frozen once converged
+        return (keep(vs_new, vs), keep(vs, vm), keep(P_new, P), keep(P, Pm),
+                keep(jnp.where(restart, 1.0, tn), tk), keep(r_now, res),
+                jnp.where(done, it, it + 1), done | (r_now < tol))
 
     dtype = vs.dtype
-    carry = (vs, jnp.zeros(a.shape[0], dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
+    P0 = jnp.where(okb, P0, 0.0).astype(dtype)
+    v0 = _apply(vs, ims, P0, nrm, a, b)
+    one = jnp.ones((), dtype)
+    carry = (v0, v0, P0, P0, one, jnp.zeros((), dtype), jnp.zeros((), jnp.int32),
              jnp.zeros((), bool))
     if fixed:
         # A static trip count: reverse-mode differentiable; sweeps after convergence are no-ops.
-        vs, P, res, it, _ = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
+        out = jax.lax.fori_loop(0, iters, lambda _, c: sweep(c), carry)
     else:
         # Stop at the tolerance (forward-mode differentiable, the cheap default).
-        vs, P, res, it, _ = jax.lax.while_loop(lambda c: (c[3] < iters) & ~c[4], sweep, carry)
+        out = jax.lax.while_loop(lambda c: (c[6] < iters) & ~c[7], sweep, carry)
+    vs, _, P, _, _, res, it, _ = out
     return vs, P, res, it
 
 
-def _jacobi_tangent(primals, tangents, out, *, iters):
+def _nesterov_betas(iters: int) -> np.ndarray:
+    """beta_k = (t_k - 1)/t_{k+1} of Nesterov's schedule, t_1 = 1 (numpy, a static table)."""
+    t, out = 1.0, []
+    for _ in range(iters):
+        tn = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        out.append((t - 1.0) / tn)
+        t = tn
+    return np.asarray(out)
+
+
+def _jacobi_tangent(primals, tangents, out, *, iters, accel=False):
     """Tangent of the converged solve of `_jacobi` (its implicit derivative), from its optimality
     conditions instead of its sweeps. At the fixed point each constraint k is in one of three
     states: P_k > 0 (pushing: u_k = ulo_k), P_k < 0 below the cap (pulling: u_k = uhi_k), capped
@@ -524,11 +595,12 @@ def _jacobi_tangent(primals, tangents, out, *, iters):
     ones, and on the equality set E solves the linear system (J M^-1 J^T)_EE dP_E = dtarget_E -
     (the change of u_E with P held), solved by the same mass-split Jacobi sweeps as the primal
     (`iters` of them, a static trip count: transposable, so reverse mode works through it with
-    the primal's early exit). The split weights w, wt and vref only steer the iteration: they
+    the primal's early exit); with `accel`, Nesterov's extrapolation on its fixed schedule (no
+    restart, so the sweeps stay linear in the right-hand side and transposable). The split weights w, wt and vref only steer the iteration: they
     do not move the fixed point and have no tangent here. Returns the tangents of (vs, P, res,
-    sweeps)."""
-    vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref = primals
-    dvs, _, _, dnrm, dulo, duhi, dcap, _, _, _, dims, _ = (
+    sweeps). The warm start P0 only steers the iteration too: no tangent."""
+    vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, _ = primals
+    dvs, _, _, dnrm, dulo, duhi, dcap, _, _, _, dims, _, _ = (
         native.instantiate(t, p) for t, p in zip(tangents, primals))
     vs_out, P = out[0], out[1]
     okb = ok > 0
@@ -550,26 +622,30 @@ def _jacobi_tangent(primals, tangents, out, *, iters):
     rhs = jnp.where(eq, dtarget - r0, 0.0)
     zero_v = jnp.zeros_like(vs)
 
-    def sweep(_, dPe):
-        du = rel_u(_apply(zero_v, ims, dPe, nrm, a, b), nrm)       # (J M^-1 J^T) dP_E
-        return jnp.where(eq, dPe + (rhs - du) / w, 0.0)
-    dPe = jax.lax.fori_loop(0, iters, sweep, jnp.zeros_like(P))
+    betas = jnp.asarray(_nesterov_betas(iters) if accel else np.zeros(iters), P.dtype)
+
+    def sweep(k, c):
+        x, x_prev = c
+        y = x + betas[k] * (x - x_prev)
+        du = rel_u(_apply(zero_v, ims, y, nrm, a, b), nrm)         # (J M^-1 J^T) y
+        return jnp.where(eq, y + (rhs - du) / w, 0.0), x
+    dPe = jax.lax.fori_loop(0, iters, sweep, (jnp.zeros_like(P), jnp.zeros_like(P)))[0]
     dP = dP0 + dPe
     _, dvs_out = jax.jvp(lambda vs, nrm, ims, P: _apply(vs, ims, P, nrm, a, b),
                          (vs, nrm, ims, P), (dvs, dnrm, dims, dP))
     return dvs_out, dP, jnp.zeros_like(out[2]), np.zeros(out[3].shape, jax.dtypes.float0)
 
 
-def _jacobi_implicit(*arrays, tol, iters, fixed):
+def _jacobi_implicit(*arrays, tol, iters, fixed, accel=False):
     """`_jacobi` with the implicit derivative of `_jacobi_tangent` (the pure-JAX path)."""
     @jax.custom_jvp
     def solve(*arrays):
-        return _jacobi(*arrays, tol=tol, iters=iters, fixed=fixed)
+        return _jacobi(*arrays, tol=tol, iters=iters, fixed=fixed, accel=accel)
 
     @solve.defjvp
     def _(primals, tangents):
         out = solve(*primals)
-        return out, _jacobi_tangent(primals, tangents, out, iters=iters)
+        return out, _jacobi_tangent(primals, tangents, out, iters=iters, accel=accel)
     return solve(*arrays)
 
 
@@ -685,12 +761,20 @@ def contact_stage(model: Model, params, state: State, v_half, m):
                                 jax.ShapeDtypeStruct((), jnp.int32))
     pure = functools.partial(_jacobi_implicit, fixed=model.option("contact.fixed_iterations"))
     iters = int(model.option("contact.iterations"))
+    accel = model.option("contact.solver", "jacobi") == "accelerated"
     solve = native.kernel(model, "jacobi", pure, shapes,
-                          tol=float(model.option("contact.tolerance")), iters=iters,
-                          jvp=lambda p, t, out: _jacobi_tangent(p, t, out, iters=iters))
+                          tol=float(model.option("contact.tolerance")), iters=iters, accel=accel,
+                          jvp=lambda p, t, out: _jacobi_tangent(p, t, out, iters=iters,
+                                                                accel=accel))
     i32 = lambda t: t.astype(jnp.int32)
-    args = (vs, i32(a), i32(b), nrm_k, ulo_k, uhi_k, cap_k, ws_safe, wt_k, i32(ok), ims, vref)
+    key = _pair_key(a, b, ok, ns)
+    warm = model.option("contact.warm_start", False)
+    P0 = warm_start(sub, key, ok, cap_k) if warm else jnp.zeros_like(ulo_k)
+    args = (vs, i32(a), i32(b), nrm_k, ulo_k, uhi_k, cap_k, ws_safe, wt_k, i32(ok), ims, vref, P0)
     vs, Pk, res, it = solve(*args)
+    if warm:
+        order = jnp.argsort(key)
+        sub["warm_key"], sub["warm_P"] = key[order], jax.lax.stop_gradient(Pk[order])
     P = jnp.zeros(nc_all + 1, dtype).at[sel].set(Pk)[:nc_all]
     # A pair left out of the solve that would still interpenetrate is a solver failure.
     u_full = rel_u_full(vs)
@@ -815,7 +899,8 @@ def contact_stage(model: Model, params, state: State, v_half, m):
 
     sub.update(link_j=link_j, link_active=active_new, link_broken=broken_new, link_W=W_new,
                link_lam=lam, link_E=E_tot, link_dmax=dmax, link_hidden=hidden, residual=res,
-               iterations=it, n_contacts=n_contacts, min_gap=jnp.min(g_end), mean_gap=mean_gap)
+               iterations=it, n_contacts=n_contacts, min_gap=jnp.min(g_end), mean_gap=mean_gap,
+               unconverged=sub["unconverged"] + (res >= model.option("contact.tolerance")))
     # Work of all impulses of the stage (contact + adhesion) in the leapfrog energy identity:
     # K^{n+1/2} - K^{n-1/2} = (dt f^n + J) . (v^{n+1/2} + v^{n-1/2})/2, so an impulse J does the
     # work J . (v^{n+1/2} + v^{n-1/2})/2 = J . (x^{n+1} - x^{n-1}) / (2 dt). With no other force
@@ -908,6 +993,8 @@ def summarize(sim, params, state: State, series: dict) -> dict:
             "min_gap_over_spacing": float(np.min(np.asarray(series["min_gap"]))) / model.spacing,
             "contact_residual_max": float(np.max(np.asarray(series["contact_residual"]))),
             "contact_iterations_max": int(np.max(np.asarray(series["contact_iterations"]))),
+            "contact_iterations_mean": float(np.mean(np.asarray(series["contact_iterations"]))),
+            "contact_unconverged_steps": int(sub["unconverged"]),
             "contact_rebuilds": int(sub["rebuilds"]),
             "contact_capacity": model.option("contact.capacity"),
             "contact_capacity_needed": int(sub["need_rows"]),

@@ -118,6 +118,8 @@ KEYS: dict[str, Key] = {
     "contact.iterations": Key(int, "", "projected Gauss–Seidel/Jacobi iterations per step", lo=1),
     "contact.tolerance": Key(float, "", "relative residual tolerance of the contact solve", **POS),
     "contact.fixed_iterations": Key(bool, "", "always run contact.iterations sweeps (false: stop at the tolerance; either way the solve is differentiated through its optimality conditions, in forward and reverse mode)"),
+    "contact.solver": Key(str, "", "contact solve: 'accelerated' (projected Jacobi sweeps with Nesterov extrapolation and gradient restart) or 'jacobi' (plain projected Jacobi sweeps); both with mass splitting, same converged impulses", choices=("accelerated", "jacobi")),
+    "contact.warm_start": Key(bool, "", "start each step's contact solve from the last step's multipliers of the same pairs (false: from zero); the converged impulses are the same, the sweeps fewer"),
     "contact.active_capacity": Key(int, "", "engaged contact constraints per step (0: automatic)", lo=0),
     "adhesion.enabled": Key(bool, "", "cohesive-zone adhesion of contacting pinballs, §2.5"),
     "adhesion.G_c": Key(float, "J/m^2", "adhesion energy per unit area, Eq. (12)", **NONNEG, param=True),

@@ -457,20 +457,89 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 }
 
 // The contact solve of jsph.contact (see `_jacobi` there for the formulas): Jacobi sweeps, every
-// constraint re-solved from the same velocities with its own impulse removed, then all applied.
+// constraint re-solved from the same velocities with its own impulse removed, then all applied,
+// starting from the warm-start impulses P0 applied to vs.
 template <typename T, int D>
 void jacobi(T* __restrict vs, const int32_t* __restrict a, const int32_t* __restrict b,
             const T* __restrict nrm, const T* __restrict ulo, const T* __restrict uhi,
             const T* __restrict cap, const T* __restrict ws, const T* __restrict wt,
-            const int32_t* __restrict ok, const T* __restrict ims, T vref, int64_t ns,
-            int64_t ka, double tol, int64_t iters, T* __restrict P, T* res, int32_t* it) {
+            const int32_t* __restrict ok, const T* __restrict ims, T vref,
+            const T* __restrict P0, int64_t ns, int64_t ka, double tol, int64_t iters,
+            bool accel, T* __restrict P, T* res, int32_t* it) {
   std::vector<T> dP(ka, T(0));
   std::vector<int64_t> list;
   for (int64_t k = 0; k < ka; ++k)
     if (ok[k] && a[k] < ns && b[k] < ns) list.push_back(k);
   for (int64_t k = 0; k < ka; ++k) P[k] = 0;
+  for (int64_t k : list) {
+    P[k] = P0[k];
+    T* va = vs + int64_t(a[k]) * D;
+    T* vb = vs + int64_t(b[k]) * D;
+    for (int c = 0; c < D; ++c) {
+      va[c] += ims[a[k]] * P[k] * nrm[k * D + c];
+      vb[c] -= ims[b[k]] * P[k] * nrm[k * D + c];
+    }
+  }
   *res = 0;
   *it = 0;
+  if (accel) {
+    // Nesterov's extrapolation with gradient restart (`_jacobi`): each sweep re-solves every
+    // constraint at Y = P + beta (P - P_prev), whose velocities are v(P) + beta (v(P) - v(P_prev))
+    // (v is affine in P), and restarts the momentum when the step points uphill.
+    std::vector<int64_t> parts;
+    {
+      std::vector<char> seen(ns, 0);
+      for (int64_t k : list)
+        for (int64_t p : {int64_t(a[k]), int64_t(b[k])})
+          if (!seen[p]) { seen[p] = 1; parts.push_back(p); }
+    }
+    std::vector<T> Pm(P, P + ka), Y(ka, T(0)), vm(vs, vs + ns * D), vy(vs, vs + ns * D);
+    T tk = 1;
+    for (int64_t sweep = 0; sweep < iters; ++sweep) {
+      const T tn = (T(1) + std::sqrt(T(1) + T(4) * tk * tk)) / T(2);
+      const T beta = (tk - T(1)) / tn;
+      for (int64_t p : parts)
+        for (int c = 0; c < D; ++c)
+          vy[p * D + c] = vs[p * D + c] + beta * (vs[p * D + c] - vm[p * D + c]);
+      T rmax = 0, descent = 0;
+      for (int64_t k : list) {
+        Y[k] = P[k] + beta * (P[k] - Pm[k]);
+        const T* va = vy.data() + int64_t(a[k]) * D;
+        const T* vb = vy.data() + int64_t(b[k]) * D;
+        T u = 0;
+        for (int c = 0; c < D; ++c) u += nrm[k * D + c] * (va[c] - vb[c]);
+        const T ub = u - Y[k] * ws[k];
+        const T push = std::max(ulo[k] - ub, T(0)) / ws[k];
+        const T pull = std::min(std::max(ub - uhi[k], T(0)) / ws[k], cap[k]);
+        const T Pn = push - pull;
+        dP[k] = Pn - Y[k];
+        rmax = std::max(rmax, std::abs(dP[k]) * wt[k]);
+        descent += ws[k] * dP[k] * (Pn - P[k]);
+        Pm[k] = P[k];
+        P[k] = Pn;
+      }
+      for (int64_t p : parts)
+        for (int c = 0; c < D; ++c) {
+          vm[p * D + c] = vs[p * D + c];
+          vs[p * D + c] = vy[p * D + c];
+        }
+      for (int64_t k : list) {
+        const T f = dP[k];
+        T* va = vs + int64_t(a[k]) * D;
+        T* vb = vs + int64_t(b[k]) * D;
+        for (int c = 0; c < D; ++c) {
+          va[c] += ims[a[k]] * f * nrm[k * D + c];
+          vb[c] -= ims[b[k]] * f * nrm[k * D + c];
+        }
+      }
+      tk = descent < T(0) ? T(1) : tn;
+      const T r_now = rmax / vref;
+      *res = r_now;
+      *it = int32_t(sweep + 1);
+      if (r_now < T(tol)) break;
+    }
+    return;
+  }
   for (int64_t sweep = 0; sweep < iters; ++sweep) {
     T rmax = 0;
     for (int64_t k : list) {
@@ -506,7 +575,8 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
                       ffi::Buffer<DT> nrm, ffi::Buffer<DT> ulo, ffi::Buffer<DT> uhi,
                       ffi::Buffer<DT> cap, ffi::Buffer<DT> ws, ffi::Buffer<DT> wt,
                       ffi::Buffer<ffi::S32> ok, ffi::Buffer<DT> ims, ffi::Buffer<DT> vref,
-                      double tol, int64_t iters, ffi::ResultBuffer<DT> vs_out,
+                      ffi::Buffer<DT> P0, double tol, int64_t iters, int64_t accel,
+                      ffi::ResultBuffer<DT> vs_out,
                       ffi::ResultBuffer<DT> P, ffi::ResultBuffer<DT> res,
                       ffi::ResultBuffer<ffi::S32> it) {
   using T = ffi::NativeType<DT>;
@@ -520,7 +590,8 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
   by_dim(int(vd[1]), [&](auto d) {
     jacobi<T, d.value>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
                        uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
-                       ok.typed_data(), ims.typed_data(), vr, ns, ka, tol, iters,
+                       ok.typed_data(), ims.typed_data(), vr, P0.typed_data(), ns, ka, tol, iters,
+                       accel != 0,
                        P->typed_data(), res->typed_data(), it->typed_data());
   });
   return ffi::Error::Success();
@@ -622,8 +693,10 @@ extern "C" int64_t jsph_simd_supported() { return int64_t(jsph::simd::supported(
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("tol")                                      \
                                     .Attr<int64_t>("iters")                                   \
+                                    .Attr<int64_t>("accel")                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \

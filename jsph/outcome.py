@@ -169,6 +169,27 @@ def decide(u_rel: float, links_end: int, opening: bool, v_impact: float, mass: f
     return "not_separated"
 
 
+def crater_depth(model: Model, x, imp) -> float:
+    """Crater depth [m] of the final positions x (n, d) (numpy): the top of the undisturbed
+    target surface minus the top of the target on the impactor's axis. The undisturbed surface
+    is the highest target particle in the far ring, 0.75 to 0.95 of the target's smallest
+    half-width from the axis (beyond the crater and its rim, inside the side boundaries); the
+    axis column holds the target particles within one spacing of it. Both tops are taken at the
+    same time, so the drift of a free-based target cancels. The axis is the impactor's centre of
+    mass along e. nan where either set is empty (a target narrower than the impactor)."""
+    x = np.asarray(x, float)
+    tgt = ~np.asarray(imp, bool)
+    c = x[np.asarray(imp, bool)].mean(axis=0)
+    rho = np.sqrt(np.sum((x[:, :-1] - c[:-1]) ** 2, axis=1))
+    xt = x[tgt]
+    half = np.min(0.5 * (xt[:, :-1].max(axis=0) - xt[:, :-1].min(axis=0)))
+    ring = tgt & (rho >= 0.75 * half) & (rho <= 0.95 * half)
+    axis = tgt & (rho <= model.spacing)
+    if not ring.any() or not axis.any():
+        return float("nan")
+    return float(x[ring, -1].max() - x[axis, -1].max())
+
+
 def summarize(sim, params, state: State, series: dict) -> dict:
     """Summary fields of an impact (the last record is the final state):
 
@@ -178,7 +199,7 @@ def summarize(sim, params, state: State, series: dict) -> dict:
     substrate_velocity (d,); impactor_spin (3,) [rad/s];
     impactor_kinetic_translational 1/2 M |v_c|^2, impactor_kinetic_rotational 1/2 omega . L,
     impactor_kinetic_other (kinetic energy not in the centre-of-mass motion: spin and ringing),
-    impactor_internal (stored strain energy) [J]; separating (the gap test of `gap_opening`),
+    impactor_internal (stored strain energy) [J]; crater_depth [m] (`crater_depth`); separating (the gap test of `gap_opening`),
     outcome, and with contact sticking_margin, bond_reserve and rebound_energy [J]
     (`sticking_margin`)."""
     model = sim.model
@@ -213,5 +234,6 @@ def summarize(sim, params, state: State, series: dict) -> dict:
             "impactor_kinetic_rotational": float(np.asarray(series["impactor_kinetic_rotational"])[-1]),
             "impactor_kinetic_other": ke - ke_t,
             "impactor_internal": float(np.asarray(series["internal"])[-1, b]),
+            "crater_depth": crater_depth(model, state.x, np.asarray(model.body) == b),
             "separating": opening,
             "outcome": decide(float(rel[-1]), links_end, opening, v0, M, available)}

@@ -180,16 +180,16 @@ def _solve_problem(s, rng_seed=0):
     lo = ulo + s * dulo
     hi = jnp.where(linked, jnp.maximum(lo, 0.0), jnp.inf)
     return (vs + s * dv, a, b, nr, lo, hi, jnp.where(linked, cap + s * dcap, 0.0), w, wt, ok,
-            ims + s * dims, np.max(np.abs(vs)))
+            ims + s * dims, np.max(np.abs(vs)), np.zeros(ka))
 
 
-@pytest.mark.parametrize("fixed", [False, True])
-def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed):
+@pytest.mark.parametrize("fixed,accel", [(False, False), (True, False), (False, True)])
+def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed, accel):
     """The contact solve's implicit derivative (contact._jacobi_tangent: the linear system of the
     active set, solved by the same Jacobi sweeps) against (1) central finite differences of the
     converged solve and (2) forward- and reverse-mode AD through its 400 unrolled sweeps, on a
     problem with every kind of constraint; with the early exit (a while_loop) and with the
-    fixed trip count. float64."""
+    fixed trip count; for the plain and the accelerated sweeps (contact.solver). float64."""
     from jsph import contact
     P = contact._jacobi(*_solve_problem(0.0), tol=1e-15, iters=400, fixed=True)[1]
     P = np.asarray(P)
@@ -197,7 +197,8 @@ def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed)
     assert np.isclose(P, -0.3).any() and np.isclose(P, -0.05).any()            # capped links
 
     def implicit(s):
-        return contact._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed)[:2]
+        return contact._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed,
+                                        accel=accel)[:2]
 
     def unrolled(s):
         return contact._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
