@@ -23,6 +23,8 @@ import pathlib
 import re
 import sys
 
+import numpy as np
+
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -190,6 +192,85 @@ def stability() -> str:
                    f"{f(c.get('min_reference_pair_over_spacing'), '{:.2f}')} | {c['runtime_seconds']:.0f} |")
     out += ["", f"Paper resolution (17,007 particles), to {d['t_end']:.3g} s, {', '.join(d['sets'])}; "
             f"{cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def contact_solve() -> str:
+    d = load("contact_solve.json")
+    out = ["| v [m/s] | solver | warm start | sweeps per step, mean / max | largest residual | "
+           "steps above tolerance | rebound (relative) [m/s] | run [s] |",
+           "|---|---|---|---|---|---|---|---|"]
+    for c in d["cases"]:
+        out.append(f"| {c['velocity']:.0f} | {c['solver']} | {'yes' if c['warm_start'] else 'no'} | "
+                   f"{c['contact_iterations_mean']:.1f} / {c['contact_iterations_max']} | "
+                   f"{c['contact_residual_max']:.1e} | {c['contact_unconverged_steps']} of {c['steps']} | "
+                   f"{c['rebound_velocity_relative']:.3f} | {c['wall_seconds']:.0f} |")
+    out += ["", f"The sphere scene at paper resolution to {d['sets'][0].split('=')[1]} s, tolerance "
+            f"{d['tolerance']:g}, at most 100 sweeps (`{d['command']}`); {cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
+def _conv_label(r) -> str:
+    extra = ", ".join(e.split("=")[0].split(".")[-1] + " " + e.split("=")[1].strip('"')
+                      for e in r["extra"])
+    block = "" if r["block"] else ", scene's block"
+    return f"{r['spacing'] * 1e6:g} µm, CFL {r['cfl']:g}" + (f", {extra}" if extra else "") + block
+
+
+def convergence() -> str:
+    """Error against run time (benchmarks/convergence.py): per setting the worst error over the
+    velocities against the 1.25 µm reference, the mean run time, the cheapest setting for 1, 5
+    and 10 %, and the observed orders."""
+    d = load("convergence.json")
+    q = ("rebound", "p_max", "T_rise", "crater_depth")
+    out = ["| setting | run [s] | rebound / v0 | p_max | T_max − T0 | crater depth |",
+           "|---|---|---|---|---|---|"]
+    for t in sorted(d["settings"], key=lambda t: t["seconds_mean"]):
+        w = t["worst_error"]
+        out.append(f"| {t['spacing'] * 1e6:g} µm, CFL {t['cfl']:g} | {t['seconds_mean']:.0f} | "
+                   + " | ".join(f(w[k], "{:.1%}") for k in q) + " |")
+    ref = [r for r in d["runs"] if r["group"] == "reference"]
+    if ref:
+        out.append(f"| reference: 1.25 µm, CFL 0.4 | {np.mean([r['runtime_seconds'] for r in ref]):.0f} | — | — | — | — |")
+    out += ["", "Worst error over " + ", ".join(f"{v} m/s" for v in sorted({r['velocity'] for r in ref}))
+            + " against the 1.25 µm run at the same velocity (rebound: |Δu| / v0); run time per run, "
+            "compile included."]
+    cheap = d["cheapest"]
+    lines = []
+    for lev in ("1%", "5%", "10%"):
+        c = cheap[lev]
+        parts = []
+        for k, name in (("rebound", "rebound"), ("p_max", "p_max"), ("T_rise", "T_max"),
+                        ("crater_depth", "crater"), ("all", "all four")):
+            parts.append(f"{name}: " + ("none" if c.get(k) is None else
+                                        f"{c[k]['spacing'] * 1e6:g} µm / CFL {c[k]['cfl']:g} "
+                                        f"({c[k]['seconds_mean']:.0f} s)"))
+        lines.append(f"- **{lev}**: " + "; ".join(parts))
+    out += ["", "Cheapest setting within each error level (worst over the velocities):", ""] + lines
+    o = d["orders"]
+    fo = lambda dd: ", ".join(f"{k} {v:.1f}" for k, v in dd.items()) or "—"
+    out += ["", f"Observed order in space (slope of log error against log spacing): {fo(o['space'])}; "
+            f"in time (successive CFL differences at 2.5 µm): {fo(o['time'])}. "
+            f"`{d['command']}`; {cpu(d['machine'])}, one core per run."]
+    return "\n".join(out)
+
+
+def collapse() -> str:
+    """Is the rebound collapse between 500 and 600 m/s a property of one setting? The relative
+    rebound at 500, 600 and 700 m/s across resolution, step, viscosity and hourglass form."""
+    d = load("convergence.json")
+    runs = [r for r in d["runs"] if r["velocity"] in (500, 600, 700)]
+    rows = {}
+    for r in runs:
+        rows.setdefault(_conv_label(r), {})[r["velocity"]] = r
+    order = sorted(rows, key=lambda k: (-min(r["spacing"] for r in rows[k].values()), k))
+    out = ["| setting | 500 m/s | 600 m/s | 700 m/s |", "|---|---|---|---|"]
+    for k in order:
+        cell = lambda r: ("—" if r is None else f"{r['rebound']:+.1f} ({r['outcome'] or r['error'] or '?'})")
+        out.append(f"| {k} | " + " | ".join(cell(rows[k].get(v)) for v in (500, 600, 700)) + " |")
+    out += ["", "Rebound relative to the substrate patch [m/s] (positive: leaving) and the outcome; "
+            "Johnson–Cook, no adhesion, energy-form hourglass unless stated, 50 × 50 × 25 µm block "
+            f"unless stated (`{d['command']}`); {cpu(d['machine'])}."]
     return "\n".join(out)
 
 
@@ -498,6 +579,9 @@ TABLES = {
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
+    "contact_solve": (contact_solve, ["contact_solve.json"]),
+    "convergence": (convergence, ["convergence.json"]),
+    "collapse": (collapse, ["convergence.json"]),
 }
 
 

@@ -39,7 +39,12 @@ Contact (§2.3, Eq. (10))
     of engaged constraints, Tonge, Benevolenski & Voroshilov 2012, doi:10.1145/2185520.2185601,
     which makes Jacobi converge), each sweep re-solving every pair exactly with its own impulse
     removed, until the relative residual max|dP| w / v_ref (v_ref = max |v|) falls below
-    `contact.tolerance` or after `contact.iterations` sweeps. The default `lax.while_loop` stops
+    `contact.tolerance` or after `contact.iterations` sweeps. `contact.solver = "accelerated"`
+    (the default) takes each sweep at Nesterov's extrapolated point with gradient restart, and
+    `contact.warm_start` starts from the last step's impulses of the same pairs; plain sweeps
+    stop at the sweep cap in most steps of the paper's sphere, the accelerated ones converge
+    in every step (benchmarks/contact_solve.py). A step that stops above the tolerance is
+    counted (`contact_unconverged_steps`). The default `lax.while_loop` stops
     at the tolerance; `contact.fixed_iterations = true` runs a static trip count with the
     converged sweeps frozen. Derivatives do not go through the sweeps: the converged solve is
     differentiated implicitly through its active-set optimality conditions (`_jacobi_tangent`),

@@ -59,6 +59,7 @@ import pathlib
 import shutil
 import subprocess
 import warnings
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,8 +79,49 @@ HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h", _HERE / "native_p
 # No -march: the baseline target, with the packed loops' ISA variants chosen at run time.
 FLAGS = ("-O3", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 SIMD_PATHS = ("portable", "avx2", "avx512")     # jsph::simd::Isa order (native_simd.h)
-OPS = ("grad", "grad_viscosity", "force", "hourglass", "hourglass_energy", "viscosity", "jacobi",
-       "material")
+
+
+class Op(NamedTuple):
+    """One native op, declared once. `args`: the array arguments in call order, an ":i32" suffix
+    for int32 arrays (the rest are the run's float type); the first `n_pure` (all where None)
+    are the pure-JAX function's, the others the native loop's own (`wrap`). `attrs`: the FFI
+    attributes as (name, C type), in the order of the handler's binding. `rets`: the outputs,
+    same suffix rule. The C++ side binds `Jsph<Name>F32` / `F64` with exactly these, in this
+    order; tests/test_native.py::test_op_table_matches_the_cpp_bindings reads the bindings and
+    the implementation signatures from the source and compares, and `_native_call` checks every
+    call against the table, so an order kept in sync by hand fails loudly, not silently."""
+    name: str
+    args: tuple
+    n_pure: int | None
+    attrs: tuple
+    rets: tuple
+
+    @property
+    def symbol(self) -> str:
+        return "Jsph" + "".join(w.capitalize() for w in self.name.split("_"))
+
+
+_H = (("h", "double"),)
+OP_TABLE = {op.name: op for op in (
+    Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _H, ("F",)),
+    Op("grad_viscosity", ("x", "v", "m", "j:i32", "g", "dwdr", "X", "vol", "L"), 6, _H,
+       ("F", "A", "B")),
+    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _H, ("f",)),
+    Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
+    Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
+    Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _H, ("A", "B")),
+    Op("jacobi", ("vs", "a:i32", "b:i32", "nrm", "ulo", "uhi", "cap", "ws", "wt", "ok:i32", "ims",
+                  "vref", "P0"), None,
+       (("tol", "double"), ("iters", "int64_t"), ("accel", "int64_t")),
+       ("vs_out", "P", "res", "it:i32")),
+    Op("material", ("c", "Fo", "Fn", "sig", "Po", "p", "T_", "J0", "V"), None,
+       (("eos_index", "int64_t"), ("softening", "int64_t"), ("iterations", "int64_t")),
+       ("sig_out", "P_out", "p_out", "pdot_out", "T_out", "de_out", "dwp_out", "strain_out")),
+)}
+OPS = tuple(OP_TABLE)
+# The equations of state in the order of the material loop's eos_index (native_material.cc:
+# 0 linear, 1 Mie–Grüneisen), independent of the order of the key's choices.
+NATIVE_EOS = ("linear", "mie-gruneisen")
 CHOICES = KEYS["numerics.kernels"].choices      # ("auto", "native", "jax")
 
 
@@ -153,10 +195,10 @@ def _load() -> str:
     if lib is None:
         return reason
     simd_path()                 # a bad $JSPH_SIMD is refused before any loop runs
-    for op in OPS:
+    for op in OP_TABLE.values():
         for sfx in ("F32", "F64"):
-            fn = getattr(lib, f"Jsph{''.join(w.capitalize() for w in op.split('_'))}{sfx}")
-            jax.ffi.register_ffi_target(f"jsph_{op}_{sfx.lower()}", jax.ffi.pycapsule(fn),
+            jax.ffi.register_ffi_target(f"jsph_{op.name}_{sfx.lower()}",
+                                        jax.ffi.pycapsule(getattr(lib, op.symbol + sfx)),
                                         platform="cpu")
     return ""
 
@@ -239,8 +281,21 @@ def _ffi_attrs(attrs: dict) -> dict:
 
 
 def _native_call(op: str, out_shapes, attrs: dict):
-    """arrays -> the FFI call jsph_<op>_<dtype> on them (no derivative rule of its own)."""
+    """arrays -> the FFI call jsph_<op>_<dtype> on them (no derivative rule of its own), checked
+    against the op's entry in OP_TABLE: the array count and dtypes, the attribute names."""
+    spec = OP_TABLE[op]
+    if set(attrs) != {a for a, _ in spec.attrs}:
+        raise TypeError(f"native op {op!r}: attributes {sorted(attrs)}, the table declares "
+                        f"{[a for a, _ in spec.attrs]}")
+
     def call(*arrays):
+        if len(arrays) != len(spec.args):
+            raise TypeError(f"native op {op!r}: {len(arrays)} arrays, the table declares "
+                            f"{len(spec.args)} ({', '.join(spec.args)})")
+        for name, a in zip(spec.args, arrays):
+            if name.endswith(":i32") != (jnp.asarray(a).dtype == jnp.int32):
+                raise TypeError(f"native op {op!r}: argument {name.split(':')[0]!r} has dtype "
+                                f"{jnp.asarray(a).dtype}")
         fn = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),
                               vmap_method="sequential")
         return fn(*arrays, **_ffi_attrs(attrs))
@@ -424,13 +479,14 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     return f
 
 
-def kernel(model, op: str, pure, out_shapes, n_pure: int | None = None,
-           native_attrs: dict | None = None, linear_in=None, jvp=None, **attrs):
+def kernel(model, op: str, pure, out_shapes, native_attrs: dict | None = None, linear_in=None,
+           jvp=None, **attrs):
     """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
-    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the first
-    `n_pure` arrays (all by default; the rest are the native side's own, see `wrap`) plus `attrs`
-    as keywords; the native side gets `attrs` and `native_attrs` as FFI attributes. `linear_in`
-    and `jvp` choose native tangents (see `wrap`)."""
+    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the op's first
+    `OP_TABLE[op].n_pure` arrays (all where None; the rest are the native side's own, see
+    `wrap`) plus `attrs` as keywords; the native side gets `attrs` and `native_attrs` as FFI
+    attributes. `linear_in` and `jvp` choose native tangents (see `wrap`)."""
+    n_pure = OP_TABLE[op].n_pure
     bound = functools.partial(pure, **attrs)
     if model.option("kernels", "jax") == "native":
         return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp, **attrs,

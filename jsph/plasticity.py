@@ -268,12 +268,17 @@ def initial_substate(model: Model, params) -> dict:
             "e_int": jnp.zeros(n, dt), "w_p": jnp.zeros(n, dt)}
 
 
-# The constants of the material-point update, in the order of the vector the native loop reads
-# (native_material.cc's enum): the params are traced (differentiable), so they travel as an array.
-MATERIAL_CONSTANTS = ("material.E", "material.nu", "material.rho", "material.A", "material.B",
-                      "material.N", "material.C", "material.pdot0", "material.T0",
-                      "material.T_melt", "material.M", "material.taylor_quinney", "material.cp",
-                      "run.dt", "material.c0", "material.s", "material.gamma0")
+# The constants of the material-point update, in the order of the vector the native loop reads,
+# each with its index name in native_material.cc's enum (tests/test_native.py compares the two):
+# the params are traced (differentiable), so they travel as an array.
+MATERIAL_CONSTANT_SLOTS = (
+    ("material.E", "kE"), ("material.nu", "kNu"), ("material.rho", "kRho"), ("material.A", "kA"),
+    ("material.B", "kB"), ("material.N", "kN"), ("material.C", "kC"),
+    ("material.pdot0", "kPdot0"), ("material.T0", "kT0"), ("material.T_melt", "kTmelt"),
+    ("material.M", "kM"), ("material.taylor_quinney", "kTq"), ("material.cp", "kCp"),
+    ("run.dt", "kDt"), ("material.c0", "kC0"), ("material.s", "kS"),
+    ("material.gamma0", "kG0"))
+MATERIAL_CONSTANTS = tuple(k for k, _ in MATERIAL_CONSTANT_SLOTS)
 
 
 def _pack_constants(params, dtype):
@@ -287,11 +292,11 @@ def _material_point(c, F_old, F_new, sigma, P_old, p, T, J0, V, *, eos_index, so
     the native loop `jsph_material`, and the source of its derivatives): `material_update` with
     the constants c (MATERIAL_CONSTANTS), plus the step's stress power de (trapezoid in P), its
     plastic work dwp [J] and the Green-strain norm of F_new (the re-reference trigger).
-    eos_index: into eos.EOS_CHOICES; softening: 0/1; iterations: of the radial return. Returns
+    eos_index: into native.NATIVE_EOS; softening: 0/1; iterations: of the radial return. Returns
     (sigma, P, p, pdot, T, de, dwp, strain)."""
     params = dict(zip(MATERIAL_CONSTANTS, c))
     out = material_update(params, F_old, F_new, sigma, p, T, J0, params["run.dt"],
-                          eos_kind=eos.EOS_CHOICES[eos_index],
+                          eos_kind=native.NATIVE_EOS[eos_index],
                           thermal_softening=bool(softening), iterations=iterations)
     de = V * 0.5 * jnp.sum((P_old + out["P"]) * (F_new - F_old), axis=(-2, -1))
     d = F_new.shape[-1]
@@ -315,7 +320,7 @@ def stress_update(model: Model, params, sub: dict, F, v_half):
     scalar = jax.ShapeDtypeStruct((n,), dtype)
     shapes = lambda c, Fo, Fn, sig, Po, *rest: (like(sig), like(Fn), *([scalar] * 6))
     point = native.kernel(model, "material", _material_point, shapes,
-                          eos_index=eos.EOS_CHOICES.index(model.option("eos", "linear")),
+                          eos_index=native.NATIVE_EOS.index(model.option("eos", "linear")),
                           softening=int(model.option("thermal_softening", True)),
                           iterations=NEWTON_ITERATIONS)
     sigma, P, p, pdot, T, de, dwp, strain = point(

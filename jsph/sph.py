@@ -187,7 +187,7 @@ def _tensor(x):
 def deformation_gradient(model: Model, x):
     """F (n, d, d) from current positions x (n, d)."""
     pr = model.pairs
-    grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x), n_pure=3,
+    grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
                          native_attrs={"h": model.h}, linear_in=(0,))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
@@ -197,7 +197,7 @@ def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
-                          n_pure=5, native_attrs={"h": model.h}, linear_in=(0,))
+                          native_attrs={"h": model.h}, linear_in=(0,))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
 
@@ -214,7 +214,7 @@ def hourglass_force(model: Model, x, F, E, alpha):
     in the pure-JAX loop, measured)."""
     pr = model.pairs
     hourglass = native.kernel(model, "hourglass", _hourglass_sum, lambda x, *_: _like(x),
-                              n_pure=5, native_attrs={"h": model.h})
+                              native_attrs={"h": model.h})
     f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], model.volume.astype(x.dtype))
     return -(0.5 * alpha * E) * f
 
@@ -227,7 +227,7 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
     pr = model.pairs
     vol = model.volume.astype(x.dtype)
     sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
-                         lambda x, *_: (_like(x), _tensor(x)), n_pure=5,
+                         lambda x, *_: (_like(x), _tensor(x)),
                          native_attrs={"h": model.h}, linear_in=(0, 1))
     s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
@@ -278,7 +278,7 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
     pr = model.pairs
     sums = native.kernel(model, "viscosity", _viscosity_sums,
-                         lambda x, *_: (_like(x), _like(x)), n_pure=5, h=model.h)
+                         lambda x, *_: (_like(x), _like(x)), h=model.h)
     A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
     return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
 
@@ -300,7 +300,7 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
         return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
 
     sums = native.kernel(model, "grad_viscosity", pure,
-                         lambda x, *_: (_tensor(x), _like(x), _like(x)), n_pure=6, h=model.h)
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h)
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))

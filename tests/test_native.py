@@ -549,3 +549,89 @@ def test_impact_tangents_native_equal_jax():
         for u, z in zip(out["jax"], out["native"]):
             assert float(jnp.max(jnp.abs(u[r]))) > 1e-12, r      # round-off alone is ~1e-31
             assert float(jnp.max(jnp.abs(z[r] - u[r])) / jnp.max(jnp.abs(u[r]))) < 1e-10, r
+
+
+def _cpp_bindings():
+    """{symbol: (args, attrs, rets)} from the XLA_FFI_DEFINE_HANDLER_SYMBOL bindings of the C++
+    source: args/rets as "f" (the run's float type) or "i32", attrs as (name, C type)."""
+    import re
+    out = {}
+    for src in native.SOURCES:
+        text = src.read_text()
+        for m in re.finditer(r"XLA_FFI_DEFINE_HANDLER_SYMBOL\((Jsph\w+)##SUFFIX,(.*?)\);", text, re.S):
+            body = m.group(2)
+            args, attrs, rets = [], [], []
+            for kind, typ, name in re.findall(
+                    r"\.(Arg|Attr|Ret)<([^>]*>?)>(?:\(\"(\w+)\"\))?", body):
+                dt = "i32" if "S32" in typ else "f"
+                if kind == "Arg":
+                    args.append(dt)
+                elif kind == "Ret":
+                    rets.append(dt)
+                else:
+                    attrs.append((name, typ))
+            out[m.group(1)] = (args, attrs, rets)
+    return out
+
+
+def _cpp_signature(symbol):
+    """The parameter names of <Op>Impl (without the thread pool and the attributes' types)."""
+    import re
+    impl = symbol[len("Jsph"):] + "Impl"
+    for src in native.SOURCES:
+        m = re.search(rf"ffi::Error {impl}\((.*?)\)\s*\{{", src.read_text(), re.S)
+        if m:
+            params = [p.strip() for p in m.group(1).split(",")]
+            bufs = [p.split()[-1] for p in params if p.startswith("ffi::Buffer")]
+            rets = [p.split()[-1] for p in params if p.startswith("ffi::ResultBuffer")]
+            return bufs, rets
+    raise AssertionError(f"no {impl} in the native sources")
+
+
+def test_op_table_matches_the_cpp_bindings():
+    """native.OP_TABLE is the one declaration of every native op: the handler bindings of the C++
+    source have exactly its arrays (count, int32 or float), attributes (names, types, order) and
+    outputs, and the implementations name their parameters as the table does."""
+    cpp = _cpp_bindings()
+    assert sorted(cpp) == sorted(op.symbol for op in native.OP_TABLE.values())
+    for op in native.OP_TABLE.values():
+        args, attrs, rets = cpp[op.symbol]
+        kind = lambda names: ["i32" if n.endswith(":i32") else "f" for n in names]
+        assert args == kind(op.args), op.name
+        assert rets == kind(op.rets), op.name
+        assert attrs == [(n, t) for n, t in op.attrs], op.name
+        bufs, outs = _cpp_signature(op.symbol)
+        assert bufs == [a.split(":")[0] for a in op.args], op.name
+        assert outs == [r.split(":")[0] for r in op.rets], op.name
+
+
+def test_native_constant_orders_match_the_cpp_enums():
+    """The Johnson–Cook constant vector (plasticity.MATERIAL_CONSTANT_SLOTS) follows the enum of
+    native_material.cc, the SIMD paths the Isa enum of native_simd.h, and every equation of state
+    the key allows has an index in the material loop (native.NATIVE_EOS, not the key's order)."""
+    import re
+    from jsph import plasticity
+    from jsph.keys import KEYS
+    text = (native._HERE / "native_material.cc").read_text()
+    enum = re.search(r"enum \{ (k\w+(?:, k\w+)*) \};", text).group(1).split(", ")
+    assert enum[-1] == "kNc"
+    assert enum[:-1] == [c for _, c in plasticity.MATERIAL_CONSTANT_SLOTS]
+    isa = re.search(r"enum class Isa : int \{([^}]*)\}", (native._HERE / "native_simd.h").read_text())
+    order = [m.group(1).lower() for m in re.finditer(r"k(\w+) = \d", isa.group(1))]
+    assert order == list(native.SIMD_PATHS)
+    assert sorted(native.NATIVE_EOS) == sorted(KEYS["material.eos"].choices)
+    assert "if (eos == 0) return k.K * mu;" in text      # index 0: the linear EOS, p = K mu
+
+
+def test_a_call_that_breaks_the_table_is_refused():
+    """A native call with an array too few, an int array where a float one belongs, or an
+    attribute the table does not declare stops with a message naming the op."""
+    x = jnp.zeros((4, 3), jnp.float32)
+    shapes = lambda x, *_: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    with pytest.raises(TypeError, match="'grad'.*attributes"):
+        native._native_call("grad", shapes, {"h": 1.0, "k": 2})
+    call = native._native_call("grad", shapes, {"h": 1.0})
+    with pytest.raises(TypeError, match="'grad': 5 arrays"):
+        call(x, jnp.zeros((1, 4), jnp.int32), x, x, x)
+    with pytest.raises(TypeError, match="argument 'j'"):
+        call(x, x, x, x, x, x)
