@@ -20,12 +20,12 @@ runs the scene's block at 2.5 µm beside it to measure what the smaller block ch
 
 Groups
 - space: spacing 5, 3.5, 2.5, 1.75 µm at CFL 0.4;
-- time: CFL 0.1, 0.2, 0.8 at 2.5 µm (0.4 is in "space");
+- time: CFL 0.2 and 0.8 at 2.5 µm (0.4 is in "space");
 - reference: 1.25 µm at CFL 0.4, whose step is that of 2.5 µm at CFL 0.2: finer in space than
   every other run and as fine in time as all but one;
-- variants: 2.5 µm, CFL 0.4, with numerics.visc_alpha halved and with the Ganzenmüller
-  hourglass form (at 500, 600 and 700 m/s: is the rebound collapse between 500 and 600 m/s a
-  property of one numerical setting?);
+- variants: 2.5 µm, CFL 0.4, with the Ganzenmüller hourglass form (every velocity) and with
+  numerics.visc_alpha halved (500, 600 and 700 m/s): is the rebound collapse between 500 and
+  600 m/s a property of one numerical setting, and what does the hourglass form cost?;
 - domain: the scene's 75 x 75 x 33.4 µm block at 2.5 µm, CFL 0.4.
 
 Quantities, each against the reference run at the same velocity: the rebound velocity relative
@@ -81,13 +81,13 @@ def cases() -> list[tuple]:
     for v in VELOCITIES:
         for s in (5e-6, 3.5e-6, 2.5e-6, 1.75e-6):
             out.append(case("space", v, s, 0.4))
-        for c in (0.1, 0.2, 0.8):
+        for c in (0.2, 0.8):
             out.append(case("time", v, 2.5e-6, c))
         out.append(case("reference", v, 1.25e-6, 0.4))
         out.append(case("domain", v, 2.5e-6, 0.4, block=None))
+        out.append(case("variants", v, 2.5e-6, 0.4, ['numerics.hourglass_form="ganzenmuller"']))
         if v >= 500:
             out.append(case("variants", v, 2.5e-6, 0.4, ["numerics.visc_alpha=0.25"]))
-            out.append(case("variants", v, 2.5e-6, 0.4, ['numerics.hourglass_form="ganzenmuller"']))
     # cheapest first (particles x steps ~ spacing^-4 / cfl; the scene's block ~2.2x the small
     # one), so that a study cut short has its cheap cases and a quick look comes early
     cost = lambda t: ((2.5e-6 / t[0]["spacing"]) ** 4 * (0.4 / t[0]["cfl"])
@@ -243,7 +243,8 @@ def main(argv=None):
     command = "python benchmarks/convergence.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
     def save(rows):
-        runs = list(done.values()) + [r for r in rows if key(r) not in done]
+        done.update({key(r): r for r in rows})      # every case so far, old and new
+        runs = list(done.values())
         out = {"command": command.strip(), "base": BASE, "block": BLOCK, "runs": runs,
                **analyse(runs)}
         write(NAME, out)

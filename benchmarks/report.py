@@ -125,6 +125,49 @@ def table3() -> str:
     return "\n".join(out)
 
 
+def table3_work_gap() -> str:
+    """Table 3 with Eq. (13) booked on the gap change (adhesion.work = "gap")."""
+    d = load("paper_sphere_table3_work_gap.json")
+    cells = d["table3"]
+    mark = {"stick": "S", "bounce": "B", "not_separated": "N"}
+    gcs = sorted({r["G_c"] for r in cells})
+    out = ["| v [m/s] | " + " | ".join(f"G_C {g:g}" for g in gcs) + " | rebound (relative) [m/s] |",
+           "|---" * (2 + len(gcs)) + "|"]
+    by = {(int(r["velocity"]), r["G_c"]): r for r in cells}
+    for v in sorted({int(r["velocity"]) for r in cells}):
+        row = [str(v)]
+        for g in gcs:
+            r = by.get((v, g))
+            if r is None:
+                row.append("—")
+                continue
+            paper = _paper_cell(d, r)
+            if _failed(r):
+                row.append(f"**stopped** / {paper:g}")
+                continue
+            ours = 100.0 * (r["stuck_fraction"] or 0.0)
+            x = "" if bool(r["sticks"]) == (paper > 1) else " ✗"
+            row.append(f"{ours:.1f} / {paper:g} {mark.get(r.get('outcome'), '?')}{x}".replace(".0 /", " /"))
+        rel = [by[(v, g)].get("rebound_velocity_relative") for g in gcs if (v, g) in by]
+        rel = [x for x in rel if x is not None]
+        row.append(_range(rel, "{:+.1f}") if rel else "—")
+        out.append("| " + " | ".join(row) + " |")
+    fin = [r for r in cells if not _failed(r)]
+    paper_sticks = lambda r: _paper_cell(d, r) > 1
+    agree = lambda rule: sum(rule(r) == paper_sticks(r) for r in fin)
+    rules = [("more than 1 % of the impactor's nodes stuck at the end (`sticks`)", lambda r: bool(r["sticks"])),
+             ("more than 1 % of the most nodes ever stuck (`sticks_paper`)", lambda r: bool(r["sticks_paper"])),
+             ("`outcome` = stick", lambda r: r.get("outcome") == "stick")]
+    out += ["", f"% of the impactor's nodes linked at the end, jsph / paper, and the outcome (S stick, "
+            f"B bounce, N not separated); ✗: `sticks` differs from the paper's > 1 %. {len(fin)} of "
+            f"{len(cells)} runs finish; the paper sticks in {sum(paper_sticks(r) for r in fin)} of them. "
+            "Agreement with the paper's stick/bounce by each reading of §4.4's rule: "
+            + "; ".join(f"{name}: {agree(rule)} of {len(fin)}" for name, rule in rules) + ". "
+            f"Settings: the scene's defaults, {', '.join(d['sets'])}; "
+            f"{d['table3_seconds'] / 60:.0f} min for {len(cells)} runs on one core of a {cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
 def table3_default() -> str:
     d = load("paper_sphere_table3_default_hourglass.json")
     out = _table3_grid(d, [("rebound [m/s]", _span("rebound_velocity", "{:.1f}"))])
@@ -266,7 +309,12 @@ def collapse() -> str:
     order = sorted(rows, key=lambda k: (-min(r["spacing"] for r in rows[k].values()), k))
     out = ["| setting | 500 m/s | 600 m/s | 700 m/s |", "|---|---|---|---|"]
     for k in order:
-        cell = lambda r: ("—" if r is None else f"{r['rebound']:+.1f} ({r['outcome'] or r['error'] or '?'})")
+        def cell(r):
+            if r is None:
+                return "—"
+            if r.get("error"):
+                return f"**stopped**: {_stop(r['error'])} ({r['simulated_time'] * 1e9:.0f} ns)"
+            return f"{r['rebound']:+.1f} ({r['outcome']})"
         out.append(f"| {k} | " + " | ".join(cell(rows[k].get(v)) for v in (500, 600, 700)) + " |")
     out += ["", "Rebound relative to the substrate patch [m/s] (positive: leaving) and the outcome; "
             "Johnson–Cook, no adhesion, energy-form hourglass unless stated, 50 × 50 × 25 µm block "
@@ -466,6 +514,19 @@ def scenes() -> str:
     return "\n".join(out)
 
 
+def _table3_gap_case():
+    """The README's row for Table 3 under adhesion.work = "gap"."""
+    d = load("paper_sphere_table3_work_gap.json")
+    fin = [r for r in d["table3"] if not _failed(r)]
+    gcs = "/".join(f"{g:g}" for g in sorted({r["G_c"] for r in d["table3"]}))
+    paper = sum(_paper_cell(d, r) > 1 for r in fin)
+    ours = sum(bool(r["sticks"]) for r in fin)
+    agree = sum(bool(r["sticks"]) == (_paper_cell(d, r) > 1) for r in fin)
+    return (f"Sphere, Table 3, `adhesion.work = \"gap\"` ({len(d['table3'])} cells: G_C {gcs})",
+            f"sticks in {paper} of them", f"{len(fin)} of {len(d['table3'])} finish, {ours} stick",
+            f"{agree} of {len(fin)} cells", "validation.md#table-3-with-the-gap-booking-at-the-papers-resolution")
+
+
 def paper_cases() -> str:
     """The README's one-line-per-case summary."""
     cyl = load("paper_cylinder_autodt.json")["cases"]
@@ -494,6 +555,7 @@ def paper_cases() -> str:
         ("Sphere, Table 3 (80 cells, §4.4)", "sticks in 36 cells",
          f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} finish, none sticks",
          f"{a['same_stick_or_bounce']} of {a['cells'] + len(a['failed_cells'])} cells (every bounce)", "validation.md#sphere-table-3"),
+        _table3_gap_case(),
         ("Sphere, 700 m/s: p_max, T_max (Figs. 9–11)", "≈1.47, ≈500 K",
          f"{p700:.2f}, {min(r['max_temperature'] for r in c700):.0f} K",
          f"same order; strain {100 * (p700 / 1.47 - 1):.0f} % higher", "validation.md#sphere-figs-9-11"),
@@ -564,7 +626,8 @@ TABLES = {
                                 "paper_cylinder_autodt_relink.json", "paper_sphere_quick_work_impulse.json",
                                 "paper_sphere_quick_work_gap.json", "paper_sphere_quick_fig8_work_gap.json"]),
     "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
-                                  "paper_sphere_table3.json", "paper_sphere_fig8.json"]),
+                                  "paper_sphere_table3.json", "paper_sphere_fig8.json",
+                                  "paper_sphere_table3_work_gap.json"]),
     "table3": (table3, ["paper_sphere_table3.json"]),
     "table3_default": (table3_default, ["paper_sphere_table3_default_hourglass.json"]),
     "cylinder": (cylinder, ["paper_cylinder_autodt.json"]),
@@ -581,6 +644,7 @@ TABLES = {
     "scenes": (scenes, ["scenes.json"]),
     "contact_solve": (contact_solve, ["contact_solve.json"]),
     "convergence": (convergence, ["convergence.json"]),
+    "table3_work_gap": (table3_work_gap, ["paper_sphere_table3_work_gap.json"]),
     "collapse": (collapse, ["convergence.json"]),
 }
 
