@@ -7,7 +7,9 @@
 
 Writes benchmarks/results/convergence.json (every run, the reference, the errors, the observed
 orders and the cheapest setting for 1 %, 5 % and 10 % error) and convergence.png (error against
-run time per quantity). Cases already in the file are not run again, so the study can be built
+run time per quantity). Run time is the stepping time of a run (`wall_seconds`), compile
+excluded: compiled programs are reused between cases of the same shape, so compile time says
+more about the case order than about the setting. Cases already in the file are not run again, so the study can be built
 up over several invocations; the file is rewritten after every case.
 
 The runs: the Al sphere of the `sphere` scene, Johnson–Cook with adiabatic heating, contact, no
@@ -174,7 +176,7 @@ def analyse(runs: list[dict]) -> dict:
         for q in QUANTITIES:
             if r["errors"].get(q) is not None:
                 s["errors"][q].append(r["errors"][q])
-        s["seconds"].append(r["runtime_seconds"])
+        s["seconds"].append(r["wall_seconds"])
     table = []
     for (sp, c), s in sorted(settings.items()):
         table.append({"spacing": sp, "cfl": c, "seconds_mean": float(np.mean(s["seconds"])),
@@ -206,7 +208,7 @@ def plot(runs: list[dict], path: pathlib.Path) -> None:
     for ax, q in zip(axes, QUANTITIES):
         for g, m in marks.items():
             for v in VELOCITIES:
-                pts = sorted((r["runtime_seconds"], r["errors"][q]) for r in runs
+                pts = sorted((r["wall_seconds"], r["errors"][q]) for r in runs
                              if r["group"] == g and r["velocity"] == v and r["errors"]
                              and r["errors"].get(q))
                 if pts:
@@ -219,7 +221,7 @@ def plot(runs: list[dict], path: pathlib.Path) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_title(f"error in {names[q]}")
-        ax.set_xlabel("run time [s]")
+        ax.set_xlabel("run time [s], compile excluded")
     axes[0].set_ylabel("error against the 1.25 µm reference")
     axes[0].legend(fontsize=8, title="o spacing, □ CFL,\n△ variant, ◇ full block", title_fontsize=7)
     fig.tight_layout()
@@ -235,12 +237,14 @@ def main(argv=None):
     ap.add_argument("--report", action="store_true", help="no runs: analyse and plot the file")
     a = ap.parse_args(argv)
     path = RESULTS / NAME
-    old = json.loads(path.read_text()).get("runs", []) if path.exists() else []
+    prev = json.loads(path.read_text()) if path.exists() else {}
+    old = prev.get("runs", [])
     done = {key(r): r for r in old}
     todo = [] if a.report else [t for t in cases() if key(t[0]) not in done
                                 and (a.only is None or t[0]["group"] in a.only)
                                 and t[0]["velocity"] in a.velocities]
-    command = "python benchmarks/convergence.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = ("python benchmarks/convergence.py " + " ".join(argv if argv is not None else sys.argv[1:])
+               if not a.report else prev.get("command", "python benchmarks/convergence.py"))
 
     def save(rows):
         done.update({key(r): r for r in rows})      # every case so far, old and new

@@ -233,8 +233,9 @@ def stability() -> str:
                    f"{100 * c['balance_error']:+.3f} % | {f(c['largest_interpenetration_over_spacing'], '{:.2g}')} | "
                    f"{c['max_plastic_strain']:.2f} | {c['max_temperature']:.0f} | {c['rereferences'] or 0} | "
                    f"{f(c.get('min_reference_pair_over_spacing'), '{:.2f}')} | {c['runtime_seconds']:.0f} |")
-    out += ["", f"Paper resolution (17,007 particles), to {d['t_end']:.3g} s, {', '.join(d['sets'])}; "
-            f"{cpu(d['machine'])}."]
+    sets = ", ".join(d["sets"]) or "the scene's defaults"
+    out += ["", f"Paper resolution (17,007 particles), to {d['t_end']:.3g} s, {sets}; "
+            f"{cpu(d['machine'])}, one core."]
     return "\n".join(out)
 
 
@@ -272,12 +273,16 @@ def convergence() -> str:
         w = t["worst_error"]
         out.append(f"| {t['spacing'] * 1e6:g} µm, CFL {t['cfl']:g} | {t['seconds_mean']:.0f} | "
                    + " | ".join(f(w[k], "{:.1%}") for k in q) + " |")
-    ref = [r for r in d["runs"] if r["group"] == "reference"]
+    refs = [r for r in d["runs"] if r["group"] == "reference"]
+    ref = [r for r in refs if not r.get("error")]
     if ref:
-        out.append(f"| reference: 1.25 µm, CFL 0.4 | {np.mean([r['runtime_seconds'] for r in ref]):.0f} | — | — | — | — |")
+        out.append(f"| reference: 1.25 µm, CFL 0.4 | {np.mean([r['wall_seconds'] for r in ref]):.0f} | — | — | — | — |")
+    stopped = sorted(r["velocity"] for r in refs if r.get("error"))
     out += ["", "Worst error over " + ", ".join(f"{v} m/s" for v in sorted({r['velocity'] for r in ref}))
-            + " against the 1.25 µm run at the same velocity (rebound: |Δu| / v0); run time per run, "
-            "compile included."]
+            + " against the 1.25 µm run at the same velocity (rebound: |Δu| / v0); run time: mean "
+            "stepping time per run, compile excluded."
+            + (f" The reference at {', '.join(f'{v} m/s' for v in stopped)} stopped (next section), so "
+               "that velocity has no errors." if stopped else "")]
     cheap = d["cheapest"]
     lines = []
     for lev in ("1%", "5%", "10%"):
@@ -313,7 +318,9 @@ def collapse() -> str:
             if r is None:
                 return "—"
             if r.get("error"):
-                return f"**stopped**: {_stop(r['error'])} ({r['simulated_time'] * 1e9:.0f} ns)"
+                why = ("a particle left its body: too few neighbours for the reference update"
+                       if "too few neighbours" in r["error"] else _stop(r["error"]))
+                return f"**stopped** at {r['simulated_time'] * 1e9:.0f} ns ({why})"
             return f"{r['rebound']:+.1f} ({r['outcome']})"
         out.append(f"| {k} | " + " | ".join(cell(rows[k].get(v)) for v in (500, 600, 700)) + " |")
     out += ["", "Rebound relative to the substrate patch [m/s] (positive: leaving) and the outcome; "

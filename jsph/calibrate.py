@@ -32,6 +32,15 @@ weight in the loss is 0, so loss and gradient do not depend on the device count 
 The fit ends with a hard check: the fitted parameters run as ordinary single runs at every
 velocity of the fit and of `check_velocities`; per velocity it reports the run's `outcome`, its
 margin and whether it agrees with the window.
+
+Reference-configuration updates (`numerics.rereference`, Johnson–Cook) are host-side steps
+between compiled chunks: the differentiable rollout the fit runs does not make them. Where the
+scene re-references, the fit therefore optimises the model without them, and the two differ
+once the distortion passes `numerics.rereference_strain` (on the quick sphere from about
+500 m/s: margins -9.3 / -8.9 / -7.9 without against -7.0 / -1.9 / +4.3 with, at 500 / 700 /
+900 m/s; benchmarks/calibrate_model.py). The summary then says so (`fit_rereference` false, `scene_rereference` true), and the
+hard check runs both: `hard_check` the scene's model, `hard_check_as_fitted` the model the fit
+saw (its margins equal the fit's).
 """
 from __future__ import annotations
 
@@ -220,9 +229,18 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
            "iterations": iterations, "learning_rate": learning_rate,
            "final_" + observable: [float(x) for x in s],
            "wall_seconds": time.perf_counter() - t0}
+    # The differentiable rollout makes no reference update (module docstring).
+    reref = getattr(sim, "rereference", None) is not None
+    out["scene_rereference"], out["fit_rereference"] = reref, False
+    if reref and log:
+        log("note: the scene updates its reference configuration (numerics.rereference) and the "
+            "fit's rollout does not; the hard check runs both models")
     if hard_check:
-        out["hard_check"] = hard_sweep({**flat, **fitted}, velocities + [
-            float(v) for v in check_velocities if float(v) not in velocities], window, devices)
+        check = velocities + [float(v) for v in check_velocities if float(v) not in velocities]
+        out["hard_check"] = hard_sweep({**flat, **fitted}, check, window, devices)
+        if reref:
+            out["hard_check_as_fitted"] = hard_sweep(
+                {**flat, **fitted, "numerics.rereference": False}, check, window, devices)
     return out
 
 

@@ -530,13 +530,13 @@ def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, P0, *, tol, iter
 
     `accel` (contact.solver = "accelerated"): the same sweep taken at Nesterov's extrapolated
     point Y = P + beta_k (P - P_prev), beta_k = (t_k - 1)/t_{k+1}, t_{k+1} = (1 + sqrt(1 + 4
-    t_k^2))/2, with the gradient restart of O'Donoghue & Candes (2015, doi:10.1007/s10208-013-
-    9150-3): t = 1 when sum w dP (P_new - P) < 0, the step against the descent direction. A sweep
-    is a projected gradient step of the dual problem with the diagonal metric w (the mass split
-    makes diag(w) >= J M^-1 J^T, so the step is a majorisation), which the extrapolation turns
-    from rate 1 - 1/kappa into about 1 - 1/sqrt(kappa); the residual is then max|P_new - Y| wt /
-    vref. The velocities are affine in P, so v(Y) = v(P) + beta (v(P) - v(P_prev)) costs no
-    extra gather."""
+    t_k^2))/2, with the gradient restart of O'Donoghue & Candes (2015,
+    doi:10.1007/s10208-013-9150-3): t = 1 when sum w dP (P_new - P) < 0, the step against the
+    descent direction. A sweep is a projected gradient step of the dual problem with the
+    diagonal metric w (the mass split makes diag(w) >= J M^-1 J^T, so the step is a
+    majorisation), which the extrapolation turns from rate 1 - 1/kappa into about
+    1 - 1/sqrt(kappa); the residual is then max|P_new - Y| wt / vref. The velocities are affine
+    in P, so v(Y) = v(P) + beta (v(P) - v(P_prev)) costs no extra gather."""
     okb = ok > 0
     nk = _cols(nrm)
 

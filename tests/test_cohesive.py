@@ -347,6 +347,21 @@ def test_window_loss_is_the_documented_logistic_mean():
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.abs(np.asarray(g)) > 0)
 
 
+def test_calibration_says_which_model_it_fitted():
+    """The fit's differentiable rollout makes no reference update (calibrate's docstring): on a
+    Johnson–Cook scene that re-references, the summary says so, and the hard check run as fitted
+    (numerics.rereference = false, the host driver's ordinary runs) reproduces the fit's margins
+    at every velocity. Two code paths, the scanned rollout of jsph.gradients and the driver's
+    chunked runs, give the same numbers."""
+    flat = jsph.load_scene("disc2d", DISC)
+    out = calibrate.calibrate(flat, [300.0, 700.0], window=(650.0, math.inf),
+                              fit=["adhesion.G_c"], iterations=0, log=None)
+    assert out["scene_rereference"] is True and out["fit_rereference"] is False
+    fitted = [r["sticking_margin"] for r in out["hard_check_as_fitted"]]
+    assert fitted == pytest.approx(out["final_sticking_margin"], rel=1e-6, abs=1e-6)
+    assert len(out["hard_check"]) == 2
+
+
 @pytest.mark.parametrize("argv, words", [
     (["--window", "700:600"], ["--window", "LO < HI"]),
     (["--window", "fast"], ["--window", "LO:HI"]),

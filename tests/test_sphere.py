@@ -224,5 +224,5 @@ def test_compiled_chunk_is_shared_across_params_and_keyed_on_the_model():
     fresh = coarse_run("impact.velocity=500", *sets)
     for k in ("rebound_velocity", "max_plastic_strain", "max_temperature"):
         assert shared.summary[k] == fresh.summary[k], k
-    coarse_run("impact.velocity=500", *sets, 'numerics.hourglass_form="energy"')
+    coarse_run("impact.velocity=500", *sets, 'numerics.hourglass_form="ganzenmuller"')
     assert kinds() == ["advance", "advance", "init", "init"]

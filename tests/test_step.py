@@ -110,7 +110,7 @@ def test_dt_above_limit_refused_unless_forced():
     limit = sim.info["dt_limit"]
     v = sim.scene["impact.velocity"]
     assert limit == pytest.approx(5e-6 / (C_L + v), rel=1e-9)        # h = 1.2 s: spacing / (c_L + v)
-    assert float(sim.params["run.dt"]) == pytest.approx(0.2 * limit, rel=1e-6)
+    assert float(sim.params["run.dt"]) == pytest.approx(sim.scene["run.cfl"] * limit, rel=1e-6)
     with pytest.raises(SceneError, match=f"{limit:.4g}"):
         _impact([f"run.dt={2 * limit!r}"])
     forced = _impact([f"run.dt={2 * limit!r}", "run.force_dt=true"])
