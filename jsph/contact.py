@@ -516,6 +516,23 @@ def _apply(vs, ims, dP, nrm, i, j):
     return vs + ims[:, None] * dv
 
 
+def mass_split(a, b, ok, ims):
+    """(w, wt) (k,) of the compacted constraints: w, the split inverse mass that steers the
+    sweeps (each end's inverse mass times its number of engaged constraints, Tonge et al. 2012;
+    1 in empty slots), and wt = 1/m_a + 1/m_b, the true one that scales the residual (0 in empty
+    slots). a, b (k,) surface indices (sentinel n_s), ok (k,) engaged, ims (n_s,) inverse
+    masses."""
+    ns = ims.shape[0]
+    on = jnp.asarray(ok) > 0
+    imsp = _pad(jnp.asarray(ims))
+    okf = on.astype(imsp.dtype)
+    cnt = jnp.maximum(jax.ops.segment_sum(okf, a, num_segments=ns + 1)
+                      + jax.ops.segment_sum(okf, b, num_segments=ns + 1), 1.0)
+    w = jnp.where(on, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)
+    wt = jnp.where(on, imsp[a] + imsp[b], 0.0)
+    return w, wt
+
+
 def _jacobi(vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, P0, *, tol, iters, fixed,
             accel=False):
     """Projected Jacobi sweeps with mass splitting on the compacted engaged constraints
@@ -749,11 +766,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     b = jnp.where(ok, part[selc], ns)
     nrm_k = jnp.where(ok[:, None], jnp.stack([c[selc] for c in nrm], axis=-1), 0.0)   # (ka, d)
     ulo_k, uhi_k, cap_k = u_lo[selc], u_hi[selc], cap[selc]
-    wt_k = jnp.where(ok, w_true[selc], 0.0)
-    cnt = (jax.ops.segment_sum(ok.astype(dtype), a, num_segments=ns + 1)
-           + jax.ops.segment_sum(ok.astype(dtype), b, num_segments=ns + 1))
-    cnt = jnp.maximum(cnt, 1.0)
-    ws_safe = jnp.where(ok, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)    # split inverse masses
+    ws_safe, wt_k = mass_split(a, b, ok, ims)
 
     def rel_u_full(vs):
         return sum(nc * dc for nc, dc in zip(nrm, ends_diff(vs)))

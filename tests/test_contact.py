@@ -165,12 +165,7 @@ def _solve_problem(s, rng_seed=0):
     linked = np.array([0, 1, 0, 1, 1, 0, 1, 0, 0, 0], bool)
     ulo = 0.5 * rng.standard_normal(ka)
     cap = np.where(linked, [0, 0.3, 0, 5, 0.05, 0, 2, 0, 0, 0], 0.0)
-    cnt = np.zeros(ns + 1)
-    np.add.at(cnt, a[ok > 0], 1)
-    np.add.at(cnt, b[ok > 0], 1)
-    imsp = np.append(ims, 0)
-    w = np.where(ok > 0, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)
-    wt = np.where(ok > 0, imsp[a] + imsp[b], 0.0)
+    w, wt = contact.mass_split(a, b, ok, ims)
     dv, dulo = rng.standard_normal((ns, d)), 0.3 * rng.standard_normal(ka)
     dcap, dn, dims = np.where(linked, rng.random(ka), 0.0), 0.1 * rng.standard_normal((ka, d)), \
         0.1 * rng.standard_normal(ns)

@@ -51,12 +51,7 @@ def _problem(seed, ns=10, d=3, n_c=9, n_l=5):
     ulo[ok == 0] = 0.0
     uhi = np.where(linked, ulo, np.inf)
     cap = np.where(linked, 0.05 + 0.5 * rng.random(ka), 0.0)
-    cnt = np.zeros(ns + 1)
-    np.add.at(cnt, a[ok > 0], 1)
-    np.add.at(cnt, b[ok > 0], 1)
-    imsp = np.append(ims, 0.0)
-    w = np.where(ok > 0, cnt[a] * imsp[a] + cnt[b] * imsp[b], 1.0)
-    wt = np.where(ok > 0, imsp[a] + imsp[b], 0.0)
+    w, wt = (np.asarray(x) for x in contact.mass_split(a, b, ok, ims))
     return dict(vs=vs, a=a, b=b, nrm=nrm, ulo=ulo, uhi=uhi, cap=cap, w=w, wt=wt, ok=ok, ims=ims,
                 vref=np.max(np.abs(vs)), linked=linked)
 
