@@ -38,9 +38,9 @@ between compiled chunks: the differentiable rollout the fit runs does not make t
 scene re-references, the fit therefore optimises the model without them, and the two differ
 once the distortion passes `numerics.rereference_strain` (on the quick sphere from about
 500 m/s: margins -9.3 / -8.9 / -7.9 without against -7.0 / -1.9 / +4.3 with, at 500 / 700 /
-900 m/s; benchmarks/calibrate_model.py). The summary then says so (`fit_rereference` false, `scene_rereference` true), and the
-hard check runs both: `hard_check` the scene's model, `hard_check_as_fitted` the model the fit
-saw (its margins equal the fit's).
+900 m/s; benchmarks/calibrate_model.py). The summary then says so (`fit_rereference` false,
+`scene_rereference` true), and the hard check runs both: `hard_check` the scene's model,
+`hard_check_as_fitted` the model the fit saw (its margins equal the fit's).
 """
 from __future__ import annotations
 

@@ -176,7 +176,8 @@ def crater_depth(model: Model, x, imp) -> float:
     half-width from the axis (beyond the crater and its rim, inside the side boundaries); the
     axis column holds the target particles within one spacing of it. Both tops are taken at the
     same time, so the drift of a free-based target cancels. The axis is the impactor's centre of
-    mass along e. nan where either set is empty (a target narrower than the impactor)."""
+    mass along e. nan where the target's half-width is not beyond the axis column or either
+    set is empty."""
     x = np.asarray(x, float)
     tgt = ~np.asarray(imp, bool)
     c = x[np.asarray(imp, bool)].mean(axis=0)
@@ -185,7 +186,7 @@ def crater_depth(model: Model, x, imp) -> float:
     half = np.min(0.5 * (xt[:, :-1].max(axis=0) - xt[:, :-1].min(axis=0)))
     ring = tgt & (rho >= 0.75 * half) & (rho <= 0.95 * half)
     axis = tgt & (rho <= model.spacing)
-    if not ring.any() or not axis.any():
+    if 0.75 * half <= model.spacing or not ring.any() or not axis.any():
         return float("nan")
     return float(x[ring, -1].max() - x[axis, -1].max())
 
@@ -199,9 +200,9 @@ def summarize(sim, params, state: State, series: dict) -> dict:
     substrate_velocity (d,); impactor_spin (3,) [rad/s];
     impactor_kinetic_translational 1/2 M |v_c|^2, impactor_kinetic_rotational 1/2 omega . L,
     impactor_kinetic_other (kinetic energy not in the centre-of-mass motion: spin and ringing),
-    impactor_internal (stored strain energy) [J]; crater_depth [m] (`crater_depth`); separating (the gap test of `gap_opening`),
-    outcome, and with contact sticking_margin, bond_reserve and rebound_energy [J]
-    (`sticking_margin`)."""
+    impactor_internal (stored strain energy) [J]; crater_depth [m] (`crater_depth`);
+    separating (the gap test of `gap_opening`), outcome, and with contact sticking_margin,
+    bond_reserve and rebound_energy [J] (`sticking_margin`)."""
     model = sim.model
     b = model.impactor
     vc = np.asarray(series["com_velocity"])[-1, b].astype(float)

@@ -147,3 +147,27 @@ def test_normal_impact_keeps_lateral_momentum_and_spin_zero(bounce, centred):
     assert v_lat.max() < 0.01 * vn
     c = centred.summary
     assert np.hypot(*c["rebound_vector"][:2]) > 0.01 * c["rebound_velocity_relative"], c["rebound_vector"]
+
+
+def test_crater_depth_of_a_known_dent():
+    """crater_depth on a constructed final state: a square lattice block (spacing 1) whose
+    columns are pushed down by a paraboloid dent 2.4 (1 - r^2/36) around the axis, the whole
+    block drifted by -7 along e (a free-based target moves; the depth does not), and an
+    impactor above the dent. The axis column reaches one spacing, so its top is the dent at
+    r = 1, and the far ring is flat: the depth is 2.4 (1 - 1/36). A target narrower than the
+    impactor's axis column gives nan."""
+    from types import SimpleNamespace
+    from jsph.outcome import crater_depth
+    g = np.arange(-20, 21, dtype=float)
+    X, Y, Z = np.meshgrid(g, g, np.arange(-10, 1, dtype=float), indexing="ij")
+    tgt = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+    r2 = tgt[:, 0] ** 2 + tgt[:, 1] ** 2
+    dent = np.where(r2 < 36.0, 2.4 * (1.0 - r2 / 36.0), 0.0)
+    tgt[:, 2] -= dent + 7.0
+    imp = np.array([[0.3, -0.2, -5.0], [-0.3, 0.2, -4.0], [0.0, 0.0, -3.0]])
+    x = np.concatenate([tgt, imp])
+    is_imp = np.arange(len(x)) >= len(tgt)
+    model = SimpleNamespace(spacing=1.0)
+    assert crater_depth(model, x, is_imp) == pytest.approx(2.4 * (1.0 - 1.0 / 36.0), rel=1e-12)
+    narrow = np.concatenate([tgt[r2 == 0], imp])
+    assert np.isnan(crater_depth(model, narrow, np.arange(len(narrow)) >= int((r2 == 0).sum())))
