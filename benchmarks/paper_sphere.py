@@ -63,7 +63,8 @@ KEEP = ("outcome", "stuck_fraction", "stuck_fraction_of_max", "sticks", "sticks_
         "stuck_nodes_end", "stuck_nodes_max", "stuck_nodes", "stuck_nodes_t",
         "rebound_velocity", "rebound_velocity_relative", "rebound_vector", "impactor_spin", "max_plastic_strain", "max_temperature", "max_von_mises",
         "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
-        "adhesion_energy_consumed", "separated_at", "simulated_time")
+        "adhesion_energy_consumed", "separated_at", "simulated_time",
+        "contact_unconverged_steps", "contact_residual_max", "contact_iterations_max")
 
 
 @functools.lru_cache(maxsize=None)
