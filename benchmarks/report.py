@@ -603,6 +603,13 @@ def work_rules() -> str:
     for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
         out.append(f"| Fig. 8, 5 µm, {name}, σ_c = {sig} MPa: rebound / 20 m/s | falls to ≈0.30 | "
                    f"{f8(qi['fig8'], absorbing)} | — | {f8(f8g, absorbing)} |")
+    f8pg = load("paper_sphere_fig8_work_gap.json")["fig8"]
+    sig_p = sorted({r["sigma_c"] for r in f8pg})
+    f8pi = [r for r in load("paper_sphere_fig8.json")["fig8"] if r["sigma_c"] in sig_p]
+    for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
+        out.append(f"| Fig. 8, 2.5 µm, {name}, σ_c = {', '.join(f'{x / 1e6:g}' for x in sig_p)} MPa: "
+                   f"rebound / 20 m/s | falls to ≈0.30 | {f8(f8pi, absorbing)} | — | "
+                   f"{f8(f8pg, absorbing)} |")
 
     def t3(d):
         cells = d["table3"]
@@ -618,8 +625,10 @@ def work_rules() -> str:
                f"{t3(qi)} | — | {t3(qg)} |")
     walls = [r["wall_seconds"] for d in (gap, rel) for r in d.values()]
     out += ["", "Cylinder: float64, run.cfl 0.2 for the paper's 0.14 µs × size, "
-            f"{min(walls):.0f}–{max(walls):.0f} s per run; sphere: `--quick` (81 + 338 particles), "
-            "`geometry.placement = \"centred\"`."]
+            f"{min(walls):.0f}–{max(walls):.0f} s per run; sphere at 5 µm: `--quick` (81 + 338 "
+            "particles), `geometry.placement = \"centred\"`; sphere at 2.5 µm: the paper's "
+            "resolution, the impulse runs centred with plain contact sweeps, the gap runs with the "
+            "scene's defaults."]
     return "\n".join(out)
 
 
@@ -631,7 +640,8 @@ def _paper_cell(d, r):
 TABLES = {
     "work_rules": (work_rules, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
                                 "paper_cylinder_autodt_relink.json", "paper_sphere_quick_work_impulse.json",
-                                "paper_sphere_quick_work_gap.json", "paper_sphere_quick_fig8_work_gap.json"]),
+                                "paper_sphere_quick_work_gap.json", "paper_sphere_quick_fig8_work_gap.json",
+                                "paper_sphere_fig8.json", "paper_sphere_fig8_work_gap.json"]),
     "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
                                   "paper_sphere_table3.json", "paper_sphere_fig8.json",
                                   "paper_sphere_table3_work_gap.json"]),
