@@ -25,6 +25,9 @@ import sys
 
 import numpy as np
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from paper_sphere import OUTCOME_MARK  # noqa: E402  (the Table 3 benchmark's outcome letters)
+
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
@@ -68,12 +71,16 @@ def _failed(r):
     return bool(r.get("error"))
 
 
-def _table3_grid(d, extra_columns):
+def _table3_grid(d, extra_columns, gc_label="", outcomes=False):
+    """Table 3 rows: per cell "jsph % / paper %", with the run's outcome letter (OUTCOME_MARK)
+    when `outcomes`, ✗ where stick/bounce differs; then `extra_columns` [(name, fn(finished
+    rows of the velocity))]."""
     pt = d["paper_table3"]
     cells = _cells(d)
     vel = sorted({v for v, _ in cells})
     gcs = sorted({g for _, g in cells})
-    head = "| v [m/s] | " + " | ".join(f"{g:g}" for g in gcs) + "".join(f" | {c}" for c, _ in extra_columns) + " |"
+    head = ("| v [m/s] | " + " | ".join(f"{gc_label}{g:g}" for g in gcs)
+            + "".join(f" | {c}" for c, _ in extra_columns) + " |")
     out = [head, "|---" * (1 + len(gcs) + len(extra_columns)) + "|"]
     for v in vel:
         row = [str(v)]
@@ -85,6 +92,8 @@ def _table3_grid(d, extra_columns):
                 continue
             ours = 100.0 * (r["stuck_fraction"] or 0.0)
             mark = "" if bool(r["sticks"]) == (paper > 1) else " ✗"
+            if outcomes:
+                mark = f" {OUTCOME_MARK.get(r.get('outcome'), '?')}{mark}"
             row.append(f"{ours:.1f} / {paper:g}{mark}".replace(".0 /", " /"))
         ok = [cells[(v, g)] for g in gcs if not _failed(cells[(v, g)])]
         for _, fn in extra_columns:
@@ -129,29 +138,8 @@ def table3_work_gap() -> str:
     """Table 3 with Eq. (13) booked on the gap change (adhesion.work = "gap")."""
     d = load("paper_sphere_table3_work_gap.json")
     cells = d["table3"]
-    mark = {"stick": "S", "bounce": "B", "not_separated": "N"}
-    gcs = sorted({r["G_c"] for r in cells})
-    out = ["| v [m/s] | " + " | ".join(f"G_C {g:g}" for g in gcs) + " | rebound (relative) [m/s] |",
-           "|---" * (2 + len(gcs)) + "|"]
-    by = {(int(r["velocity"]), r["G_c"]): r for r in cells}
-    for v in sorted({int(r["velocity"]) for r in cells}):
-        row = [str(v)]
-        for g in gcs:
-            r = by.get((v, g))
-            if r is None:
-                row.append("—")
-                continue
-            paper = _paper_cell(d, r)
-            if _failed(r):
-                row.append(f"**stopped** / {paper:g}")
-                continue
-            ours = 100.0 * (r["stuck_fraction"] or 0.0)
-            x = "" if bool(r["sticks"]) == (paper > 1) else " ✗"
-            row.append(f"{ours:.1f} / {paper:g} {mark.get(r.get('outcome'), '?')}{x}".replace(".0 /", " /"))
-        rel = [by[(v, g)].get("rebound_velocity_relative") for g in gcs if (v, g) in by]
-        rel = [x for x in rel if x is not None]
-        row.append(_range(rel, "{:+.1f}") if rel else "—")
-        out.append("| " + " | ".join(row) + " |")
+    out = _table3_grid(d, [("rebound (relative) [m/s]", _span("rebound_velocity_relative", "{:+.1f}"))],
+                       gc_label="G_C ", outcomes=True)
     fin = [r for r in cells if not _failed(r)]
     paper_sticks = lambda r: _paper_cell(d, r) > 1
     agree = lambda rule: sum(rule(r) == paper_sticks(r) for r in fin)
