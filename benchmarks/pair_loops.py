@@ -80,7 +80,7 @@ def main(argv=None):
         for k, v in arrays.items():
             v.tofile(os.path.join(tmp, f"{k}.bin"))
         exe = os.path.join(tmp, "pair_loops")
-        flags = [f for f in native.FLAGS if f not in ("-shared", "-fPIC")] + a.extra_flags.split()
+        flags = [*native.FLAGS, *a.extra_flags.split()]
         cmd = [cxx, *flags, "-pthread", "-I", jax.ffi.include_dir(), str(HERE / "pair_loops.cc"),
                "-o", exe]
         built = subprocess.run(cmd, capture_output=True, text=True)

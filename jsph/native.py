@@ -42,12 +42,20 @@ Choosing (`numerics.kernels`):
 - ``"native"``: native or a clear error (no compiler, build failure);
 - ``"jax"``: the pure-JAX loops.
 
-Building: ``$JSPH_CXX`` or ``$CXX`` or the first of g++/c++/clang++ on the PATH compiles the source
-with jaxlib's FFI headers (``jax.ffi.include_dir()``) into ``$JSPH_CACHE_DIR`` (default
-``~/.cache/jsph``), keyed by a hash of the source, the flags, the compiler and the jaxlib version
-(not the CPU: the build is the same for every CPU), and written atomically (parallel processes
-may build at the same time). About 40 s of CPU time on the 2-core AMD EPYC (the packed loops
-are compiled once per ISA), once per machine and source.
+Building: the library is compiled when jsph is installed (`pip install -e .`: scikit-build-core
+runs CMakeLists.txt with the compiler CMake finds and jaxlib's FFI headers) into the package as
+``libjsph_native.so``, beside ``_native_build.py``, which records the hash of the sources it was
+compiled from, the compiler and the jaxlib version. A process loads that library only when its
+hash equals the hash of the sources beside this module (`source_hash`), so a C++ edit without a
+reinstall, or a stray file of the same name, is never run: the loops then fall back with the
+reason ("reinstall jsph"). No compiler is needed at run time. ``$JSPH_NATIVE_BUILD`` =
+"install" (default) | "runtime":
+- "runtime" is the developer mode: ``$JSPH_CXX`` or ``$CXX`` or the first of g++/c++/clang++ on
+  the PATH compiles the sources beside this module with the same flags into ``$JSPH_CACHE_DIR``
+  (default ``~/.cache/jsph``), keyed by the source hash, the compiler and the jaxlib version, and
+  written atomically (parallel processes may build at the same time); about 40 s of CPU time on
+  the 2-core AMD EPYC, once per source. For editing the C++ without reinstalling, or for running
+  a source checkout that was never installed.
 """
 from __future__ import annotations
 
@@ -77,7 +85,7 @@ SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one libr
            _HERE / "native_reference.cc")
 HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h", _HERE / "native_packed.h")
 # No -march: the baseline target, with the packed loops' ISA variants chosen at run time.
-FLAGS = ("-O3", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+FLAGS = ("-O3", "-fno-math-errno", "-std=c++17")         # CMakeLists.txt compiles with these
 SIMD_PATHS = ("portable", "avx2", "avx512")     # jsph::simd::Isa order (native_simd.h)
 
 
@@ -129,6 +137,25 @@ class NativeUnavailable(ValueError):
     """The native loops cannot be used here (a configuration error: exit code 2 on the CLI)."""
 
 
+BUILD_MODES = ("install", "runtime")
+
+
+def _build_mode() -> str:
+    mode = os.environ.get("JSPH_NATIVE_BUILD") or "install"
+    if mode not in BUILD_MODES:
+        raise ValueError(f"JSPH_NATIVE_BUILD = {mode!r}: must be one of {', '.join(BUILD_MODES)} "
+                         f"(or unset for the library built at install)")
+    return mode
+
+
+def source_hash() -> str:
+    """SHA-256 over the per-file SHA-256 hex digests (one per line) of the native sources beside
+    this module, in file-name order: the hash CMakeLists.txt compiles into the library."""
+    files = sorted(p.name for p in (*SOURCES, *HEADERS))
+    digests = "".join(hashlib.sha256((_HERE / f).read_bytes()).hexdigest() + "\n" for f in files)
+    return hashlib.sha256(digests.encode()).hexdigest()
+
+
 def _compiler() -> str:
     for cand in (os.environ.get("JSPH_CXX"), os.environ.get("CXX"), "g++", "c++", "clang++"):
         if cand and (shutil.which(cand) or os.path.isfile(cand)):
@@ -142,15 +169,38 @@ def _cache_dir() -> pathlib.Path:
     return pathlib.Path(base)
 
 
+def installed() -> pathlib.Path:
+    """Path of the library built at install time, checked against the sources beside this
+    module. Raises NativeUnavailable naming why it cannot be used."""
+    try:
+        from . import _native_build as info
+    except ImportError:
+        raise NativeUnavailable(
+            "jsph was not installed with its native library (no jsph/_native_build.py: run "
+            "`pip install -e .`, or set JSPH_NATIVE_BUILD=runtime to compile it at run time)"
+            ) from None
+    if info.LIBRARY is None:
+        raise NativeUnavailable(info.REASON or "the install built no native library")
+    if info.SOURCE_HASH != source_hash():
+        raise NativeUnavailable(
+            "the installed native library was built from other sources than those beside "
+            f"{pathlib.Path(__file__).name} (edited since the install?): reinstall jsph "
+            "(`pip install -e .`), or set JSPH_NATIVE_BUILD=runtime")
+    path = pathlib.Path(info.__file__).parent / info.LIBRARY
+    if not path.is_file():
+        raise NativeUnavailable(f"the installed native library {path} is missing: reinstall jsph")
+    return path
+
+
 def build() -> pathlib.Path:
-    """Path of the compiled library, compiling it if this source/flags/compiler/jaxlib has none
-    yet."""
+    """Developer mode (JSPH_NATIVE_BUILD=runtime): path of the library compiled at run time from
+    the sources beside this module, compiling it if this source/compiler/jaxlib has none yet."""
     cxx = _compiler()
     import jaxlib
-    texts = [f.read_text() for f in (*SOURCES, *HEADERS)]
-    key = hashlib.sha256("\n".join([*texts, cxx, " ".join(FLAGS),
+    src = source_hash()
+    key = hashlib.sha256("\n".join([src, cxx, " ".join(FLAGS),
                                     jaxlib.__version__]).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"libjsph_pairs-{key}.so"
+    out = _cache_dir() / f"libjsph_native-{key}.so"
     if out.exists():
         return out
     try:
@@ -159,7 +209,8 @@ def build() -> pathlib.Path:
         raise NativeUnavailable(f"cache directory {out.parent} is not writable ({e}); "
                                 f"set JSPH_CACHE_DIR") from None
     tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
-    cmd = [cxx, *FLAGS, "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", str(tmp)]
+    cmd = [cxx, *FLAGS, "-shared", "-fPIC", f'-DJSPH_SOURCE_HASH="{src}"',
+           "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", str(tmp)]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     except (OSError, subprocess.TimeoutExpired) as e:
@@ -172,16 +223,29 @@ def build() -> pathlib.Path:
     return out
 
 
+def library_path() -> pathlib.Path:
+    """The library this process loads: the installed one, or the run-time build in developer
+    mode. Raises NativeUnavailable naming why there is none."""
+    return build() if _build_mode() == "runtime" else installed()
+
+
 @functools.lru_cache(maxsize=None)
 def _library():
     """(ctypes library, '') or (None, the reason why it cannot be built or loaded); once per
-    process."""
+    process. The library's own record of its sources must match those beside this module."""
     try:
-        return ctypes.cdll.LoadLibrary(str(build())), ""
+        path = library_path()
+        lib = ctypes.cdll.LoadLibrary(str(path))
     except NativeUnavailable as e:
         return None, str(e)
     except OSError as e:
         return None, f"loading the compiled library failed: {e}"
+    lib.jsph_source_hash.restype = ctypes.c_char_p
+    built_from = lib.jsph_source_hash().decode()
+    if built_from != source_hash():
+        return None, (f"{path} was compiled from other sources (hash {built_from[:12]}, the "
+                      f"sources here {source_hash()[:12]}): reinstall jsph")
+    return lib, ""
 
 
 @functools.lru_cache(maxsize=None)

@@ -604,6 +604,14 @@ ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<f
 extern "C" int64_t jsph_simd_isa() { return int64_t(jsph::simd::isa()); }
 extern "C" int64_t jsph_simd_supported() { return int64_t(jsph::simd::supported()); }
 
+// The hash of the native sources this library was compiled from (CMakeLists.txt at install
+// time, jsph/native.py's developer build at run time, both with -DJSPH_SOURCE_HASH), so that
+// jsph/native.py loads a library only for the sources beside it, never by its file name alone.
+#ifndef JSPH_SOURCE_HASH
+#define JSPH_SOURCE_HASH "unknown"
+#endif
+extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
+
 #define JSPH_HANDLERS(SUFFIX, DT)                                                             \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                               \
                                 ffi::Ffi::Bind()                                              \

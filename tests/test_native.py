@@ -5,6 +5,7 @@ closed forms), the same derivatives (forward and reverse), batching under vmap, 
 step by step, and a clear fallback or error where no compiler is available."""
 import json
 import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -392,11 +393,62 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+def _no_compiler_env(tmp_path, **extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("JSPH_CXX", "CXX", "JSPH_NATIVE_BUILD")}
+    return {**env, "JAX_PLATFORMS": "cpu", "PATH": "/nonexistent",
+            "JSPH_CACHE_DIR": str(tmp_path / "cache"), **extra}
+
+
+def test_installed_library_needs_no_compiler(tmp_path):
+    """The library built at install time runs where no C++ compiler is on the PATH: 'native'
+    is taken without a warning and nothing is compiled into the (empty) cache."""
+    script = tmp_path / "s.py"
+    script.write_text(SCRIPT)
+    p = subprocess.run([sys.executable, str(script), "native"], capture_output=True, text=True,
+                       env=_no_compiler_env(tmp_path), timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.split("RESULT", 1)[1])
+    assert res == {"kernels": "native", "warnings": []}, res
+    assert not (tmp_path / "cache").exists()
+
+
+def test_installed_library_matches_its_sources(monkeypatch):
+    """The installed library records the hash of the sources it was built from (CMakeLists.txt
+    computes it as native.source_hash does), and a library built from other sources is refused
+    with the reason, never run: here the sources' hash is made to differ."""
+    from jsph import _native_build as info
+    assert info.SOURCE_HASH == native.source_hash()
+    assert native.installed().is_file()
+    monkeypatch.setattr(native, "source_hash", lambda: "0" * 64)
+    with pytest.raises(native.NativeUnavailable, match="built from other sources"):
+        native.installed()
+
+
+def test_install_build_uses_the_runtime_flags():
+    """CMakeLists.txt compiles with native.FLAGS and no build-type flags, so the developer build
+    (JSPH_NATIVE_BUILD=runtime) and the installed library are the same code."""
+    import re
+    cmake = (pathlib.Path(native.__file__).parent.parent / "CMakeLists.txt").read_text()
+    opts = re.search(r"target_compile_options\(jsph_native PRIVATE ([^)]*)\)", cmake).group(1)
+    assert tuple(opts.split()) == native.FLAGS
+    from jsph import _native_build as info
+    assert tuple(info.FLAGS.split()) == native.FLAGS
+    for bt in ("RELEASE", "DEBUG", "RELWITHDEBINFO"):
+        assert f'set(CMAKE_CXX_FLAGS_{bt} "")' in cmake
+
+
+def test_bad_build_mode_is_refused(monkeypatch):
+    monkeypatch.setenv("JSPH_NATIVE_BUILD", "sometimes")
+    with pytest.raises(ValueError, match="JSPH_NATIVE_BUILD = 'sometimes': must be one of install, runtime"):
+        native.library_path()
+
+
 def test_fallback_without_compiler(tmp_path):
-    """No compiler: 'auto' falls back to the JAX loops with one warning naming the reason;
-    'native' is refused on the command line with exit code 2 and a message naming the key."""
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JSPH_CXX": str(tmp_path / "no-such-compiler"),
-           "CXX": "", "PATH": "/nonexistent", "JSPH_CACHE_DIR": str(tmp_path / "cache")}
+    """The developer build (JSPH_NATIVE_BUILD=runtime) without a compiler: 'auto' falls back to
+    the JAX loops with one warning naming the reason; 'native' is refused on the command line
+    with exit code 2 and a message naming the key."""
+    env = _no_compiler_env(tmp_path, JSPH_NATIVE_BUILD="runtime",
+                           JSPH_CXX=str(tmp_path / "no-such-compiler"), CXX="")
     script = tmp_path / "s.py"
     script.write_text(SCRIPT)
     p = subprocess.run([sys.executable, str(script), "auto"], capture_output=True, text=True,
