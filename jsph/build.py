@@ -19,6 +19,7 @@ import numpy as np
 from . import boundary, contact, geometry, terms
 from .diagnostics import energy_parts, impactor_velocity
 from .eos import STEINBERG_AL
+from .keys import KEYS, value
 from .model import Model, State, build_model
 from .neighbors import pairs_within
 from .plasticity import rereference_simulation
@@ -65,7 +66,7 @@ def build(flat: dict) -> Simulation:
     """The Simulation of a validated flat scene, by the builder registered for its scene.kind
     (builders in their own modules, `jsph.pointmass` and `jsph.testscenes`, register when the
     package is imported: `jsph/__init__.py`)."""
-    kind = flat.get("scene.kind", "impact")
+    kind = value(flat, "scene.kind")
     if kind not in BUILDERS:
         raise SceneError(f"scene.kind = {kind!r}: allowed {', '.join(sorted(BUILDERS))}")
     return BUILDERS[kind](flat)
@@ -73,7 +74,7 @@ def build(flat: dict) -> Simulation:
 
 def set_precision(flat: dict):
     """float64 needs JAX's x64 switch before any array is made; float32 is the default."""
-    prec = flat.get("numerics.precision", "float32")
+    prec = value(flat, "numerics.precision")
     if prec == "float64":
         jax.config.update("jax_enable_x64", True)
         return jnp.float64
@@ -95,15 +96,15 @@ def choose_dt(flat: dict, spacing: float, c_l: float, v_max: float = 0.0):
     2.06 spacing/c_L for h = 0.7, 0.8, 0.9, 1.0, 1.2, 1.5 and 2.0 spacings (2D and SC lattices are
     higher). spacing/c_L alone is above the true limit when h < 1.0 spacing; 0.85 h keeps a margin
     there and leaves the default h = 1.2 spacing at spacing/c_L (0.82 of the measured limit)."""
-    h = flat.get("discretization.h_factor", 1.2) * spacing
+    h = value(flat, "discretization.h_factor") * spacing
     limit = min(spacing, 0.85 * h) / (c_l + v_max)
-    dt = flat.get("run.dt", 0.0)
+    dt = value(flat, "run.dt")
     if dt == 0.0:
-        return flat.get("run.cfl", 0.2) * limit, limit
-    if dt > limit and not flat.get("run.force_dt", False):
+        return value(flat, "run.cfl") * limit, limit
+    if dt > limit and not value(flat, "run.force_dt"):
         raise SceneError(f"run.dt = {dt:g} s is above the stability limit {limit:.4g} s "
                          f"(min(spacing, 0.85 h) / (c_L + v) with c_L = {c_l:.5g} m/s); lower it, set run.dt = 0 "
-                         f"for {flat.get('run.cfl', 0.2):g} x the limit, or set run.force_dt = true")
+                         f"for {value(flat, 'run.cfl'):g} x the limit, or set run.force_dt = true")
     return dt, limit
 
 
@@ -117,11 +118,11 @@ def impact_dt(flat: dict, spacing: float):
     """(dt, dt_limit) [s] of an impact run: `choose_dt` with the material's c_L and the impact
     velocity (the builder's rule, shared with sweep members)."""
     c_l, _ = elastic_speeds(flat)
-    return choose_dt(flat, spacing, c_l, flat["impact.velocity"])
+    return choose_dt(flat, spacing, c_l, value(flat, "impact.velocity"))
 
 
 def elastic_speeds(flat):
-    E, nu, rho = flat["material.E"], flat["material.nu"], flat["material.rho"]
+    E, nu, rho = value(flat, "material.E"), value(flat, "material.nu"), value(flat, "material.rho")
     lam = E * nu / ((1 + nu) * (1 - 2 * nu))
     mu = E / (2 * (1 + nu))
     return math.sqrt((lam + 2 * mu) / rho), math.sqrt(E / rho)
@@ -129,24 +130,25 @@ def elastic_speeds(flat):
 
 def sph_terms(flat) -> list:
     terms = ["sph"]
-    if flat.get("numerics.hourglass", 0.0) > 0:
+    if value(flat, "numerics.hourglass") > 0:
         terms.append("hourglass")
-    if flat.get("numerics.visc_alpha", 0.0) > 0 or flat.get("numerics.visc_beta", 0.0) > 0:
+    if value(flat, "numerics.visc_alpha") > 0 or value(flat, "numerics.visc_beta") > 0:
         terms.append("viscosity")
     return terms
 
 
 def _body(shape, flat, prefix, spacing, scale, lattice, body, dim):
-    inset = flat.get(f"geometry.{prefix}_inset", 0.5)
-    r = flat.get(f"geometry.{prefix}_radius", 0.0) * scale
+    inset = value(flat, f"geometry.{prefix}_inset")
+    if shape in ("sphere", "disc", "cylinder"):
+        r = value(flat, f"geometry.{prefix}_radius") * scale
     if shape == "sphere":
         return geometry.sphere(r, spacing, lattice, body, inset, dim=dim)
     if shape == "disc":
         return geometry.disc(r, spacing, lattice, body, inset)
     if shape == "cylinder":
-        return geometry.cylinder(r, flat[f"geometry.{prefix}_height"] * scale, spacing, lattice, body, inset)
+        return geometry.cylinder(r, value(flat, f"geometry.{prefix}_height") * scale, spacing, lattice, body, inset)
     if shape == "box":
-        size = [s * scale for s in flat[f"geometry.{prefix}_size"]]
+        size = [s * scale for s in value(flat, f"geometry.{prefix}_size")]
         if len(size) != dim:
             raise SceneError(f"geometry.{prefix}_size = {flat[f'geometry.{prefix}_size']}: needs {dim} lengths")
         return geometry.box(size, spacing, lattice, body, inset)
@@ -208,43 +210,43 @@ def check_bodies_apart(ps, min_distance: float):
 def build_impact(flat: dict) -> Simulation:
     """Impactor (body 0) moving along -axis onto a target (body 1) whose top is at axis = 0."""
     dtype = set_precision(flat)
-    dim = flat.get("scene.dim", 3)
-    scale = flat.get("geometry.scale", 1.0)
-    spacing = flat["discretization.spacing"] * scale
-    lattice = flat.get("discretization.lattice", "hcp")
-    h = flat.get("discretization.h_factor", 1.2) * spacing
-    imp = _body(flat["geometry.impactor"], flat, "impactor", spacing, scale, lattice, 0, dim)
-    tgt = _body(flat["geometry.target"], flat, "target", spacing, scale, lattice, 1, dim)
+    dim = value(flat, "scene.dim")
+    scale = value(flat, "geometry.scale")
+    spacing = value(flat, "discretization.spacing") * scale
+    lattice = value(flat, "discretization.lattice")
+    h = value(flat, "discretization.h_factor") * spacing
+    imp = _body(value(flat, "geometry.impactor"), flat, "impactor", spacing, scale, lattice, 0, dim)
+    tgt = _body(value(flat, "geometry.target"), flat, "target", spacing, scale, lattice, 1, dim)
     if imp.dim != dim or tgt.dim != dim:
         raise SceneError(f"scene.dim = {dim} does not match the shapes "
                          f"{flat['geometry.impactor']!r}/{flat['geometry.target']!r}")
     # Target top surface at 0; impactor bottom one spacing (touching pinballs) plus the gap above.
     tgt = tgt.translated(np.eye(dim)[-1] * -tgt.x[:, -1].max())
-    gap = flat.get("geometry.gap", 0.2) * spacing
+    gap = value(flat, "geometry.gap") * spacing
     imp = imp.translated(np.eye(dim)[-1] * (contact.touching_distance(flat, spacing) + gap
                                             - imp.x[:, -1].min()))
-    if flat.get("geometry.placement", "symmetric") == "symmetric":
+    if value(flat, "geometry.placement") == "symmetric":
         imp = imp.translated(symmetric_offset(imp, tgt, lattice, spacing))
     ps = geometry.concat(imp, tgt)
     check_bodies_apart(ps, contact.touching_distance(flat, spacing))
     term_names = sph_terms(flat)
-    contact_on = flat.get("contact.enabled", True) or flat.get("adhesion.enabled", False)
+    contact_on = value(flat, "contact.enabled") or value(flat, "adhesion.enabled")
     if contact_on:
         term_names.append("contact")
-    if flat.get("adhesion.enabled", False):
+    if value(flat, "adhesion.enabled"):
         term_names.append("adhesion")
-    if flat.get("boundary.absorbing", False):
+    if value(flat, "boundary.absorbing"):
         term_names.append("absorbing")
     fixed = np.zeros(ps.n, bool)
-    if flat.get("boundary.base", "fixed") == "fixed":
+    if value(flat, "boundary.base") == "fixed":
         fixed = ps.sets["base"] & (ps.body == 1)
-    plastic = flat.get("material.plastic", False)
-    rereference = plastic and flat.get("numerics.rereference", True)
+    plastic = value(flat, "material.plastic")
+    rereference = plastic and value(flat, "numerics.rereference")
     options = {"material": terms.JOHNSON_COOK.name if plastic else terms.ELASTIC.name,
-               "eos": flat.get("material.eos", "linear"),
-               "thermal_softening": flat.get("material.thermal_softening", True),
-               "kernels": flat.get("numerics.kernels", "auto"),
-               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller"),
+               "eos": value(flat, "material.eos"),
+               "thermal_softening": value(flat, "material.thermal_softening"),
+               "kernels": value(flat, "numerics.kernels"),
+               "hourglass_form": value(flat, "numerics.hourglass_form"),
                "impact": True}
     extra = {}
     param_defaults = {}
@@ -263,12 +265,12 @@ def build_impact(flat: dict) -> Simulation:
     extra = {k: (jnp.asarray(v, dtype) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
              for k, v in extra.items()}
     model = build_model(ps, h, term_names, impactor=0, fixed=fixed, options=options,
-                        capacity=flat.get("discretization.neighbor_capacity", 0) or None,
+                        capacity=value(flat, "discretization.neighbor_capacity") or None,
                         extra=extra, dtype=dtype)
     c_l, c_bar = elastic_speeds(flat)
     dt, limit = impact_dt(flat, spacing)
     params = make_params({**param_defaults, **flat, "run.dt": dt}, dtype)
-    n_steps = step_count(flat["run.t_end"], dt)
+    n_steps = step_count(value(flat, "run.t_end"), dt)
 
     def init(p) -> State:
         return impact_initial_state(model, p)
@@ -300,8 +302,8 @@ def _plastic_defaults(flat) -> dict:
     missing = [f"material.{k}" for k in JC_KEYS if f"material.{k}" not in flat]
     if missing:
         raise SceneError(f"material.plastic = true needs {', '.join(missing)} (Johnson–Cook, Eq. (9))")
-    out = {"numerics.rereference_strain": 0.5}
-    if flat.get("material.eos", "linear") == "mie-gruneisen":
+    out = {"numerics.rereference_strain": KEYS["numerics.rereference_strain"].default}
+    if value(flat, "material.eos") == "mie-gruneisen":
         out.update(STEINBERG_AL)
     return out
 

@@ -53,6 +53,7 @@ import numpy as np
 from . import sharding
 from .build import build
 from .gradients import outcomes
+from .keys import value
 from .scene import SceneError, validate
 from .sweep import member_params, stack, sweep
 
@@ -174,10 +175,10 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
         raise SceneError(f"--window {window[0]:g}:{window[1]:g}: needs LO < HI (HI may be inf)")
     if relaxation is not None:
         flat = {**flat, "adhesion.relaxation": float(relaxation)}
-    if observable == "soft_stuck_fraction" and flat.get("adhesion.relaxation", 0.0) <= 0.0:
+    if observable == "soft_stuck_fraction" and value(flat, "adhesion.relaxation") <= 0.0:
         raise SceneError("adhesion.relaxation = 0: calibration needs the smooth relaxation "
                          "(e.g. --set adhesion.relaxation=0.05)")
-    if not flat.get("adhesion.enabled", False):
+    if not value(flat, "adhesion.enabled"):
         raise SceneError("adhesion.enabled = false: nothing to calibrate")
     fit = list(fit)
     if window is not None and observable != "sticking_margin":
@@ -225,7 +226,7 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
            "history": history, "velocities": velocities,
            "window": list(window) if window is not None else None,
            "targets": [float(x) for x in target], "mode": mode, "width": width,
-           "observable": observable, "relaxation": flat.get("adhesion.relaxation", 0.0),
+           "observable": observable, "relaxation": value(flat, "adhesion.relaxation"),
            "iterations": iterations, "learning_rate": learning_rate,
            "final_" + observable: [float(x) for x in s],
            "wall_seconds": time.perf_counter() - t0}

@@ -30,7 +30,7 @@ from . import scene as scene_mod
 from .build import build as build_simulation
 from .driver import SimulationError
 from .io import write_atomic  # noqa: F401 (cli.write_atomic)
-from .keys import KEYS, help_text
+from .keys import KEYS, help_text, value
 from .neighbors import NeighborOverflowError
 
 
@@ -140,8 +140,8 @@ def cmd_run(args):
         raise scene_mod.SceneError("--every and --checkpoint-every need --out RUN.h5")
     flat = scene_mod.load(args.scene, args.sets)
     sim = _build(flat)
-    record_every = sim.scene.get("run.record_every", 1)
-    chunk = sim.scene.get("run.chunk", 500)
+    record_every = value(sim.scene, "run.record_every")
+    chunk = value(sim.scene, "run.chunk")
     writer = None
     if args.out:
         every, chunk = plan_output(sim.n_steps, args.every, chunk, record_every)
@@ -282,7 +282,7 @@ def summary_json(summary: dict) -> str:
 def cmd_scenes(args):
     for name in scene_mod.builtin_names():
         flat = scene_mod.load(name)
-        print(f"{name:12s} {flat.get('scene.description', '')}")
+        print(f"{name:12s} {value(flat, 'scene.description')}")
     return 0
 
 

@@ -139,6 +139,7 @@ import numpy as np
 
 from . import native
 from .errors import ERR_CONTACT_OVERFLOW, ERR_CONTACT_SOLVE, ERR_LINK_OVERFLOW, flag_error
+from .keys import param, value
 from .model import Model, State, masses
 from .neighbors import pairs_within
 from .scene import SceneError
@@ -165,14 +166,14 @@ def sticks(stuck_fraction) -> bool:
 # ---------------------------------------------------------------------------------------------
 def touching_distance(flat: dict, spacing: float) -> float:
     """Centre distance at which two lattice pinballs touch (used by builders to place bodies)."""
-    f = flat.get("contact.pinball_factor", 0.0)
+    f = value(flat, "contact.pinball_factor")
     return 2.0 * f * spacing if f > 0 else spacing
 
 
 def pinball_radii(ps, flat: dict) -> np.ndarray:
     """(n,) pinball radius [m] of every particle by the rule in the module docstring."""
     s = ps.spacing
-    f = flat.get("contact.pinball_factor", 0.0)
+    f = value(flat, "contact.pinball_factor")
     if f > 0:
         return np.full(ps.n, f * s)
     i, j = pairs_within(ps.x, 1.5 * s)
@@ -206,7 +207,7 @@ def _setup(ps, flat: dict, radius=None):
     surf = np.nonzero(ps.surface)[0].astype(np.int32)
     R = pinball_radii(ps, flat)[surf] if radius is None else np.broadcast_to(
         np.asarray(radius, np.float64), surf.shape).copy()
-    skin = flat.get("contact.skin", 0.5) * ps.spacing
+    skin = value(flat, "contact.skin") * ps.spacing
     rc = 2.0 * float(R.max()) + skin
     return surf, R, skin, rc
 
@@ -236,7 +237,7 @@ def static_options(ps, flat: dict, radius=None) -> dict:
     same = bs[i] == bs[j]
     own = np.bincount(i[same], minlength=len(xs)) if len(xs) else np.zeros(0, int)
     need = int(own.max()) if len(own) else 0
-    kc = flat.get("contact.capacity", 0) or _ceil4(1.5 * need + 4)
+    kc = value(flat, "contact.capacity") or _ceil4(1.5 * need + 4)
     # Cell capacity: two bodies can share a cell; the busiest cell of one body over two grid
     # offsets, doubled, with margin.
     occ = 1
@@ -245,27 +246,26 @@ def static_options(ps, flat: dict, radius=None) -> dict:
             c = np.floor((xs[bs == b] - xs.min(0)) / rc + shift).astype(np.int64)
             _, cnt = np.unique(c, axis=0, return_counts=True)
             occ = max(occ, int(cnt.max()))
-    cc = flat.get("contact.cell_capacity", 0) or _ceil4(2.5 * occ)
-    kl = flat.get("adhesion.capacity", 0) or kc
+    cc = value(flat, "contact.cell_capacity") or _ceil4(2.5 * occ)
+    kl = value(flat, "adhesion.capacity") or kc
     return {**adhesion_options(flat), "contact.cutoff": float(rc), "contact.skin": float(skin),
             "contact.rows": pair_rows(bs),
             "contact.capacity": int(kc), "contact.cell_capacity": int(cc),
             "adhesion.capacity": int(kl),
-            "contact.rebuild_every": int(flat.get("contact.rebuild_every", 100)),
-            "contact.iterations": int(flat.get("contact.iterations", 100)),
-            "contact.fixed_iterations": bool(flat.get("contact.fixed_iterations", False)),
-            "contact.active_capacity": int(flat.get("contact.active_capacity", 0)
+            "contact.rebuild_every": int(value(flat, "contact.rebuild_every")),
+            "contact.iterations": int(value(flat, "contact.iterations")),
+            "contact.fixed_iterations": bool(value(flat, "contact.fixed_iterations")),
+            "contact.active_capacity": int(value(flat, "contact.active_capacity")
                                            or min(len(surf) * (kc + kl), _ceil4(2 * len(surf) + 16))),
-            "contact.tolerance": float(flat.get("contact.tolerance", 1e-6)),
-            "contact.solver": str(flat.get("contact.solver", "accelerated")),
-            "contact.warm_start": bool(flat.get("contact.warm_start", True))
+            "contact.tolerance": float(value(flat, "contact.tolerance")),
+            "contact.solver": str(value(flat, "contact.solver")),
+            "contact.warm_start": bool(value(flat, "contact.warm_start"))
             and warm_start_possible(len(surf)),
             "contact.n_surface": int(len(surf))}
 
 
-# Defaults of the static adhesion choices (keys.py documents each).
-ADHESION_DEFAULTS = {"adhesion.law": "rigid", "adhesion.work": "impulse", "adhesion.relink": False,
-                     "adhesion.activation": "none"}
+# The static adhesion choices (their defaults and allowed values are in keys.py).
+ADHESION_CHOICES = ("adhesion.law", "adhesion.work", "adhesion.relink", "adhesion.activation")
 # The exponential law's link breaks at delta_max = X_BREAK delta_c, where the traction has fallen to
 # exp(-X_BREAK) = 1e-3 sigma_c and all but 1e-3 of G_c S has been consumed.
 X_BREAK = math.log(1e3)
@@ -276,11 +276,11 @@ def adhesion_options(flat: dict) -> dict:
     law needs a finite sigma_c and a positive G_c; `adhesion.work` books the rigid law's Eq. (13)
     (the exponential law books its own exact dissipation); an activation needs its threshold and
     width (`SceneError` naming the key and the allowed values)."""
-    out = {k: flat.get(k, v) for k, v in ADHESION_DEFAULTS.items()}
-    if not flat.get("adhesion.enabled", False):
+    out = {k: value(flat, k) for k in ADHESION_CHOICES}
+    if not value(flat, "adhesion.enabled"):
         return out
     if out["adhesion.law"] == "exponential":
-        sc, gc = flat.get("adhesion.sigma_c", math.inf), flat.get("adhesion.G_c", 0.0)
+        sc, gc = value(flat, "adhesion.sigma_c"), value(flat, "adhesion.G_c")
         if not math.isfinite(sc):
             raise SceneError(f"adhesion.sigma_c = {sc!r}: adhesion.law = 'exponential' needs a finite "
                              f"cohesive stress, allowed (0, inf) Pa")
@@ -292,7 +292,7 @@ def adhesion_options(flat: dict) -> dict:
                              f"to adhesion.law = 'rigid'; the exponential law books its own dissipation "
                              f"(leave adhesion.work at 'impulse')")
     if out["adhesion.activation"] != "none":
-        if not flat.get("material.plastic", False):
+        if not value(flat, "material.plastic"):
             raise SceneError(f"adhesion.activation = {out['adhesion.activation']!r} reads the plastic "
                              f"strain or temperature of the Johnson–Cook material: it needs "
                              f"material.plastic = true (or adhesion.activation = 'none')")
@@ -396,7 +396,7 @@ def initial_substate(model: Model, params) -> dict:
     R = model.extra["contact_radius"]
     Rp = jnp.concatenate([R, jnp.zeros(1, R.dtype)])
     S = adhesion_surface(R[:nr, None], Rp[link_j], model.dim)                        # Eq. (11)
-    E = jnp.where(used, params.get("adhesion.G_c", 0.0) * S, 0.0).astype(dtype)
+    E = jnp.where(used, param(params, "adhesion.G_c") * S, 0.0).astype(dtype)
     z = jnp.zeros((nr, kl), dtype)
     return {"cand": cand, "x_build": xs, "build_step": jnp.zeros((), jnp.int32),
             "rebuilds": jnp.zeros((), jnp.int32), "need_rows": need_rows, "need_cells": need_cells,
@@ -479,7 +479,7 @@ def link_capacity(model: Model, params, state: State, rows, link_j):
     ns = int(model.extra["contact_surf"].shape[0])
     R = model.extra["contact_radius"]
     S = adhesion_surface(R[rows], _pad(R)[link_j], model.dim)                          # Eq. (11)
-    E = params.get("adhesion.G_c", 0.0) * S
+    E = param(params, "adhesion.G_c") * S
     if model.has("adhesion"):
         a = activation(model, params, state, jnp.broadcast_to(rows, link_j.shape), link_j)
         E = E if a is None else E * a
@@ -731,7 +731,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     u_lo = -g0 / dt
     u_hi = jnp.where(linked, jnp.maximum(u_lo, 0.0), jnp.inf)
     S = adhesion_surface(Ra, Rb, model.dim)                                          # Eq. (11)
-    sigma_c = jnp.asarray(params.get("adhesion.sigma_c", jnp.inf), dtype)
+    sigma_c = jnp.asarray(param(params, "adhesion.sigma_c"), dtype)
     # sigma_c = inf (Griffith) must not meet a zero tangent in a product (inf * 0 = NaN in jvp).
     griffith = jnp.isinf(sigma_c)
     sigma_s = jnp.where(griffith, 1.0, sigma_c)

@@ -26,6 +26,7 @@ from .build import Simulation
 from .diagnostics import make_observe, total_energy
 from . import terms
 from .errors import ERR_DISTORTION, ERR_ENERGY, ERROR_NAMES, ErrorBit
+from .keys import value
 from .model import State
 from .step import make_step, rollout
 
@@ -185,8 +186,8 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     returns with `interrupted=True`; a second Ctrl-C aborts at once (KeyboardInterrupt). With
     throw=False an error is reported in the summary instead of raised."""
     params = sim.params if params is None else params
-    every = every or sim.scene.get("run.record_every", 1)
-    chunk = chunk or sim.scene.get("run.chunk", 500)
+    every = every or value(sim.scene, "run.record_every")
+    chunk = chunk or value(sim.scene, "run.chunk")
     chunk = max(every, (chunk // every) * every)
     t0 = time.perf_counter()
     state = compiled_init(sim, params) if state is None else state
@@ -201,7 +202,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     if progress is None:
         progress = sys.stderr.isatty()
     bar = _Progress(sim, progress, int(state.step), compile_seconds)
-    guard = float(sim.scene.get("numerics.energy_guard", ENERGY_GUARD))
+    guard = float(value(sim.scene, "numerics.energy_guard"))
     e0 = float(np.asarray(total_energy(records[0]))[0])      # the guard's reference energy
     energy_note = ""
     interrupted = False
@@ -277,9 +278,9 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
 def _separation_gap(sim: Simulation):
     """The gap [m] above which run.stop_when_separated may stop, or None where it is off or the
     scene has no contact between bodies."""
-    if not sim.scene.get("run.stop_when_separated", False) or not sim.model.has("contact"):
+    if not value(sim.scene, "run.stop_when_separated") or not sim.model.has("contact"):
         return None
-    return float(sim.scene.get("run.separation_gap", 0.25)) * sim.model.spacing
+    return float(value(sim.scene, "run.separation_gap")) * sim.model.spacing
 
 
 def _separated(rec: dict, gap: float) -> bool:
@@ -295,11 +296,6 @@ def _separated(rec: dict, gap: float) -> bool:
         return False
     quiet = not np.any(rec["contacts"]) and not np.any(rec["links"])
     return bool(quiet and g[-1] > gap and (g[-1] > g[0] or np.isinf(g[-1])))
-
-
-# numerics.energy_guard default: a balance error of 100 % (accurate impacts close to ~1 %, a blown-up
-# hourglass or contact term gives 100 % and more; seen at 900-1000 m/s at the paper's resolution).
-ENERGY_GUARD = 1.0
 
 
 def _energy_divergence(e0: float, rec: dict, limit: float):
@@ -428,7 +424,7 @@ class _Progress:
         self.t0 = self.t_last = time.perf_counter()
         self.logged = False
         if mode == "log":
-            print(f"jsph: {sim.scene.get('scene.name', 'run')}: {self.n} particles, "
+            print(f"jsph: {value(sim.scene, 'scene.name')}: {self.n} particles, "
                   f"{self.total} steps, compiled in {compile_seconds:.1f} s",
                   file=sys.stderr, flush=True)
         elif mode:
@@ -438,7 +434,7 @@ class _Progress:
                 self.mode = False
                 return
             self.bar = tqdm(total=self.total, initial=initial, unit="step", dynamic_ncols=True,
-                            desc=sim.scene.get("scene.name", "run"), file=sys.stderr)
+                            desc=value(sim.scene, "scene.name"), file=sys.stderr)
         self.step = initial
 
     def update(self, step: int, t: float):
@@ -483,7 +479,7 @@ def energy_summary(series: dict) -> dict:
 def make_summary(sim: Simulation, params, state: State, series: dict, wall: float,
                  compile_seconds: float, steps_run: int) -> dict:
     dt = float(params["run.dt"])
-    out = {"scene": sim.scene.get("scene.name", "scene"), "particles": sim.model.n,
+    out = {"scene": value(sim.scene, "scene.name"), "particles": sim.model.n,
            "steps": int(state.step), "dt": dt, "simulated_time": float(state.t),
            "wall_seconds": wall, "compile_seconds": compile_seconds,
            "particle_steps_per_second": sim.model.n * steps_run / wall if wall > 0 else 0.0,

@@ -35,11 +35,11 @@ import jax.numpy as jnp
 
 from .keys import KEYS
 
-# The key's choices, in the order of the native material loop's eos_index (native_material.cc).
+# The key's choices (the native material loop's own order is native.NATIVE_EOS).
 EOS_CHOICES = KEYS["material.eos"].choices
 
-# Steinberg (1996), Al 6061-T6; the defaults when a scene does not set them.
-STEINBERG_AL = {"material.c0": 5386.0, "material.s": 1.339, "material.gamma0": 1.97}
+# Steinberg (1996), Al 6061-T6: the keys' defaults (keys.py), used when a scene does not set them.
+STEINBERG_AL = {k: KEYS[k].default for k in ("material.c0", "material.s", "material.gamma0")}
 
 
 def bulk_modulus(E, nu):

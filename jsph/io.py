@@ -58,6 +58,7 @@ import numpy as np
 from . import __version__, terms
 from .diagnostics import impactor_velocity as _impactor_velocity
 from .diagnostics import total_energy
+from .keys import value
 from .model import masses
 from .scene import flatten
 
@@ -338,14 +339,14 @@ class RunWriter:
         a["format"], a["format_version"], a["jsph_version"] = FORMAT, FORMAT_VERSION, __version__
         a["status"], a["complete"], a["error"] = "running", False, ""
         a["steps_done"], a["t_done"], a["n_steps"] = 0, 0.0, int(sim.n_steps)
-        a["t_end"] = float(sim.scene.get("run.t_end", 0.0))
+        a["t_end"] = float(value(sim.scene, "run.t_end"))
         a["dt"] = float(params["run.dt"])
         a["snapshot_every"], a["chunk"] = int(every), int(chunk)
         a["record_every"], a["checkpoint_every"] = int(record_every), int(checkpoint_every)
         m = sim.model
         a["particles"], a["dim"], a["n_bodies"], a["impactor"] = m.n, m.dim, m.n_bodies, m.impactor
         a["precision"] = str(np.dtype(sim.dtype))
-        a["scene_name"] = sim.scene.get("scene.name", "scene")
+        a["scene_name"] = value(sim.scene, "scene.name")
         a["scene_toml"] = scene_toml
         a["unit_system"], a["stress_measure"] = UNIT_SYSTEM, STRESS_MEASURE
         a["created"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")

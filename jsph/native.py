@@ -80,6 +80,11 @@ from jax.interpreters import ad, batching, mlir
 from .errors import SingularReference
 from .keys import KEYS
 
+try:    # the record CMakeLists.txt writes at install time; absent from a source checkout
+    from . import _native_build as BUILD_INFO
+except ImportError:
+    BUILD_INFO = None
+
 _HERE = pathlib.Path(__file__).parent
 SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_material.cc",   # one library
            _HERE / "native_reference.cc")
@@ -172,13 +177,11 @@ def _cache_dir() -> pathlib.Path:
 def installed() -> pathlib.Path:
     """Path of the library built at install time, checked against the sources beside this
     module. Raises NativeUnavailable naming why it cannot be used."""
-    try:
-        from . import _native_build as info
-    except ImportError:
+    info = BUILD_INFO
+    if info is None:
         raise NativeUnavailable(
             "jsph was not installed with its native library (no jsph/_native_build.py: run "
-            "`pip install -e .`, or set JSPH_NATIVE_BUILD=runtime to compile it at run time)"
-            ) from None
+            "`pip install -e .`, or set JSPH_NATIVE_BUILD=runtime to compile it at run time)")
     if info.LIBRARY is None:
         raise NativeUnavailable(info.REASON or "the install built no native library")
     if info.SOURCE_HASH != source_hash():

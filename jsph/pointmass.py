@@ -31,6 +31,7 @@ from .boundary import spring_force  # noqa: F401 (the spring term of this scene)
 from .build import Simulation, builder, make_params, set_precision, step_count
 from .diagnostics import impactor_velocity
 from .geometry import ParticleSet
+from .keys import value
 from .model import State, build_model
 from .scene import SceneError
 from .step import initial_state
@@ -39,8 +40,8 @@ from .step import initial_state
 @builder("two-mass")
 def build_two_mass(flat: dict) -> Simulation:
     dtype = set_precision(flat)
-    M, m_, V0 = (flat.get("two_mass.M", 1.0), flat.get("two_mass.m", 2.0),
-                 flat.get("two_mass.V0", -1.0))
+    M, m_, V0 = (value(flat, "two_mass.M"), value(flat, "two_mass.m"),
+                 value(flat, "two_mass.V0"))
     if V0 >= 0:
         raise SceneError(f"two_mass.V0 = {V0!r}: must be negative (M moving toward m)")
     R = 1.0 / math.sqrt(math.pi)                  # S = pi/2 (R^2 + R^2) = 1, Eq. (11)
@@ -48,7 +49,7 @@ def build_two_mass(flat: dict) -> Simulation:
     ps = ParticleSet(x=x, volume=np.ones(2), body=np.array([0, 1], np.int32),
                      surface=np.ones(2, bool), sets={}, spacing=2.0 * R)
     terms = ["contact", "spring"]
-    if flat.get("adhesion.enabled", True):
+    if value(flat, "adhesion.enabled"):
         terms.insert(1, "adhesion")
     extra = contact.static_arrays(ps, flat, radius=R,
                                   initial_links=[(0, 1)] if "adhesion" in terms else ())
@@ -56,14 +57,14 @@ def build_two_mass(flat: dict) -> Simulation:
     extra["spring_anchor"] = jnp.asarray([0.0, 1.0], dtype)
     options = contact.static_options(ps, flat, radius=R)
     model = build_model(ps, 0.0, terms, impactor=0, options=options, extra=extra, dtype=dtype)
-    dt = flat.get("run.dt", 0.0) or 1e-3
+    dt = value(flat, "run.dt") or 1e-3
     params = make_params({**flat, "run.dt": dt}, dtype)
     for key, val in (("two_mass.M", M), ("two_mass.m", m_), ("two_mass.V0", V0),
-                     ("spring.k", flat.get("spring.k", 0.0)),
-                     ("adhesion.G_c", flat.get("adhesion.G_c", 0.2)),
-                     ("adhesion.sigma_c", flat.get("adhesion.sigma_c", math.inf))):
+                     ("spring.k", value(flat, "spring.k")),
+                     ("adhesion.G_c", value(flat, "adhesion.G_c")),
+                     ("adhesion.sigma_c", value(flat, "adhesion.sigma_c"))):
         params.setdefault(key, jnp.asarray(val, dtype))
-    n_steps = step_count(flat["run.t_end"], dt)
+    n_steps = step_count(value(flat, "run.t_end"), dt)
     ez = jnp.asarray([0.0, 0.0, 1.0], dtype)
 
     def init(p) -> State:

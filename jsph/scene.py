@@ -12,13 +12,10 @@ import math
 import pathlib
 import tomllib
 
-from .keys import KEYS, suggest
+from .keys import KEYS, SceneError, suggest  # noqa: F401 (SceneError: jsph.scene.SceneError)
+from .keys import value as key_value
 
 SCENE_DIR = pathlib.Path(__file__).parent / "scenes"
-
-
-class SceneError(ValueError):
-    """A scene file or override that cannot be run; the message names the key and the range."""
 
 
 def builtin_names() -> list[str]:
@@ -125,14 +122,14 @@ def dumps(flat: dict) -> str:
     for key in sorted(flat, key=lambda k: order.index(k) if k in order else len(order)):
         table, name = key.rsplit(".", 1)
         tables.setdefault(table, []).append((name, flat[key], KEYS.get(key)))
-    lines = [f"# jsph scene {flat.get('scene.name', '')!r}, fully resolved. Edit and run it with "
+    lines = [f"# jsph scene {key_value(flat, 'scene.name')!r}, fully resolved. Edit and run it with "
              f"`jsph run FILE.toml`;", "# every key, its unit (SI) and allowed range: "
              "`jsph show --help-keys`.", ""]
     for table, items in tables.items():
         lines.append(f"[{table}]")
-        for name, value, spec in items:
+        for name, v, spec in items:
             unit = f"  # [{spec.unit}] {spec.doc}" if spec and spec.unit else (f"  # {spec.doc}" if spec else "")
-            lines.append(f"{name} = {_fmt(value)}{unit}")
+            lines.append(f"{name} = {_fmt(v)}{unit}")
         lines.append("")
     return "\n".join(lines)
 

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .contact import rows_to_surface
+from .keys import param
 from .outcome import relative_velocity, sticking_margin
 
 
@@ -69,7 +70,7 @@ def outcomes(sim, params, state, series) -> dict:
     sub = state.terms["contact"]
     body = model.extra["contact_body"]
     n_imp = max(int(np.sum(np.asarray(model.body) == model.impactor)), 1)
-    tau = params.get("adhesion.relaxation", jnp.zeros((), state.x.dtype))
+    tau = jnp.asarray(param(params, "adhesion.relaxation"), state.x.dtype)
     on_imp = body == model.impactor
     soft = jnp.sum(jnp.where(on_imp, soft_stuck_nodes(model, sub, tau), 0.0)) / n_imp
     hard = jnp.sum(jnp.where(on_imp, soft_stuck_nodes(model, sub, jnp.zeros_like(tau)), 0.0)) / n_imp

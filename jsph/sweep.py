@@ -47,7 +47,7 @@ from . import sharding
 from .build import build, step_count
 from .diagnostics import make_observe
 from .driver import describe_error, make_advance, make_summary
-from .keys import KEYS
+from .keys import KEYS, value
 from .model import ERR_DISTORTION, with_capacity
 from .scene import SceneError, validate
 
@@ -163,7 +163,7 @@ def sweep(flat: dict, vary: dict, *, batch: int | None = None, devices: int | No
     # Under vmap the guarded step's cond is a select: a member past its n_end still pays for its
     # steps. So the chunk divides the longest member's step count into equal pieces (no
     # overshoot past it), with at most run.chunk steps each.
-    chunk = chunk or sim.scene.get("run.chunk", 500)
+    chunk = chunk or value(sim.scene, "run.chunk")
     n_max = max(nsteps)
     chunk = int(math.ceil(n_max / math.ceil(n_max / chunk)))
     mesh = sharding.batch_mesh(ndev)

@@ -29,6 +29,7 @@ import numpy as np
 from . import geometry
 from .build import (Simulation, builder, choose_dt, elastic_speeds, make_params, set_precision,
                     sph_terms, step_count)
+from .keys import given, value
 from .model import build_model
 from .scene import SceneError
 from .step import initial_state
@@ -38,30 +39,30 @@ BETA1 = 1.875104068711961        # first root of cos b cosh b = -1 (clamped-free
 
 def _common(flat):
     dtype = set_precision(flat)
-    spacing = flat["discretization.spacing"]
-    lattice = flat.get("discretization.lattice", "hcp")
-    h = flat.get("discretization.h_factor", 1.2) * spacing
+    spacing = value(flat, "discretization.spacing")
+    lattice = value(flat, "discretization.lattice")
+    h = value(flat, "discretization.h_factor") * spacing
     return dtype, spacing, lattice, h
 
 
 def _finish(flat, ps, h, dtype, fixed, velocity_fn, info, kind):
     terms = sph_terms(flat)
-    options = {"material": "elastic", "kernels": flat.get("numerics.kernels", "auto"),
-               "hourglass_form": flat.get("numerics.hourglass_form", "ganzenmuller")}
+    options = {"material": "elastic", "kernels": value(flat, "numerics.kernels"),
+               "hourglass_form": value(flat, "numerics.hourglass_form")}
     model = build_model(ps, h, terms, impactor=0, fixed=fixed, options=options,
-                        capacity=flat.get("discretization.neighbor_capacity", 0) or None,
+                        capacity=value(flat, "discretization.neighbor_capacity") or None,
                         dtype=dtype)
     c_l, c_bar = elastic_speeds(flat)
-    amp = flat.get("excitation.velocity", 1.0)
+    amp = value(flat, "excitation.velocity")
     dt, limit = choose_dt(flat, ps.spacing, c_l, amp)
     params = make_params({**flat, "run.dt": dt, "excitation.velocity": amp}, dtype)
-    n_steps = step_count(flat["run.t_end"], dt)
+    n_steps = step_count(value(flat, "run.t_end"), dt)
     shape = jnp.asarray(velocity_fn(ps.x), dtype)           # (n, d) per unit amplitude
 
     def init(p):
         return initial_state(model, p, p["excitation.velocity"] * shape)
 
-    E, nu, rho = flat["material.E"], flat["material.nu"], flat["material.rho"]
+    E, nu, rho = value(flat, "material.E"), value(flat, "material.nu"), value(flat, "material.rho")
     info.update({"dt_limit": limit, "c_L": c_l, "c_bar": c_bar,
                  "c_plane_strain": math.sqrt(E / ((1.0 - nu * nu) * rho)), "spacing": ps.spacing,
                  "h": h, "neighbor_capacity": model.capacity, "particles": ps.n})
@@ -69,25 +70,25 @@ def _finish(flat, ps, h, dtype, fixed, velocity_fn, info, kind):
     def summarize(sim, params, state, series):
         return {kind: {k: v for k, v in sim.info.items() if isinstance(v, (int, float))}}
     return Simulation(flat, model, params, n_steps, init, summarize, info, time_step=lambda f:
-                      choose_dt(f, ps.spacing, elastic_speeds(f)[0], f.get("excitation.velocity", 1.0))[0])
+                      choose_dt(f, ps.spacing, elastic_speeds(f)[0], value(f, "excitation.velocity"))[0])
 
 
 @builder("bar")
 def build_bar(flat: dict) -> Simulation:
     dtype, s, lattice, h = _common(flat)
-    dim = flat.get("scene.dim", 3)
-    length, width = flat["geometry.length"], flat["geometry.width"]
+    dim = value(flat, "scene.dim")
+    length, width = value(flat, "geometry.length"), value(flat, "geometry.width")
     size = (length, width) if dim == 2 else (length, width, width)
     ps = geometry.box(size, s, lattice, 0, inset=0.5)
     x = ps.x[:, 0]
     x0, x1 = x.min() - 0.5 * s, x.max() + 0.5 * s           # faces of the body's material
     Lb = x1 - x0
-    shape = flat.get("excitation.shape", "mode")
+    shape = value(flat, "excitation.shape")
     e = np.eye(dim)[0]
     if shape == "mode":
         fn = lambda X: np.cos(math.pi * (X[:, :1] - x0) / Lb) * e
     else:
-        w = flat.get("excitation.width", 0.05 * Lb)
+        w = given(flat, "excitation.width") or 0.05 * Lb
         xc = 0.5 * (x0 + x1)
         fn = lambda X: np.exp(-0.5 * ((X[:, :1] - xc) / w) ** 2) * e
     info = {"length": Lb, "x0": x0, "x1": x1, "width": float(np.ptp(ps.x[:, 1]) + _pitch(ps, lattice))}
@@ -105,10 +106,10 @@ def _pitch(ps, lattice):
 @builder("plate")
 def build_plate(flat: dict) -> Simulation:
     dtype, s, lattice, h = _common(flat)
-    if flat.get("scene.dim", 2) != 2:
+    if value(flat, "scene.dim") != 2:
         raise SceneError(f"scene.dim = {flat.get('scene.dim')}: the plate scene is 2D (plane strain)")
-    L, H = flat["geometry.length"], flat["geometry.width"]
-    clamp = flat.get("geometry.clamp", 2.0 * 2.0 * h)
+    L, H = value(flat, "geometry.length"), value(flat, "geometry.width")
+    clamp = given(flat, "geometry.clamp") or 2.0 * 2.0 * h
     total = L + clamp
     ps = geometry.box((total, H), s, lattice, 0, inset=0.5)
     x = ps.x[:, 0]
