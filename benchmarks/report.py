@@ -124,12 +124,21 @@ def table3() -> str:
     out = _table3_grid(d, [("rebound [m/s]", _span("rebound_velocity", "{:.1f}")),
                            ("p_max", _span("max_plastic_strain", "{:.2f}")),
                            ("T_max [K]", _span("max_temperature", "{:.0f}"))])
+    fin = [r for r in d["table3"] if not _failed(r)]
+    solve = ""
+    if all("contact_unconverged_steps" in r for r in fin):
+        solve = (f" Contact solve: {sum(r['contact_unconverged_steps'] for r in fin)} steps above "
+                 f"contact.tolerance in all {len(fin)} runs, at most "
+                 f"{max(r['contact_iterations_max'] for r in fin)} sweeps in a step, largest final "
+                 f"residual {max(r['contact_residual_max'] for r in fin):.2g}.")
+    sets = ", ".join(d["sets"]) or "none"
+    workers = f"{d['jobs']} one-core worker{'s' if d['jobs'] > 1 else ''}"
     out += ["", f"% of the impactor's nodes still linked at the end, jsph / paper; ✗: stick/bounce "
             f"differs (\"sticks\" = more than 1 %). {a['cells']} of "
             f"{a['cells'] + len(a['failed_cells'])} runs finish, stick/bounce agrees in {a['same_stick_or_bounce']}; energy "
-            f"balance {100 * min(bal):+.3f} … {100 * max(bal):+.3f} %. The last three columns span "
-            f"the eight G_C. Settings: {', '.join(d['sets'])}, run.cfl = {d['cfl']}, "
-            f"{d['jobs']} one-core workers; {d['table3_seconds'] / 60:.1f} min for the 80 runs on a "
+            f"balance {100 * min(bal):+.3f} … {100 * max(bal):+.3f} %.{solve} The last three columns "
+            f"span the eight G_C. Settings: the scene's defaults (run.cfl = {d['cfl']}), changed "
+            f"keys: {sets}; {workers}; {d['table3_seconds'] / 60:.1f} min for the 80 runs on a "
             f"{cpu(d['machine'])}."]
     return "\n".join(out)
 
@@ -160,7 +169,8 @@ def table3_default() -> str:
     d = load("paper_sphere_table3_default_hourglass.json")
     out = _table3_grid(d, [("rebound [m/s]", _span("rebound_velocity", "{:.1f}"))])
     a = d["agreement_with_paper"]
-    out += ["", f"Default hourglass control (Ganzenmüller, α = 0.1), run.cfl = 0.2: "
+    out += ["", f"Ganzenmüller hourglass control (α = 0.1), run.cfl = 0.2, sphere centred, plain "
+            f"cold-started Jacobi sweeps: "
             f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} runs finish, stick/bounce agrees "
             f"in {a['same_stick_or_bounce']} of the finished ones; the stopped runs end with a message "
             f"naming the step, the particle and the quantity."]
@@ -529,6 +539,8 @@ def paper_cases() -> str:
     t3 = load("paper_sphere_table3.json")
     f8 = load("paper_sphere_fig8.json")["fig8"]
     a = t3["agreement_with_paper"]
+    stuck = [r for r in t3["table3"] if not _failed(r) and r["sticks"]]
+    n_stick, v_stick = len(stuck), sorted({r["velocity"] for r in stuck})
     c700 = [r for r in t3["table3"] if int(r["velocity"]) == 700 and not _failed(r)]
     base = [r["rebound_over_impact"] for r in f8 if not r["absorbing"]]
     p700 = min(r["max_plastic_strain"] for r in c700)
@@ -548,8 +560,9 @@ def paper_cases() -> str:
          f"{100 * gapc['x10_adhesion']['adhesion_energy_consumed_fraction']:.0f} % consumed; ×100 leaves at "
          f"{gapc['x100_adhesion']['rebound_velocity']:.2f} m/s", "yes", "validation.md#readings-of-eq-13"),
         ("Sphere, Table 3 (80 cells, §4.4)", "sticks in 36 cells",
-         f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} finish, none sticks",
-         f"{a['same_stick_or_bounce']} of {a['cells'] + len(a['failed_cells'])} cells (every bounce)", "validation.md#sphere-table-3"),
+         f"{a['cells']} of {a['cells'] + len(a['failed_cells'])} finish, "
+         + (f"{n_stick} stick ({', '.join(f'{v:g}' for v in v_stick)} m/s)" if n_stick else "none sticks"),
+         f"{a['same_stick_or_bounce']} of {a['cells'] + len(a['failed_cells'])} cells", "validation.md#sphere-table-3"),
         _table3_gap_case(),
         ("Sphere, 700 m/s: p_max, T_max (Figs. 9–11)", "≈1.47, ≈500 K",
          f"{p700:.2f}, {min(r['max_temperature'] for r in c700):.0f} K",
