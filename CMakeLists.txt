@@ -1,17 +1,17 @@
-# The native library of jsph (jsph/native.py): the C++ pair loops, contact sweeps, Johnson–Cook
+# The native library of jsph (jsph/native/): the C++ pair loops, contact sweeps, Johnson–Cook
 # update and reference rebuild, built at install time by scikit-build-core (pyproject.toml) with
 # jaxlib's XLA FFI headers, the pattern of JAX's own FFI example. One build serves every x86-64
 # CPU: no -march, the packed loops' AVX2 and AVX-512 variants are chosen at run time
-# (native_simd.h). The flags are jsph/native.py's FLAGS, so the developer build at run time
+# (native_simd.h). The flags are jsph/native/library.py's FLAGS, so the developer build at run time
 # (JSPH_NATIVE_BUILD=runtime) compiles the same code.
 cmake_minimum_required(VERSION 3.18)
 project(jsph_native LANGUAGES NONE)
 
-set(JSPH_DIR "${CMAKE_CURRENT_SOURCE_DIR}/jsph")
+set(JSPH_DIR "${CMAKE_CURRENT_SOURCE_DIR}/jsph/native")
 set(JSPH_INFO "${CMAKE_CURRENT_BINARY_DIR}/_native_build.py")
 
 # The source hash: SHA-256 of the per-file SHA-256 hex digests, one per line, of the native
-# sources in file-name order (jsph/native.py: source_hash() computes the same).
+# sources in file-name order (jsph/native/library.py: source_hash() computes the same).
 file(GLOB JSPH_HASHED RELATIVE "${JSPH_DIR}" "${JSPH_DIR}/native_*.cc" "${JSPH_DIR}/native_*.h")
 list(SORT JSPH_HASHED)
 set(JSPH_HASH_INPUT "")
@@ -50,13 +50,13 @@ else()
     "${JSPH_DIR}/native_reference.cc")
   set_target_properties(jsph_native PROPERTIES OUTPUT_NAME jsph_native PREFIX "lib" SUFFIX ".so")
   target_include_directories(jsph_native PRIVATE "${XLA_FFI_INCLUDE}")
-  # The flags of jsph/native.py's FLAGS, nothing from the build type (-DNDEBUG, -O2, -g).
+  # The flags of jsph/native/library.py's FLAGS, nothing from the build type (-DNDEBUG, -O2, -g).
   set(CMAKE_CXX_FLAGS_RELEASE "")
   set(CMAKE_CXX_FLAGS_DEBUG "")
   set(CMAKE_CXX_FLAGS_RELWITHDEBINFO "")
   target_compile_options(jsph_native PRIVATE -O3 -fno-math-errno -std=c++17)
   target_compile_definitions(jsph_native PRIVATE "JSPH_SOURCE_HASH=\"${JSPH_SOURCE_HASH}\"")
-  install(TARGETS jsph_native LIBRARY DESTINATION jsph)
+  install(TARGETS jsph_native LIBRARY DESTINATION jsph/native)
   set(JSPH_LIBRARY "\"libjsph_native.so\"")
   set(JSPH_REASON "")
   set(JSPH_COMPILER "${CMAKE_CXX_COMPILER_ID} ${CMAKE_CXX_COMPILER_VERSION}")
@@ -71,4 +71,4 @@ COMPILER = \"${JSPH_COMPILER}\"
 FLAGS = \"-O3 -fno-math-errno -std=c++17\"
 JAXLIB = \"${JSPH_JAXLIB}\"
 ")
-install(FILES "${JSPH_INFO}" DESTINATION jsph)
+install(FILES "${JSPH_INFO}" DESTINATION jsph/native)

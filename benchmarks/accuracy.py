@@ -137,9 +137,9 @@ def bar_run(spacing, prec, L=400e-6, W=40e-6, periods=2.0, cfl=0.2, hourglass=0.
     import jax
     import jax.numpy as jnp
     import jsph
-    from jsph import geometry
-    from jsph.build import make_params, set_precision
-    from jsph.model import build_model
+    from jsph.core import geometry
+    from jsph.scenes.build import make_params, set_precision
+    from jsph.physics.model import build_model
     from jsph.step import initial_state, make_step, masses
 
     flat = jsph.load_scene("sphere", [f"numerics.precision={prec}", f"numerics.hourglass={hourglass}",

@@ -26,7 +26,7 @@ VELOCITIES = [300.0, 500.0, 700.0, 900.0]
 
 def main():
     import jsph
-    from jsph import calibrate
+    from jsph.runs import calibrate
     out = {"command": "python benchmarks/calibrate_model.py", "sets": SETS,
            "velocities": VELOCITIES}
     for rr in ("true", "false"):

@@ -9,10 +9,10 @@ G_c and the activation threshold fitted by default):
   ~20-25 µm Al on Al: critical velocity 600-800 m/s; /work/shared/NOTES.md);
 - "paper": the paper's own claim, sticks in 400-700 m/s and bounces outside.
 
-Each fit runs `jsph.calibrate.calibrate` (logistic loss on the signed sticking margin, forward-mode
-gradients, Adam on log-parameters within physical bounds) and ends with the hard check: single
-runs at the fitted parameters at every fitted velocity and at velocities between them that were
-not in the fit, each reporting its outcome, margin and agreement with the window.
+Each fit runs `jsph.runs.calibrate.calibrate` (logistic loss on the signed sticking margin,
+forward-mode gradients, Adam on log-parameters within physical bounds) and ends with the hard
+check: single runs at the fitted parameters at every fitted velocity and at velocities between them
+that were not in the fit, each reporting its outcome, margin and agreement with the window.
 
 Writes benchmarks/results/calibrate_window.json (per window: the command line that reproduces it,
 the start and fitted parameters, the loss history, wall time per iteration and the hard check).
@@ -48,7 +48,7 @@ def main(argv=None):
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args(argv)
     import jsph
-    from jsph import calibrate
+    from jsph.runs import calibrate
     fit = args.param or ["adhesion.G_c", "adhesion.activation_threshold"]
     sets = (QUICK if args.quick else []) + LAW + [f"run.t_end={args.t_end}"] + args.sets
     out = {"resolution": "5 µm (quick)" if args.quick else "2.5 µm (paper)", "sets": sets,

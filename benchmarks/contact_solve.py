@@ -29,7 +29,7 @@ def main(argv=None):
     ap.add_argument("--t-end", type=float, default=6e-8)
     a = ap.parse_args(argv)
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     base = [f"run.t_end={a.t_end}"] + (
         ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
         if a.quick else [])

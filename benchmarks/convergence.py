@@ -31,9 +31,9 @@ Groups
 - domain: the scene's 75 x 75 x 33.4 µm block at 2.5 µm, CFL 0.4.
 
 Quantities, each against the reference run at the same velocity: the rebound velocity relative
-to the substrate patch (`rebound_velocity_relative`, jsph.outcome), the peak accumulated plastic
-strain p_max, the peak temperature rise T_max - T0 and the crater depth (`crater_depth`). The
-error of a case is |q - q_ref| / |q_ref|, except for the rebound, whose error is taken relative
+to the substrate patch (`rebound_velocity_relative`, jsph.physics.outcome), the peak accumulated
+plastic strain p_max, the peak temperature rise T_max - T0 and the crater depth (`crater_depth`).
+The error of a case is |q - q_ref| / |q_ref|, except for the rebound, whose error is taken relative
 to the impact speed (|u - u_ref| / v0: a rebound that collapses to a few m/s would otherwise turn
 a 1 m/s difference into 50 %). The observed order in space is the least-squares slope of
 log(error) against log(spacing) over the "space" group; in time, the slope of the differences
@@ -106,7 +106,7 @@ def run_row(label, sets):
     """One case: the quantities, run time and the run's health."""
     import time
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     t0 = time.perf_counter()
     sim = jsph.build(jsph.load_scene("sphere", sets))
     r = driver.run(sim, progress="log", throw=False)

@@ -46,7 +46,7 @@ def command(sets) -> str:
 
 def run_case(sets) -> dict:
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     load0 = os.getloadavg()
     sim = jsph.build(jsph.load_scene("sphere", sets))
     r = driver.run(sim, progress=False, throw=False)

@@ -68,7 +68,7 @@ def main():
     args = ap.parse_args()
     import jax
     import jsph
-    from jsph import gradients
+    from jsph.runs import gradients
     sets = ["material.plastic=false"] + (["discretization.spacing=5e-6"] if args.quick else [])
     sets.append("numerics.precision=float32")
     sim = jsph.build(jsph.load_scene(args.scene, sets))

@@ -80,7 +80,7 @@ def reference_stats(sim, hg0):
 
 def run_case(name):
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     v, gc, sets = CASES[name]
     sim = jsph.build(jsph.load_scene("sphere", [f"impact.velocity={v}", f"adhesion.G_c={gc}"] + sets))
     hg0 = float(np.asarray(sim.model.pairs["hg"]).max())

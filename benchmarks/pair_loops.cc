@@ -1,6 +1,6 @@
 // Interleaved A/B timing of the native pair loops (benchmarks/pair_loops.py compiles and runs it).
 //
-// It includes jsph/native_pairs.cc itself, so every implementation of each float32 3-D loop is
+// It includes jsph/native/native_pairs.cc itself, so every implementation of each float32 3-D loop is
 // the library's own: the portable one (one gather per neighbour value, stored pair weights) and
 // the packed-row ones this CPU runs, AVX2 and AVX-512 (native_packed.h on native_simd.h, including
 // the packing pass, the pair weights recomputed from X, V and L).
@@ -8,7 +8,7 @@
 // from hour to hour here) hits all variants alike; the medians are compared.
 //
 //   pair_loops DIR REPS THREADS   reads DIR/<name>.bin (written by pair_loops.py), prints JSON
-#include "../jsph/native_pairs.cc"
+#include "../jsph/native/native_pairs.cc"
 
 #include <algorithm>
 #include <atomic>

@@ -1,6 +1,6 @@
 """Interleaved A/B timing of the native pair loops: the portable C++ loops (one gather per
 neighbour value, the stored pair weights read) against the packed-row loops of
-`jsph/native_packed.h` in each variant this CPU runs, AVX2 and AVX-512 (the pair weights
+`jsph/native/native_packed.h` in each variant this CPU runs, AVX2 and AVX-512 (the pair weights
 recomputed from X, V and L; F and the viscosity also in one fused pass, term `grad_viscosity`,
 against the two portable loops back to back), on the state of the paper's sphere during the
 500 m/s Johnson-Cook impact (the state of `throughput.py --terms`: 60 steps in).
@@ -14,11 +14,12 @@ for this CPU instead, so that the portable loops are those of a -march=native bu
 variants are the same code either way: their target regions set their own ISA).
 
 It writes the state's arrays to a temporary directory, compiles `benchmarks/pair_loops.cc` (which
-includes `jsph/native_pairs.cc` itself, so both variants are the library's own code) with the
-library's flags, and runs it: each repetition calls every variant once in turn, so the machine's
-hour-to-hour drift (tens of percent here) hits all variants alike. The JSON has the median, the
-minimum and the 90th percentile per variant, the median ratio portable / packed per term, and
-each packed result's largest difference from the portable one relative to its largest entry.
+includes `jsph/native/native_pairs.cc` itself, so both variants are the library's own code) with
+the library's flags, and runs it: each repetition calls every variant once in turn, so the
+machine's hour-to-hour drift (tens of percent here) hits all variants alike. The JSON has the
+median, the minimum and the 90th percentile per variant, the median ratio portable / packed per
+term, and each packed result's largest difference from the portable one relative to its largest
+entry.
 """
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import _common  # noqa: E402
 
 import jsph  # noqa: E402
-from jsph import native, sph  # noqa: E402
+from jsph import native  # noqa: E402
+from jsph.physics import sph
 from jsph.step import make_step, masses  # noqa: E402
 
 HERE = pathlib.Path(__file__).parent
@@ -75,7 +77,7 @@ def main(argv=None):
     ap.add_argument("--extra-flags", default="", help="more compiler flags for the harness")
     a = ap.parse_args(argv)
     arrays = impact_state(a.spacing, a.warm)
-    cxx = native._compiler()
+    cxx = native.library._compiler()
     with tempfile.TemporaryDirectory() as tmp:
         for k, v in arrays.items():
             v.tofile(os.path.join(tmp, f"{k}.bin"))

@@ -50,7 +50,7 @@ def case_overrides(scale, adhesion, quick, precision, auto_dt=False, steps=20000
 
 def run_case(scale, adhesion, quick, precision, every, auto_dt=False, steps=20000, sets=()):
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     flat = jsph.load_scene("cylinder", case_overrides(scale, adhesion, quick, precision, auto_dt, steps)
                            + [("run.record_every", every), ("run.chunk", 50 * every)] + list(sets))
     sim = jsph.build(flat)

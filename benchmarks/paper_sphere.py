@@ -3,8 +3,9 @@
     python benchmarks/paper_sphere.py                      # paper resolution: 80 + 32 runs (hours here)
     python benchmarks/paper_sphere.py --quick              # 5 µm spacing, 40x40x20 µm block
     python benchmarks/paper_sphere.py --quick --only table3 --velocities 300 600 900 --gc 0.02 0.05
-    python benchmarks/paper_sphere.py --sweep              # Table 3 as vmapped sweeps (jsph.sweep)
-    python benchmarks/paper_sphere.py --combine A.json B.json --tag all   # one Table 3, no runs
+    python benchmarks/paper_sphere.py --sweep              # Table 3 as vmapped sweeps
+    (jsph.runs.sweep) python benchmarks/paper_sphere.py --combine A.json B.json --tag all   # one
+    Table 3, no runs
 
 Outputs under benchmarks/results/, paper_sphere<suffix>.json with suffix _quick (--quick) and
 _<tag> (--tag); a figure is paper_sphere_<part><suffix>.png, or paper_sphere<suffix>.png when the
@@ -25,7 +26,7 @@ paper_sphere_fig8.json (--tag fig8), paper_sphere_paper_dt.json (--tag paper_dt)
 Table 3 protocol (§4.4): Johnson–Cook with adiabatic heating, no sigma_c cap, run to 0.35 µs; the
 percentage is the share of the impactor's nodes still in an active link at the end; "sticks" when
 it exceeds 1 %. Sequential runs use the host driver, `--sweep` vmaps each G_c row over the
-velocities (one compile, `jsph.sweep`); both with the reference-configuration update (in the
+velocities (one compile, `jsph.runs.sweep`); both with the reference-configuration update (in the
 sweep each member re-references on its own).
 
 Sequential runs stop once the particle has flown off the substrate (`run.stop_when_separated`:
@@ -56,7 +57,7 @@ PAPER_TABLE3 = np.array([
     [18, 23, 31, 31, 31, 31, 31, 38]], float)
 SIGMA_C = [100e6, 200e6, 300e6, 400e6, 500e6, 600e6, 700e6, 800e6, 900e6, 1000e6, 1100e6, 1200e6,
            1300e6, 1400e6, 1500e6, 1600e6]
-# a run's outcome (jsph.outcome) as marked in a Table 3 cell
+# a run's outcome (jsph.physics.outcome) as marked in a Table 3 cell
 OUTCOME_MARK = {"stick": "S", "bounce": "B", "not_separated": "N"}
 QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
 KEEP = ("outcome", "stuck_fraction", "stuck_fraction_of_max", "sticks", "sticks_paper",
@@ -99,7 +100,7 @@ def _row(s):
 
 def run_one(sets):
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     sim = jsph.build(jsph.load_scene("sphere", sets))
     r = driver.run(sim, progress="log", throw=False)
     return r
@@ -167,7 +168,7 @@ def table3(base, velocities, gcs, use_sweep, t_end, keep_states, jobs=1, on_row=
     rows, states = [], {}
     if use_sweep:
         import jsph
-        from jsph import sweep as sw
+        from jsph.runs import sweep as sw
         for gc in gcs:
             flat = jsph.load_scene("sphere", base + [f"adhesion.G_c={gc}", f"run.t_end={t_end}"])
             res = sw.sweep(flat, {"impact.velocity": [float(v) for v in velocities]})
@@ -319,7 +320,7 @@ def plots(rows3, velocities, gcs, rows8, states, suffix):
         p = _figure("fig8", suffix)
         fig.savefig(p, dpi=120); plt.close(fig); paths.append(str(p))
     if states:
-        from jsph.plot import deformed_shapes
+        from jsph.cli.plot import deformed_shapes
         fig = deformed_shapes(states)
         p = _figure("shapes", suffix)
         fig.savefig(p, dpi=110); plt.close(fig); paths.append(str(p))
@@ -333,7 +334,7 @@ def main(argv=None):
     ap.add_argument("--velocities", type=int, nargs="*", default=VELOCITIES)
     ap.add_argument("--gc", type=float, nargs="*", default=GC)
     ap.add_argument("--sigma-c", type=float, nargs="*", default=SIGMA_C)
-    ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (jsph.sweep)")
+    ap.add_argument("--sweep", action="store_true", help="vmapped sweeps for Table 3 (jsph.runs.sweep)")
     ap.add_argument("--t-end", type=float, default=3.5e-7)
     ap.add_argument("--fig8-t-end", type=float, default=1.5e-7)
     ap.add_argument("--tag", default="", help="appended to the output file names")

@@ -43,7 +43,7 @@ QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e
 
 def run_case(name, sets, t_end):
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     flat = jsph.load_scene("sphere", sets + [f"run.t_end={t_end}"])
     t0 = time.perf_counter()
     try:

@@ -35,7 +35,7 @@ def main():
     ap.add_argument("--target", type=float, nargs=3, default=[40e-6, 40e-6, 20e-6])
     args = ap.parse_args()
     import jsph
-    from jsph import sweep as sw
+    from jsph.runs import sweep as sw
     base = [f"discretization.spacing={args.spacing}",
             f"geometry.target_size=[{args.target[0]}, {args.target[1]}, {args.target[2]}]",
             # As recorded in results/sticking_threshold.json: sweeps could not re-reference when

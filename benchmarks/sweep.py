@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 
 def timed_sweep(flat, vels, devices):
-    from jsph import sweep
+    from jsph.runs import sweep
     t = time.perf_counter()
     res = sweep.sweep(flat, {"impact.velocity": vels}, devices=devices)
     wall = time.perf_counter() - t

@@ -1,7 +1,7 @@
 """Per-op cost of the tangents of the native pair sums: the JVP (one direction, and three
-directions in one vmapped pass) of each op of jsph.sph with the native tangent rule (the native
-loop on the tangents where the op is linear) against the pure-JAX tangent rule, and the native
-forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median.
+directions in one vmapped pass) of each op of jsph.physics.sph with the native tangent rule (the
+native loop on the tangents where the op is linear) against the pure-JAX tangent rule, and the
+native forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median.
 
     python benchmarks/tangents.py [--spacing 5e-4] [--rounds 7]
 
@@ -26,8 +26,9 @@ def main():
     import numpy as np
     import jax
     import jax.numpy as jnp
-    from jsph import geometry, sph
-    from jsph.model import build_model
+    from jsph.core import geometry
+    from jsph.physics import sph
+    from jsph.physics.model import build_model
     from gradients import pure_tangents
     ps = geometry.box((1e-2, 1e-2, 1e-2), args.spacing, "hcp")
     model = build_model(ps, 1.2 * args.spacing, ("sph", "hourglass", "viscosity"),

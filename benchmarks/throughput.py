@@ -48,11 +48,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
 import jsph  # noqa: E402
-from jsph import geometry  # noqa: E402
-from jsph.build import choose_dt  # noqa: E402
-from jsph.driver import make_advance  # noqa: E402
-from jsph.model import build_model  # noqa: E402
-from jsph.scene import validate  # noqa: E402
+from jsph.core import geometry  # noqa: E402
+from jsph.scenes.build import choose_dt  # noqa: E402
+from jsph.runs.driver import make_advance  # noqa: E402
+from jsph.physics.model import build_model  # noqa: E402
+from jsph.scenes.scene import validate  # noqa: E402
 from jsph.step import evaluate_forces, initial_state, make_step, masses, rollout  # noqa: E402
 
 OFF = ["material.plastic=false", "contact.enabled=false", "adhesion.enabled=false",
@@ -161,7 +161,7 @@ def bench_terms(spacing, warm, repeats):
     of the loops (numerics.kernels = jax and native), on one state of the 500 m/s impact after
     `warm` steps (reached with the native step): the four pair sums, the stress update, the
     contact stage, a candidate rebuild and the whole step (mean of 20 steps)."""
-    from jsph import contact, plasticity, sph
+    from jsph.physics import contact, plasticity, sph
     out = {}
     state = None
     for kernels in ("native", "jax"):
@@ -217,8 +217,8 @@ def bench_rereference(repeats: int):
     """One reference-configuration update (plasticity.rereference) of the paper's sphere, the
     numpy rebuild against the native one (native_reference.cc), alternating; positions perturbed
     by 5 % of the spacing so the neighbourhoods are not the lattice's."""
-    from jsph import plasticity
-    from jsph.model import with_option
+    from jsph.physics import plasticity
+    from jsph.physics.model import with_option
     sim = jsph.build(jsph.load_scene("sphere", []))
     state = jax.jit(sim.init)(sim.params)
     rng = np.random.default_rng(0)

@@ -3,13 +3,13 @@
     python benchmarks/time_step.py                       # 4 velocities x 6 CFL factors, 2 workers
     python benchmarks/time_step.py --velocities 700 --cfl 0.1 0.4
 
-The time step of an impact run is run.cfl x min(spacing, 0.85 h) / (c_L + v) (jsph.build.choose_dt;
-the measured central-difference limit of the lattice is 1.22x that bound at h = 1.2 spacing). The
-default factor 0.2 was chosen for stability, not from a measured error. This script runs the same
-Table 3 cells (Johnson–Cook with heating, G_C = 0.02, no sigma_c cap, re-referencing, to 0.35 µs,
-the energy-form hourglass control that finishes all 80 cells) at several factors and reports each
-outcome's difference from the smallest factor, beside the run time, so that the step of
-`paper_sphere.py` can be chosen from numbers.
+The time step of an impact run is run.cfl x min(spacing, 0.85 h) / (c_L + v)
+(jsph.scenes.build.choose_dt; the measured central-difference limit of the lattice is 1.22x that
+bound at h = 1.2 spacing). The default factor 0.2 was chosen for stability, not from a measured
+error. This script runs the same Table 3 cells (Johnson–Cook with heating, G_C = 0.02, no sigma_c
+cap, re-referencing, to 0.35 µs, the energy-form hourglass control that finishes all 80 cells) at
+several factors and reports each outcome's difference from the smallest factor, beside the run
+time, so that the step of `paper_sphere.py` can be chosen from numbers.
 
 The reference is jsph itself at the smallest factor (a self-convergence study: it measures the
 time-discretisation error, not the distance to the paper or to the continuum). The spatial error

@@ -141,7 +141,7 @@ def flat_scene(ov):
 
 def time_step(flat) -> tuple[float, int]:
     """jsph's own choice (build.choose_dt), in float64: run.cfl * spacing / (c_L + v)."""
-    from jsph.build import choose_dt, elastic_speeds
+    from jsph.scenes.build import choose_dt, elastic_speeds
     c_l, _ = elastic_speeds(flat)
     spacing = flat["discretization.spacing"] * flat.get("geometry.scale", 1.0)
     dt, _ = choose_dt(flat, spacing, c_l, flat["impact.velocity"])
@@ -163,8 +163,9 @@ def geometry_of(flat):
 
 
 def pinball_radius(flat, spacing) -> float:
-    """jsph's pinball radius on a lattice (contact.py: R = s/2, or pinball_factor * s): SMD's
-    contact radius is set to it, so the two codes' bodies touch at the same centre distance."""
+    """jsph's pinball radius on a lattice (jsph/physics/contact/pinballs.py: R = s/2, or
+    pinball_factor * s): SMD's contact radius is set to it, so the two codes' bodies touch at the
+    same centre distance."""
     f = flat.get("contact.pinball_factor", 0.0)
     return f * spacing if f > 0 else 0.5 * spacing
 

@@ -30,7 +30,8 @@ OLD_RULE = [  # commit 5a75618, ad-hoc script, same machine, 14 Dec 2026 01:46-0
 
 def run(extra):
     import jsph
-    from jsph import driver, sph
+    from jsph.runs import driver
+    from jsph.physics import sph
     sim = jsph.build(jsph.load_scene("sphere", KEYS + extra))
     t0 = time.perf_counter()
     r = driver.run(sim, progress="log", throw=False)

@@ -15,14 +15,20 @@ Library entry points (the CLI uses the same functions):
 # Before the imports: jsph.io records it in every run file.
 __version__ = "0.1.0"
 
-from . import pointmass, testscenes  # noqa: F401 (their scene builders register on import)
-from .build import Simulation, build
-from .driver import Result, SimulationError, run, simulate
+from .scenes import impact, testscenes, two_mass  # noqa: F401 (their scene builders register on import)
+from .scenes.build import Simulation, build
+from .runs.driver import Result, SimulationError, run, simulate
 from .io import load
-from .model import Model, State
-from .scene import SceneError, builtin_names
-from .scene import load as load_scene
+from .physics.model import Model, State
+from .scenes.scene import SceneError, builtin_names
+from .scenes.scene import load as load_scene
 from .step import initial_state, make_step, rollout
+# The modules the README and docs name as `from jsph import <module>` / `jsph.<module>.<name>`
+# (their homes: jsph/core, jsph/physics, jsph/runs; jsph.native and jsph.io are packages).
+from . import diagnostics, io, native, step  # noqa: F401,E402
+from .core import errors, geometry, keys, neighbors  # noqa: F401
+from .physics import contact, outcome, plasticity, sph  # noqa: F401
+from .runs import calibrate, driver, gradients, sharding, sweep  # noqa: F401
 
 __all__ = ["Simulation", "build", "Result", "SimulationError", "run", "simulate", "Model", "State",
            "SceneError", "builtin_names", "load_scene", "load", "initial_state", "make_step", "rollout",

@@ -11,7 +11,7 @@
 - ``work``       dict of the work done on the system by each non-conservative term [J]
 plus whatever the active terms add (``contact``, ``adhesion``, ``plastic`` ...), and for impact
 scenes (model option ``impact``) the impactor's motion relative to the substrate beneath it, its
-spin and rotational energy (`jsph.outcome.observe`).
+spin and rotational energy (`jsph.physics.outcome.observe`).
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import terms
-from .model import Model, State, masses
+from .physics import terms
+from .physics.model import Model, State, masses
 
 
 def make_observe(model: Model):
@@ -82,8 +82,9 @@ def energy_parts(series) -> dict:
             out["adhesion"] += float(v[-1])
         else:
             out[k] = float(v[-1])
-    # jsph.contact counts the work of all its impulses (contact and adhesion) in work["contact"]
-    # and the energy consumed by the links, sum W of Eq. (13), in the "adhesion_consumed" record.
+    # jsph.physics.contact counts the work of all its impulses (contact and adhesion) in
+    # work["contact"] and the energy consumed by the links, sum W of Eq. (13), in the
+    # "adhesion_consumed" record.
     adhesion = float(np.asarray(series["adhesion_consumed"])[-1]) if "adhesion_consumed" in series else 0.0
     out["adhesion"] += adhesion
     # What the links' pulls removed without booking it (adhesion.work = 'gap' / 'predicted'): its

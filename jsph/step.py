@@ -17,7 +17,7 @@ Work bookkeeping (`state.work[k]`, J, work done on the system by each non-conser
 chosen so that kinetic + stored energies - sum of works is constant up to the O(dt^2) error of
 the scheme. The kick identity K^{n+1/2} - K^{n-1/2} = (dt f^n + J) . (v^{n-1/2} + v^{n+1/2})/2
 is exact, so force f_k^n is booked with the mean of the two half-step velocities around it
-(contact impulses J are booked the same way, jsph.contact), and a record at step n+1, whose
+(contact impulses J are booked the same way, jsph.physics.contact), and a record at step n+1, whose
 kinetic energy is K(v^{n+1}), also holds the last half kick dt/4 f_k^{n+1}.(v^{n+1/2} + v^{n+1}).
 In recursive form, with f_k^n kept in state.terms["booked_force"] and v^{n-1/2} = v^n - dt/2 a^n:
 
@@ -34,9 +34,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import boundary, elastic, sph, terms
-from .errors import ERR_DET_F, ERR_NONFINITE, flag_error
-from .model import Model, State, masses  # noqa: F401 (step.masses: the masses the terms read)
+from .physics import boundary, elastic, sph, terms
+from .core.errors import ERR_DET_F, ERR_NONFINITE, flag_error
+from .physics.model import Model, State, masses  # noqa: F401 (step.masses: the masses the terms read)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,7 +190,7 @@ def evaluate_forces(model: Model, params, state: State, v_half, m, skip=()):
 def make_step(model: Model):
     """Build `step(params, state) -> state` for this model's terms (plain Python `if`s on static
     flags: a term that is off is absent from the trace)."""
-    # velocity corrections before the drift (jsph.terms: contact and adhesion impulses)
+    # velocity corrections before the drift (jsph.physics.terms: contact and adhesion impulses)
     stages = [(t.name, t.stage) for t in terms.active(model) if t.stage is not None]
 
     def step(params, state: State) -> State:

@@ -10,7 +10,7 @@ its parameters. This notebook
 
 1. checks a gradient against central finite differences (what `jsph grad` does),
 2. generates 'observations' with a known G_c* on the plane-strain disc scene (`disc2d`),
-3. recovers G_c* with optax from a start three times too high (`jsph.calibrate.calibrate`),
+3. recovers G_c* with optax from a start three times too high (`jsph.runs.calibrate.calibrate`),
 4. shows the loss history and the observable before and after the fit, and
 5. sweeps the hard model over velocities to show the sticking window before and after.
 
@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt
 import jax
 jax.config.update("jax_enable_x64", True)
 import jsph
-from jsph import calibrate, gradients, sweep
+from jsph.runs import calibrate, gradients, sweep
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
 SPACING = 5e-6 if QUICK else 4e-6

@@ -39,7 +39,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import jsph
-from jsph import driver
+from jsph.runs import driver
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
 SCALES = [1.0, 10.0, 100.0]

@@ -37,8 +37,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import jsph
-from jsph import driver
-from jsph.plot import deformed_shapes
+from jsph.runs import driver
+from jsph.cli.plot import deformed_shapes
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
 RESULTS = pathlib.Path(jsph.__file__).resolve().parents[1] / "benchmarks" / "results"

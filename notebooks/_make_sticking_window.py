@@ -17,8 +17,9 @@ What this shows, in three parts:
    (`python benchmarks/calibrate_window.py [--quick]`): the aluminium window (sticks from 650 m/s
    up, no upper bound) and the paper's claim (400–700 m/s), with the hard check at the fitted
    parameters: per velocity the outcome, the signed sticking margin and whether it agrees.
-3. **A fit you can rerun here**: `jsph.calibrate.calibrate` on the plane-strain disc (`disc2d`),
-   logistic loss on the margin, forward-mode gradients, Adam on log-parameters within bounds.
+3. **A fit you can rerun here**: `jsph.runs.calibrate.calibrate` on the plane-strain disc
+   (`disc2d`), logistic loss on the margin, forward-mode gradients, Adam on log-parameters within
+   bounds.
 
 How long: with `QUICK = True` (what the test suite sets through `JSPH_NOTEBOOK_QUICK=1`) about a
 minute on two cores; the full settings of part 3 (the sphere at 5 µm, eight velocities) take about
@@ -31,7 +32,7 @@ import matplotlib.pyplot as plt
 import jax
 jax.config.update("jax_enable_x64", True)
 import jsph
-from jsph import calibrate, driver
+from jsph.runs import calibrate, driver
 
 QUICK = os.environ.get("JSPH_NOTEBOOK_QUICK", "0") == "1"
 RESULTS = pathlib.Path(jsph.__file__).resolve().parents[1] / "benchmarks" / "results"

@@ -12,8 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jsph import boundary, diagnostics, geometry, step as S
-from jsph.model import build_model
+from jsph.physics import boundary
+from jsph import diagnostics, step as S
+from jsph.core import geometry
+from jsph.physics.model import build_model
 
 E, RHO = 70e9, 2700.0
 S_LAT = 1e-6

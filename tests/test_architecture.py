@@ -12,13 +12,14 @@ import re
 import pytest
 
 import jsph
-from jsph import errors, terms
+from jsph.core import errors
+from jsph.physics import terms
 
 PKG_DIR = pathlib.Path(jsph.__file__).parent
 
 # Function-local imports of jsph modules that are allowed, with the reason. Empty: every jsph
-# import is at module level. (Third-party imports inside functions, e.g. matplotlib in jsph.plot
-# or optax in jsph.calibrate, are not edges of this graph and are not listed.)
+# import is at module level. (Third-party imports inside functions, e.g. matplotlib in
+# jsph.cli.plot or optax in jsph.runs.calibrate, are not edges of this graph and are not listed.)
 LOCAL_IMPORT_ALLOWED: dict[tuple[str, str], str] = {}
 
 
@@ -78,8 +79,10 @@ def analyse(root: pathlib.Path):
         tree = ast.parse(f.read_text(), filename=str(f))
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
-                # the package face (__init__) re-exports the modules; importing it is no edge
-                edges[m].update(t for t in _targets(mods, m, node) if t != pkg)
+                # a package's face (__init__) runs before any of its modules and re-exports
+                # them: importing the package itself (or any package above) is no edge
+                edges[m].update(t for t in _targets(mods, m, node)
+                                if t != pkg and not m.startswith(t + "."))
             elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                   and node.func.attr in ("import_module", "find_spec")):
                 dynamic.append((m, node.lineno))
@@ -164,21 +167,88 @@ def test_no_dynamic_imports(graph):
     assert dynamic == []
 
 
+def _edges_of(edges, prefix: str) -> set:
+    """The modules imported by the module `prefix` or by any module of the package `prefix`."""
+    return set().union(*(t for m, t in edges.items() if m == prefix or m.startswith(prefix + ".")))
+
+
 def test_low_modules_stay_low(graph):
     """The bottom of the graph: the error bits and the host reference data import no physics term,
-    the step imports no scene builder, the terms import neither the step nor the builder."""
+    the native package neither the model nor the SPH sums, the step imports no scene builder, the
+    terms import neither the step nor the builder."""
     edges, _, _ = graph
-    assert edges["jsph.errors"] == set()
-    assert not edges["jsph.reference"] & {"jsph.model", "jsph.sph", "jsph.step"}
-    assert not edges["jsph.native"] & {"jsph.model", "jsph.sph"}
-    assert not edges["jsph.step"] & {"jsph.build", "jsph.pointmass", "jsph.testscenes"}
-    assert not edges["jsph.terms"] & {"jsph.step", "jsph.build", "jsph.diagnostics", "jsph.io"}
+    assert edges["jsph.core.errors"] == set()
+    assert not edges["jsph.physics.reference"] & {"jsph.physics.model", "jsph.physics.sph", "jsph.step"}
+    assert not _edges_of(edges, "jsph.native") & {"jsph.physics.model", "jsph.physics.sph"}
+    assert not edges["jsph.step"] & {"jsph.scenes.build", "jsph.scenes.impact", "jsph.scenes.two_mass",
+                                     "jsph.scenes.testscenes"}
+    assert not edges["jsph.physics.terms"] & {"jsph.step", "jsph.scenes.build", "jsph.diagnostics",
+                                              "jsph.io", "jsph.io.hdf5"}
+
+
+# ---------------------------------------------------------------------------------------------
+# The folder layers (docs/architecture.md): each top-level folder (or top-level module) of the
+# package is one layer; a module imports modules of its own layer or of lower ones, never higher.
+# ---------------------------------------------------------------------------------------------
+LAYERS = (
+    ("core",),                  # configuration, error bits, kernel, neighbours, particle sets
+    ("native",),                # the op table and the C++ library (imports core only)
+    ("physics",),               # Model and reference data, terms, material laws, contact/
+    ("step", "diagnostics"),    # the pipeline and what it records
+    ("scenes",),                # scene files, their loader, the builder registry, the builders
+    ("runs",),                  # driver, sweep, gradients, calibrate, sharding
+    ("io",),                    # run files (HDF5, XDMF)
+    ("cli", "__main__"),        # the command line
+)
+
+
+def layer_of(module: str) -> int | None:
+    """The layer index of a module `pkg.<top>[...]` (None for the package face itself)."""
+    parts = module.split(".")
+    if len(parts) == 1:
+        return None
+    for k, tops in enumerate(LAYERS):
+        if parts[1] in tops:
+            return k
+    raise AssertionError(f"{module}: its folder/module {parts[1]!r} is in no layer of LAYERS")
+
+
+def layer_violations(edges: dict) -> list[str]:
+    return sorted(f"{m} imports {t}" for m, ts in edges.items() for t in ts
+                  if layer_of(m) is not None and layer_of(t) is not None
+                  and layer_of(t) > layer_of(m))
+
+
+def test_layer_checker_finds_an_upward_import(tmp_path):
+    pkg = tmp_path / "fakepkg"
+    for d in ("core", "physics"):
+        (pkg / d).mkdir(parents=True)
+        (pkg / d / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "core" / "a.py").write_text("from ..physics import b\n")
+    (pkg / "physics" / "b.py").write_text("from ..core import a\n")
+    edges, _, _ = analyse(pkg)
+    assert layer_violations(edges) == ["fakepkg.core.a imports fakepkg.physics",
+                                       "fakepkg.core.a imports fakepkg.physics.b"]
+
+
+def test_every_module_is_in_a_layer(graph):
+    edges, _, _ = graph
+    for m in edges:
+        layer_of(m)                 # raises for a folder that is in no layer
+
+
+def test_imports_point_down_the_layers(graph):
+    """core -> native -> physics -> step/diagnostics -> scenes -> runs -> io -> cli: no module of a
+    lower folder imports one of a higher folder."""
+    edges, _, _ = graph
+    assert layer_violations(edges) == []
 
 
 def test_no_material_name_comparisons():
     """The material law is chosen through `terms.material_of`; no other module compares its name."""
     pat = re.compile(r"""[=!]=\s*["'](elastic|johnson_cook)["']""")
-    bad = [f"{f.name}:{i}" for f in PKG_DIR.glob("*.py") if f.name != "terms.py"
+    bad = [f"{f.name}:{i}" for f in PKG_DIR.rglob("*.py") if f.name != "terms.py"
            for i, line in enumerate(f.read_text().splitlines(), 1) if pat.search(line)]
     assert bad == []
 
@@ -199,7 +269,7 @@ def test_error_bits_are_named_and_distinct():
 def test_host_code_tests_error_bits_by_name():
     """`code & 1`, `4 | 8` and the like: a raw number next to a bit operation on an error code."""
     pat = re.compile(r"(error\)?|code)\s*&\s*\(?\s*\d|\b\d+\s*\|\s*\d+\b")
-    bad = [f"{f.name}:{i}: {line.strip()}" for f in PKG_DIR.glob("*.py")
+    bad = [f"{f.name}:{i}: {line.strip()}" for f in PKG_DIR.rglob("*.py")
            for i, line in enumerate(f.read_text().splitlines(), 1) if pat.search(line)]
     assert bad == []
 

@@ -11,8 +11,10 @@ import sys
 import numpy as np
 import pytest
 
-from jsph import cli, geometry, scene
-from jsph.build import check_bodies_apart
+from jsph.cli import cli
+from jsph.core import geometry
+from jsph.scenes import scene
+from jsph.scenes.impact import check_bodies_apart
 
 TINY = ["--set", "contact.enabled=false", "--set", "adhesion.enabled=false",
         "--set", "discretization.spacing=5e-6", "--set", "run.t_end=5e-9"]
@@ -130,7 +132,7 @@ def test_progress_log_and_bar(capsys, monkeypatch):
     the same rate; nothing at all when disabled."""
     from types import SimpleNamespace
 
-    from jsph import driver
+    from jsph.runs import driver
     sim = SimpleNamespace(model=SimpleNamespace(n=1000), n_steps=100, scene={"scene.name": "t"})
     import itertools
     clock = itertools.count(0.0, 2.0)            # every reading of the clock is 2 s later

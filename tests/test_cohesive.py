@@ -20,10 +20,11 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jsph
-import jsph.model
-from jsph import calibrate, contact, driver
+import jsph.physics.model
+from jsph.runs import calibrate, driver
+from jsph.physics import contact
 from jsph.diagnostics import make_observe
-from jsph.scene import SceneError
+from jsph.scenes.scene import SceneError
 from jsph.step import make_step, rollout
 
 M, m, V0 = 1.0, 2.0, -1.0
@@ -299,7 +300,7 @@ def test_sticking_margin_is_its_formula_of_the_final_state():
     r = driver.run(jsph.build(jsph.load_scene("disc2d", DISC)), progress=False)
     s, st, model = r.summary, r.state, r.sim.model
     body = np.asarray(model.body)
-    m = np.asarray(jsph.model.masses(model, r.sim.params))
+    m = np.asarray(jsph.physics.model.masses(model, r.sim.params))
     x, v = np.asarray(st.x), np.asarray(st.v)
     imp = body == 0
     c = (m[imp, None] * x[imp]).sum(0) / m[imp].sum()
@@ -327,7 +328,7 @@ def test_sticking_margin_is_its_formula_of_the_final_state():
 def test_sticking_margin_gradient_matches_finite_differences():
     """d margin / d G_c by forward-mode AD through the whole impact (exponential law) against a
     central difference, float64."""
-    from jsph import gradients
+    from jsph.runs import gradients
     sim = jsph.build(jsph.load_scene("disc2d", DISC))
     out = gradients.check(sim, "sticking_margin", "adhesion.G_c", mode="forward", rel_step=1e-5)
     assert abs(out["ad"]) > 0
@@ -351,7 +352,7 @@ def test_calibration_says_which_model_it_fitted():
     """The fit's differentiable rollout makes no reference update (calibrate's docstring): on a
     Johnson–Cook scene that re-references, the summary says so, and the hard check run as fitted
     (numerics.rereference = false, the host driver's ordinary runs) reproduces the fit's margins
-    at every velocity. Two code paths, the scanned rollout of jsph.gradients and the driver's
+    at every velocity. Two code paths, the scanned rollout of jsph.runs.gradients and the driver's
     chunked runs, give the same numbers."""
     flat = jsph.load_scene("disc2d", DISC)
     out = calibrate.calibrate(flat, [300.0, 700.0], window=(650.0, math.inf),
@@ -369,7 +370,7 @@ def test_calibration_says_which_model_it_fitted():
     (["--window", "650:inf", "--width", "0"], ["--width", "> 0"]),
 ])
 def test_calibrate_cli_bad_input(argv, words, capsys):
-    from jsph import cli
+    from jsph.cli import cli
     code = cli.main(["calibrate", "disc2d", "--velocities", "300,700", *argv])
     err = capsys.readouterr().err
     assert code != 0

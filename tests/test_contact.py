@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import contact, driver
+from jsph.physics import contact
+from jsph.physics.contact import solve
+from jsph.runs import driver
 from jsph.diagnostics import make_observe
 from jsph.step import make_step, masses, rollout
 
@@ -180,23 +182,22 @@ def _solve_problem(s, rng_seed=0):
 
 @pytest.mark.parametrize("fixed,accel", [(False, False), (True, False), (False, True)])
 def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed, accel):
-    """The contact solve's implicit derivative (contact._jacobi_tangent: the linear system of the
-    active set, solved by the same Jacobi sweeps) against (1) central finite differences of the
+    """The contact solve's implicit derivative (contact.solve._jacobi_tangent: the linear system of
+    the active set, solved by the same Jacobi sweeps) against (1) central finite differences of the
     converged solve and (2) forward- and reverse-mode AD through its 400 unrolled sweeps, on a
     problem with every kind of constraint; with the early exit (a while_loop) and with the
     fixed trip count; for the plain and the accelerated sweeps (contact.solver). float64."""
-    from jsph import contact
-    P = contact._jacobi(*_solve_problem(0.0), tol=1e-15, iters=400, fixed=True)[1]
+    P = solve._jacobi(*_solve_problem(0.0), tol=1e-15, iters=400, fixed=True)[1]
     P = np.asarray(P)
     assert (P > 0).sum() >= 2 and (P < 0).sum() >= 3 and (P == 0).sum() >= 3   # all kinds
     assert np.isclose(P, -0.3).any() and np.isclose(P, -0.05).any()            # capped links
 
     def implicit(s):
-        return contact._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed,
-                                        accel=accel)[:2]
+        return solve._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed,
+                                      accel=accel)[:2]
 
     def unrolled(s):
-        return contact._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
+        return solve._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
     h = 1e-6
     fd = [(p - m) / (2 * h) for p, m in zip(unrolled(h), unrolled(-h))]
     ji = jax.jit(lambda s: jax.jvp(implicit, (s,), (1.0,))[1])(0.0)

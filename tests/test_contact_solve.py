@@ -1,6 +1,6 @@
-"""The contact solve (jsph.contact._jacobi and the native jsph_jacobi) against an independent
-solution of the same complementarity problem, scipy's bounded-variable least squares, for both
-solvers (contact.solver "jacobi" and "accelerated"), cold and warm started; and the
+"""The contact solve (jsph.physics.contact.solve._jacobi and the native jsph_jacobi) against an
+independent solution of the same complementarity problem, scipy's bounded-variable least squares,
+for both solvers (contact.solver "jacobi" and "accelerated"), cold and warm started; and the
 contact_unconverged_steps count of a run.
 
 The problem. Velocities v = v* + M^-1 J^T P of n_s particles, one multiplier P_k per constraint
@@ -21,7 +21,8 @@ from scipy.optimize import lsq_linear
 import jax
 import jax.numpy as jnp
 
-from jsph import contact, native
+from jsph.physics.contact import solve
+from jsph import native
 
 HAVE_CXX = any(shutil.which(c) for c in ("g++", "c++", "clang++")) or "JSPH_CXX" in os.environ
 
@@ -51,7 +52,7 @@ def _problem(seed, ns=10, d=3, n_c=9, n_l=5):
     ulo[ok == 0] = 0.0
     uhi = np.where(linked, ulo, np.inf)
     cap = np.where(linked, 0.05 + 0.5 * rng.random(ka), 0.0)
-    w, wt = (np.asarray(x) for x in contact.mass_split(a, b, ok, ims))
+    w, wt = (np.asarray(x) for x in solve.mass_split(a, b, ok, ims))
     return dict(vs=vs, a=a, b=b, nrm=nrm, ulo=ulo, uhi=uhi, cap=cap, w=w, wt=wt, ok=ok, ims=ims,
                 vref=np.max(np.abs(vs)), linked=linked)
 
@@ -92,13 +93,13 @@ def _solvers():
 
 def _solve(kind, accel, args, tol=1e-13, iters=20000):
     if kind == "jax":
-        return contact._jacobi(*map(jnp.asarray, args), tol=tol, iters=iters, fixed=False,
+        return solve._jacobi(*map(jnp.asarray, args), tol=tol, iters=iters, fixed=False,
                                accel=accel)
     shapes = lambda vs, *rest: (jax.ShapeDtypeStruct(vs.shape, vs.dtype),
                                 jax.ShapeDtypeStruct((len(args[1]),), vs.dtype),
                                 jax.ShapeDtypeStruct((), vs.dtype),
                                 jax.ShapeDtypeStruct((), jnp.int32))
-    pure = lambda *a, **k: contact._jacobi(*a, fixed=False, accel=accel, **k)
+    pure = lambda *a, **k: solve._jacobi(*a, fixed=False, accel=accel, **k)
     f = native.wrap("jacobi", lambda *a: pure(*a, tol=tol, iters=iters), shapes,
                     tol=tol, iters=iters, accel=accel)
     return f(*map(jnp.asarray, args))
@@ -158,7 +159,7 @@ def test_unconverged_steps_are_counted():
     and the count equals the recorded residuals above the tolerance (a record per step after the
     initial one); at the default tolerance no step of the same run counts."""
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     sets = ["discretization.spacing=5e-6", "geometry.target_size=[30e-6, 30e-6, 15e-6]",
             "run.t_end=3e-8", "contact.tolerance=1e-12", "run.chunk=20", "adhesion.enabled=false",
             "material.plastic=false"]

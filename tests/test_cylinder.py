@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import driver
+from jsph.runs import driver
 from jsph.diagnostics import total_energy
 
 BASE = [("discretization.spacing", 5e-6), ("numerics.precision", "float64"),

@@ -1,5 +1,5 @@
-"""Saint Venant–Kirchhoff elasticity and the elastic validation scenes (jsph.testscenes): bar wave
-speed, first longitudinal mode, energy drift, cantilever bending frequency.
+"""Saint Venant–Kirchhoff elasticity and the elastic validation scenes (jsph.scenes.testscenes):
+bar wave speed, first longitudinal mode, energy drift, cantilever bending frequency.
 
 Every reference is a closed form: sqrt(E/rho) (slender 3D bar), sqrt(E/((1-nu^2) rho)) (plane-strain
 strip), f_1 = c / (2 L) (free-free bar), omega_1 = 1.8751^2 (H/L^2) sqrt(E'/(12 rho)) (Euler–Bernoulli
@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 
 import jsph
-from jsph import elastic
+from jsph.physics import elastic
 from jsph.diagnostics import make_observe, total_energy
-from jsph.scene import validate
+from jsph.scenes.scene import validate
 from jsph.step import make_step, rollout
 
 E, NU, RHO = 70e9, 0.3, 2700.0

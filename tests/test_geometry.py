@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import geometry, neighbors
+from jsph.core import geometry, neighbors
 
-build_mod = importlib.import_module("jsph.build")
+build_mod = importlib.import_module("jsph.scenes.impact")
 
 # Profizi et al. 2016, §3.3 and §4: HCP, SPH radius 1.25 um (spacing 2.5 um).
 PAPER = {"cylinder": (618, 2526), "sphere": (737, 15776)}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import gradients
+from jsph.runs import gradients
 
 SMALL = ["discretization.spacing=5e-6", "run.t_end=1.0e-7", "numerics.precision=float64",
          "material.plastic=false", "boundary.absorbing=false", "impact.velocity=60",
@@ -61,7 +61,7 @@ def test_forward_several_directions_in_one_pass(small):
 
 def test_reverse_mode_through_the_early_exit_solve():
     """The contact solve's early exit (a while_loop) has no reverse-mode derivative of its own;
-    its implicit derivative (contact._jacobi_tangent) makes reverse mode work without
+    its implicit derivative (contact.solve._jacobi_tangent) makes reverse mode work without
     contact.fixed_iterations. Two-mass link (k = 0, F_c = 0.5): dV/dG_c equals the closed form
     -(2/3) c / sqrt(1 - 2 G_c c), c = 1/M + 1/m, and the forward-mode value."""
     import math

@@ -16,7 +16,7 @@ import pytest
 import tomllib
 
 import jsph
-from jsph import scene
+from jsph.scenes import scene
 
 SETS = ["contact.enabled=false", "adhesion.enabled=false", "discretization.spacing=5e-6",
         "run.t_end=5e-8", "numerics.hourglass=0"]
@@ -222,7 +222,7 @@ def test_checkpoint_carries_a_rereferenced_model(tmp_path):
     import jax.numpy as jnp
 
     from jsph import io
-    from jsph.build import build
+    from jsph.scenes.build import build
 
     flat = scene.load("disc2d", ["discretization.spacing=5e-6", "adhesion.enabled=false",
                                  "contact.enabled=false"])
@@ -263,7 +263,8 @@ def test_checkpoint_carries_a_rereferenced_model(tmp_path):
 def test_checkpoint_every_writes_restart_points(tmp_path, monkeypatch, capsys):
     """--checkpoint-every 10 with snapshots every 5: restart points at steps 10 and 20 during
     the run (a hard kill after them leaves a resumable file) and one at the end (30)."""
-    from jsph import cli, io
+    from jsph.cli import cli
+    from jsph import io
     taken = []
     orig = io.RunWriter.checkpoint
 
@@ -289,7 +290,8 @@ def test_second_ctrl_c_during_a_write_waits_for_it(tmp_path, monkeypatch, capsys
     aborts; the file is valid, consistent (series, snapshots, restart point all at step 20)."""
     import os
 
-    from jsph import cli, io
+    from jsph.cli import cli
+    from jsph import io
     orig = io.RunWriter.on_chunk
 
     def hooked(self, state, rec):

@@ -11,7 +11,7 @@ from scipy import integrate
 import jax
 import jax.numpy as jnp
 
-from jsph import kernel
+from jsph.core import kernel
 
 H = 1.3e-6          # any smoothing length: the tests must not depend on the units
 

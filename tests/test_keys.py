@@ -1,5 +1,5 @@
-"""One typed source of configuration: every default lives with its key's schema (jsph/keys.py),
-is a valid value of that key, and is not repeated anywhere in the package."""
+"""One typed source of configuration: every default lives with its key's schema
+(jsph/core/keys.py), is a valid value of that key, and is not repeated anywhere in the package."""
 from __future__ import annotations
 
 import math
@@ -9,8 +9,9 @@ import re
 import pytest
 
 import jsph
-from jsph import keys, scene
-from jsph.keys import KEYS, SceneError
+from jsph.core import keys
+from jsph.scenes import scene
+from jsph.core.keys import KEYS, SceneError
 
 PKG_DIR = pathlib.Path(jsph.__file__).parent
 
@@ -70,6 +71,6 @@ def test_a_missing_required_key_is_named():
 
 
 def test_the_mie_gruneisen_defaults_are_the_keys():
-    from jsph import eos
+    from jsph.physics import eos
     assert eos.STEINBERG_AL == {"material.c0": 5386.0, "material.s": 1.339, "material.gamma0": 1.97}
     assert all(KEYS[k].default == v for k, v in eos.STEINBERG_AL.items())

@@ -1,8 +1,8 @@
 """Native C++ loops (jsph.native, option numerics.kernels): the same values as the pure-JAX
-pair loops of jsph.sph (which test_sph checks against a direct (n, K) evaluation of the formulas)
-and material-point update of jsph.plasticity (which test_plasticity checks against Eq. (9) and
-closed forms), the same derivatives (forward and reverse), batching under vmap, a whole impact
-step by step, and a clear fallback or error where no compiler is available."""
+pair loops of jsph.physics.sph (which test_sph checks against a direct (n, K) evaluation of the
+formulas) and material-point update of jsph.physics.plasticity (which test_plasticity checks
+against Eq. (9) and closed forms), the same derivatives (forward and reverse), batching under vmap,
+a whole impact step by step, and a clear fallback or error where no compiler is available."""
 import json
 import os
 import pathlib
@@ -18,9 +18,12 @@ import jax
 import jax.numpy as jnp
 
 import jsph
-from jsph import geometry, native, sph
-from jsph.driver import simulate
-from jsph.model import build_model, with_option
+from jsph.core import geometry
+from jsph import native
+from jsph.native import library
+from jsph.physics import sph
+from jsph.runs.driver import simulate
+from jsph.physics.model import build_model, with_option
 
 pytestmark = pytest.mark.skipif(
     not any(shutil.which(c) for c in ("g++", "c++", "clang++")) and "JSPH_CXX" not in os.environ,
@@ -221,7 +224,7 @@ def test_native_reference_data_equals_numpy(dim):
     update) gives the float64 arrays of the numpy `reference_arrays` + `sph.pair_arrays` to
     round-off, on a perturbed lattice with free surfaces (incomplete neighbourhoods) and two
     bodies; a particle with a singular correction matrix is named as the numpy path names it."""
-    from jsph.model import reference_arrays
+    from jsph.physics.model import reference_arrays
     s = 1e-3
     ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], s, "hcp")
     rng = np.random.default_rng(3)
@@ -247,7 +250,7 @@ def test_native_reference_data_equals_numpy(dim):
     far_ones = rf"particle ({ps.n}|{ps.n + 1}) has a singular .* \(too few neighbours: 1\)"
     with pytest.raises(ValueError, match=far_ones):
         reference_arrays(X2, vol2, body2, h, None)
-    nl2 = jsph.neighbors.build(X2, 2.0 * h * (1 - 1e-9), groups=body2)
+    nl2 = jsph.core.neighbors.build(X2, 2.0 * h * (1 - 1e-9), groups=body2)
     with pytest.raises(ValueError, match=far_ones):
         native.reference_data(X2, vol2, nl2.idx, h)
 
@@ -308,7 +311,7 @@ def _material_inputs(dim, dtype, seed=0):
     """A batch of Johnson-Cook material points (Table 2 aluminium, the sphere scene's params)
     in mixed states: strain increments from elastic to strongly plastic, prestressed, some already
     hot, with the deformation gradients of a large-distortion step."""
-    from jsph import plasticity
+    from jsph.physics import plasticity
     rng = np.random.default_rng(seed)
     n = 600
     params = jsph.build(jsph.load_scene("sphere", ["discretization.spacing=1e-5"])).params
@@ -329,7 +332,7 @@ def _material_inputs(dim, dtype, seed=0):
 
 
 def _material(kernels, eos_index, softening):
-    from jsph import plasticity
+    from jsph.physics import plasticity
     shapes = lambda c, Fo, Fn, sig, *rest: (
         jax.ShapeDtypeStruct(sig.shape, sig.dtype), jax.ShapeDtypeStruct(Fn.shape, Fn.dtype),
         *[jax.ShapeDtypeStruct(Fn.shape[:1], Fn.dtype)] * 6)
@@ -416,10 +419,10 @@ def test_installed_library_matches_its_sources(monkeypatch):
     """The installed library records the hash of the sources it was built from (CMakeLists.txt
     computes it as native.source_hash does), and a library built from other sources is refused
     with the reason, never run: here the sources' hash is made to differ."""
-    from jsph import _native_build as info
+    from jsph.native import _native_build as info
     assert info.SOURCE_HASH == native.source_hash()
     assert native.installed().is_file()
-    monkeypatch.setattr(native, "source_hash", lambda: "0" * 64)
+    monkeypatch.setattr(library, "source_hash", lambda: "0" * 64)
     with pytest.raises(native.NativeUnavailable, match="built from other sources"):
         native.installed()
 
@@ -428,10 +431,10 @@ def test_install_build_uses_the_runtime_flags():
     """CMakeLists.txt compiles with native.FLAGS and no build-type flags, so the developer build
     (JSPH_NATIVE_BUILD=runtime) and the installed library are the same code."""
     import re
-    cmake = (pathlib.Path(native.__file__).parent.parent / "CMakeLists.txt").read_text()
+    cmake = (pathlib.Path(native.__file__).parents[2] / "CMakeLists.txt").read_text()
     opts = re.search(r"target_compile_options\(jsph_native PRIVATE ([^)]*)\)", cmake).group(1)
     assert tuple(opts.split()) == native.FLAGS
-    from jsph import _native_build as info
+    from jsph.native import _native_build as info
     assert tuple(info.FLAGS.split()) == native.FLAGS
     for bt in ("RELEASE", "DEBUG", "RELWITHDEBINFO"):
         assert f'set(CMAKE_CXX_FLAGS_{bt} "")' in cmake
@@ -477,7 +480,7 @@ def test_outcome_derivative_native_equals_jax(mode):
     """d(stuck fraction)/dG_c through contact, adhesion and the SPH terms of the 2D disc: the
     native kernels (pair loops and contact sweeps) give the pure-JAX value and derivative, in
     forward and in reverse mode (test_gradients checks both against finite differences)."""
-    from jsph import gradients
+    from jsph.runs import gradients
     res = {}
     for k in ("jax", "native"):
         sim = jsph.build(jsph.load_scene("disc2d", DISC + [f"numerics.kernels={k}"]))
@@ -511,8 +514,8 @@ def _op_inputs(model, seed):
                                      F)]
 
 
-# Each op of jsph.sph as a function of (x, v, m, P, F); the linear ones (F, force, the energy-form
-# hourglass sums) get native tangents, the others the pure-JAX ones.
+# Each op of jsph.physics.sph as a function of (x, v, m, P, F); the linear ones (F, force, the
+# energy-form hourglass sums) get native tangents, the others the pure-JAX ones.
 OPS = {
     "F": lambda M, x, v, m, P, F: sph.deformation_gradient(M, x),
     "force": lambda M, x, v, m, P, F: sph.internal_force(M, P),
@@ -662,13 +665,14 @@ def test_native_constant_orders_match_the_cpp_enums():
     native_material.cc, the SIMD paths the Isa enum of native_simd.h, and every equation of state
     the key allows has an index in the material loop (native.NATIVE_EOS, not the key's order)."""
     import re
-    from jsph import plasticity
-    from jsph.keys import KEYS
-    text = (native._HERE / "native_material.cc").read_text()
+    from jsph.physics import plasticity
+    from jsph.core.keys import KEYS
+    text = (library._HERE / "native_material.cc").read_text()
     enum = re.search(r"enum \{ (k\w+(?:, k\w+)*) \};", text).group(1).split(", ")
     assert enum[-1] == "kNc"
     assert enum[:-1] == [c for _, c in plasticity.MATERIAL_CONSTANT_SLOTS]
-    isa = re.search(r"enum class Isa : int \{([^}]*)\}", (native._HERE / "native_simd.h").read_text())
+    isa = re.search(r"enum class Isa : int \{([^}]*)\}", (library._HERE /
+    "native_simd.h").read_text())
     order = [m.group(1).lower() for m in re.finditer(r"k(\w+) = \d", isa.group(1))]
     assert order == list(native.SIMD_PATHS)
     assert sorted(native.NATIVE_EOS) == sorted(KEYS["material.eos"].choices)
@@ -681,8 +685,8 @@ def test_a_call_that_breaks_the_table_is_refused():
     x = jnp.zeros((4, 3), jnp.float32)
     shapes = lambda x, *_: jax.ShapeDtypeStruct(x.shape, x.dtype)
     with pytest.raises(TypeError, match="'grad'.*attributes"):
-        native._native_call("grad", shapes, {"h": 1.0, "k": 2})
-    call = native._native_call("grad", shapes, {"h": 1.0})
+        native.ffi._native_call("grad", shapes, {"h": 1.0, "k": 2})
+    call = native.ffi._native_call("grad", shapes, {"h": 1.0})
     with pytest.raises(TypeError, match="'grad': 5 arrays"):
         call(x, jnp.zeros((1, 4), jnp.int32), x, x, x)
     with pytest.raises(TypeError, match="argument 'j'"):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from jsph import geometry, neighbors
+from jsph.core import geometry, neighbors
 
 
 def _pairs(nl):

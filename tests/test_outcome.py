@@ -1,12 +1,12 @@
-"""The impact outcome (jsph.outcome) and the symmetry of a normal impact, on a coarse elastic
-sphere: R = 17 µm at 5 µm spacing (209 particles) onto a 60 x 60 x 25 µm block, 20 m/s. At this
-radius over spacing the sphere's lowest point is a single particle, as at the paper's resolution
-(R = 12.5 µm at 2.5 µm), so where that particle lands on the target's top layer matters.
+"""The impact outcome (jsph.physics.outcome) and the symmetry of a normal impact, on a coarse
+elastic sphere: R = 17 µm at 5 µm spacing (209 particles) onto a 60 x 60 x 25 µm block, 20 m/s. At
+this radius over spacing the sphere's lowest point is a single particle, as at the paper's
+resolution (R = 12.5 µm at 2.5 µm), so where that particle lands on the target's top layer matters.
 
 - a free elastic bounce is a "bounce"; a huge G_c holds it ("stick", though it swings on its
   links); a run stopped while the bodies are pressed together is "not_separated";
 - the relative rebound velocity is the lab velocity minus the substrate patch's velocity, both
-  recomputed here from the final state by the definition in jsph.outcome's docstring;
+  recomputed here from the final state by the definition in jsph.physics.outcome's docstring;
 - sticks_paper is stuck_end / stuck_max > 1 % of the recorded stuck_nodes series;
 - a normal impact of a body symmetric about its centre of mass, landing over a symmetric point of
   the target (geometry.placement = "symmetric"), keeps its lateral momentum and spin at zero; the
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import contact, driver
+from jsph.physics import contact
+from jsph.runs import driver
 
 SCENE = ["discretization.spacing=5e-6", "geometry.impactor_radius=17e-6",
          "geometry.target_size=[60e-6, 60e-6, 25e-6]", "geometry.gap=0.05",
@@ -45,7 +46,7 @@ def stick():
 
 
 def _final_motion(res):
-    """(v_c, v_patch, omega) from the final state, by the definitions of jsph.outcome."""
+    """(v_c, v_patch, omega) from the final state, by the definitions of jsph.physics.outcome."""
     m = res.sim.model
     x = np.asarray(res.state.x, float)
     v = np.asarray(res.state.v, float)
@@ -157,7 +158,7 @@ def test_crater_depth_of_a_known_dent():
     r = 1, and the far ring is flat: the depth is 2.4 (1 - 1/36). A target narrower than the
     impactor's axis column gives nan."""
     from types import SimpleNamespace
-    from jsph.outcome import crater_depth
+    from jsph.physics.outcome import crater_depth
     g = np.arange(-20, 21, dtype=float)
     X, Y, Z = np.meshgrid(g, g, np.arange(-10, 1, dtype=float), indexing="ij")
     tgt = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from jsph import eos, plasticity
+from jsph.physics import eos, plasticity
 
 TABLE2 = dict(E=70e9, nu=0.3, rho=2700.0, A=148.4e6, B=345.5e6, N=0.183, C=0.001, pdot0=1.0,
               M=0.9, T0=300.0, T_melt=916.0, cp=904.0, taylor_quinney=0.9)
@@ -248,8 +248,9 @@ def test_plane_strain_matches_3d_embedding():
 def test_sph_step_gradient_finite():
     """d(kinetic energy after a few Johnson–Cook SPH steps)/dA is finite and matches central
     differences (the return map, the safe powers and the rate guard are all differentiable)."""
-    from jsph import diagnostics, geometry, step as S
-    from jsph.model import build_model
+    from jsph import diagnostics, step as S
+    from jsph.core import geometry
+    from jsph.physics.model import build_model
     s = 1e-6
     ps = geometry.box([4e-6, 4e-6, 4e-6], s, "sc", 0, 0.5)
     model = build_model(ps, 1.2 * s, ["sph"], options={"material": "johnson_cook", "eos": "linear"},

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from jsph import cli
+from jsph.cli import cli
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -6,7 +6,9 @@ import tomllib
 
 import pytest
 
-from jsph import cli, keys, scene
+from jsph.cli import cli
+from jsph.core import keys
+from jsph.scenes import scene
 
 
 @pytest.mark.parametrize("name", scene.builtin_names())

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import sharding, sweep
+from jsph.runs import sharding, sweep
 
 CAL = ["discretization.spacing=5e-6", "run.t_end=6.0e-8", "numerics.precision=float64",
        "material.plastic=false", "boundary.absorbing=false", "impact.velocity=60",
@@ -39,7 +39,7 @@ CALIBRATE = textwrap.dedent("""
     import json, sys
     import numpy as np
     import jsph
-    from jsph import calibrate
+    from jsph.runs import calibrate
     flat = jsph.load_scene("disc2d", json.loads(sys.argv[1]))
     out = {}
     for d in (1, 2):
@@ -74,10 +74,10 @@ MULTIPROCESS = textwrap.dedent("""
     pid, port = int(sys.argv[1]), sys.argv[2]
     import jax
     jax.config.update("jax_enable_x64", True)
-    from jsph import sharding
+    from jsph.runs import sharding
     sharding.initialize(f"127.0.0.1:{port}", 2, pid)
     import jsph
-    from jsph import sweep
+    from jsph.runs import sweep
     assert jax.process_count() == 2 and len(jax.local_devices()) == 1, jax.devices()
     flat = jsph.load_scene("disc2d", json.loads(sys.argv[3]))
     res = sweep.sweep(flat, {"impact.velocity": json.loads(sys.argv[4])})

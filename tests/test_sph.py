@@ -8,9 +8,10 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from jsph import elastic, geometry, sph
-from jsph.model import build_model, gather
-from jsph.reference import reference_arrays
+from jsph.physics import elastic, sph
+from jsph.core import geometry
+from jsph.physics.model import build_model, gather
+from jsph.physics.reference import reference_arrays
 from jsph.step import initial_state, make_step, rollout
 
 
@@ -214,7 +215,7 @@ def _dense_reference(model):
 
 
 def _reference_forces(model, dense, x, v, P, F, E, alpha, mass, rho, c0, a, b):
-    """The formulas of jsph.sph written directly over (n, K) arrays with the per-neighbour
+    """The formulas of jsph.physics.sph written directly over (n, K) arrays with the per-neighbour
     reference data `dense` (`_dense_reference`) and model.L: the pair loops, which read the
     slot-major `model.pairs`, must give the same numbers."""
     gw, gw_sum, w_ref, dwdr_ref = dense

@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import driver, geometry, plasticity, sph
+from jsph.runs import driver
+from jsph.core import geometry
+from jsph.physics import plasticity, sph
 from jsph import step as S
-from jsph.model import build_model
+from jsph.physics.model import build_model
 
 TABLE2 = dict(E=70e9, nu=0.3, rho=2700.0, A=148.4e6, B=345.5e6, N=0.183, C=0.001, pdot0=1.0,
               M=0.9, T0=300.0, T_melt=916.0, cp=904.0, taylor_quinney=0.9)
@@ -159,7 +161,7 @@ def test_reference_update_with_an_isolated_particle_stops_and_names_it():
     a reference update singular: the hook does not raise, the state carries ERR_REFERENCE with
     that particle (so a driver run or a sweep member stops there with a message), and the
     Simulation is unchanged."""
-    from jsph.model import ERR_DISTORTION, ERR_REFERENCE
+    from jsph.physics.model import ERR_DISTORTION, ERR_REFERENCE
     sim = jsph.build(jsph.load_scene("disc2d", ["discretization.spacing=5e-6",
                                                 "adhesion.enabled=false", "contact.enabled=false"]))
     shapes = jax.eval_shape(sim.init, sim.params)

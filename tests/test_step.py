@@ -10,9 +10,9 @@ import jax.extend  # noqa: F401  (subjaxprs)
 import jax.numpy as jnp
 
 import jsph
-from jsph import geometry
-from jsph.model import build_model
-from jsph.scene import SceneError, validate
+from jsph.core import geometry
+from jsph.physics.model import build_model
+from jsph.scenes.scene import SceneError, validate
 from jsph.step import evaluate_forces, force_terms, initial_state, make_step, masses, rollout
 
 E, NU, RHO = 70e9, 0.3, 2700.0
@@ -154,7 +154,7 @@ def test_stability_limit_measured(h_factor):
     ps, model, params = _block(h_factor)
     dt_crit = 2.0 / _omega_max(model, params)
     flat = validate({"discretization.h_factor": h_factor})
-    from jsph.build import choose_dt
+    from jsph.scenes.build import choose_dt
     _, limit = choose_dt(flat, 1e-3, C_L)
     assert limit < dt_crit
     if h_factor < 1.0:

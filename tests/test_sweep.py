@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jsph
-from jsph import driver, sweep
+from jsph.runs import driver, sweep
 
 COARSE = ["discretization.spacing=5e-6", "run.t_end=4e-9", "numerics.precision=float64",
           "adhesion.enabled=false"]
@@ -53,7 +53,7 @@ def test_sweep_equals_single_runs_and_traces_once(monkeypatch):
 SHARDED = textwrap.dedent("""
     import json, sys
     import jsph
-    from jsph import sweep
+    from jsph.runs import sweep
     flat = jsph.load_scene("cylinder", json.loads(sys.argv[1]))
     out = {}
     for d in (1, 2):
@@ -100,7 +100,7 @@ def test_with_capacity_adds_nothing():
     needs more slots) leaves every force term unchanged."""
     import jax
     import jax.numpy as jnp
-    from jsph.model import with_capacity
+    from jsph.physics.model import with_capacity
     from jsph.step import make_step
     sim = jsph.build(jsph.load_scene("sphere", JC + ["impact.velocity=500.0"]))
     big = with_capacity(sim.model, sim.model.capacity + 8)

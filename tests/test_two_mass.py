@@ -17,7 +17,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import jsph
-from jsph import driver
+from jsph.runs import driver
 from jsph.diagnostics import total_energy
 
 M, m, V0, G = 1.0, 2.0, -1.0, 0.2
@@ -197,7 +197,7 @@ def test_diverging_energy_stops_the_run():
     0.283: that run is stable, and the guard stopped it only because the first-order work
     bookkeeping of that time drifted.)"""
     import jsph
-    from jsph import driver
+    from jsph.runs import driver
     sets = ["spring.k=400.0", "run.dt=0.2", "run.force_dt=true", "run.t_end=40", "run.chunk=2",
             "contact.fixed_iterations=true"]
     with pytest.raises(driver.SimulationError) as exc:

@@ -1,0 +1,258 @@
+"""The native ops as JAX functions: an XLA FFI call checked against the op table, inside a
+`jax.custom_jvp` (`wrap`) or a primitive with linear tangent and transpose rules (`linear`);
+`kernel` picks it or the pure-JAX function by the model's option 'kernels'.
+
+Differentiation and batching keep working: each native op is a `jax.custom_jvp`. The ops that
+are linear in their differentiated inputs for the model's fixed reference data (F in x, the
+internal force in P, the energy-form hourglass sums in (x, F)) take as tangent the native loop
+applied to the tangents (`linear`), with the pure-JAX transpose for reverse mode; the others
+(viscosity and the fused F + viscosity op, Ganzenmüller's hourglass force, the Johnson–Cook
+update) take the JAX derivative of the pure-JAX function, at the pure-JAX speed, and the
+contact solve its implicit derivative (`contact.solve._jacobi_tangent`). Both give the pure-JAX derivatives to round-off
+(tests/test_native.py). `vmap` runs the batch members one after the other through the native
+loop (`vmap_method="sequential"`), tangent directions included.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.core import ShapedArray
+from jax.custom_derivatives import SymbolicZero
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
+
+from .library import NativeUnavailable, _load
+from .ops import OP_TABLE
+
+
+def _suffix(dtype) -> str:
+    dtype = np.dtype(dtype)
+    if dtype == np.float32:
+        return "f32"
+    if dtype == np.float64:
+        return "f64"
+    raise TypeError(f"native pair loops support float32 and float64, not {dtype}")
+
+
+def _ffi_attrs(attrs: dict) -> dict:
+    return {k: (np.int64(v) if isinstance(v, (int, np.integer)) else np.float64(v))
+            for k, v in attrs.items()}
+
+
+def _native_call(op: str, out_shapes, attrs: dict):
+    """arrays -> the FFI call jsph_<op>_<dtype> on them (no derivative rule of its own), checked
+    against the op's entry in OP_TABLE: the array count and dtypes, the attribute names."""
+    spec = OP_TABLE[op]
+    if set(attrs) != {a for a, _ in spec.attrs}:
+        raise TypeError(f"native op {op!r}: attributes {sorted(attrs)}, the table declares "
+                        f"{[a for a, _ in spec.attrs]}")
+
+    def call(*arrays):
+        if len(arrays) != len(spec.args):
+            raise TypeError(f"native op {op!r}: {len(arrays)} arrays, the table declares "
+                            f"{len(spec.args)} ({', '.join(spec.args)})")
+        for name, a in zip(spec.args, arrays):
+            if name.endswith(":i32") != (jnp.asarray(a).dtype == jnp.int32):
+                raise TypeError(f"native op {op!r}: argument {name.split(':')[0]!r} has dtype "
+                                f"{jnp.asarray(a).dtype}")
+        fn = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),
+                              vmap_method="sequential")
+        return fn(*arrays, **_ffi_attrs(attrs))
+    return call
+
+
+def is_zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+def instantiate(t, p):
+    """A tangent as an array: zeros (float0 for integer primals) where it is a symbolic zero."""
+    if not is_zero(t):
+        return t
+    p = jnp.asarray(p)
+    if jnp.issubdtype(p.dtype, jnp.inexact):
+        return jnp.zeros(p.shape, p.dtype)
+    return np.zeros(p.shape, jax.dtypes.float0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Native tangents of the linear pair sums. F = sum_j (x_j - x_i) (x) L_i gw_ij is linear in x,
+# the internal force in P, the energy-form hourglass sums in (x, F) together, for the fixed
+# reference data of the model (neighbours, weights, X, V, L). For those ops the JVP is the native
+# op applied to the tangent, and the transpose (reverse mode) is the pure-JAX transpose of the
+# pure function (its vjp), the adjoint pair sum. A primitive carries that pair of
+# rules (jvp: linear; transpose: pure; vmap: one native call per batch member, e.g. per tangent
+# direction, each at the native speed), because an FFI call by itself has neither.
+# ---------------------------------------------------------------------------------------------
+class _LinearSpec:
+    """The static description of one linear native op (a primitive parameter: hashed by id)."""
+    __slots__ = ("call", "pure", "lin", "n_args", "n_pure", "out_shapes", "treedef")
+
+    def __init__(self, call, pure, lin, n_args, n_pure, out_shapes):
+        self.call, self.pure, self.lin, self.n_pure = call, pure, tuple(lin), n_pure
+        self.n_args, self.out_shapes, self.treedef = n_args, out_shapes, None
+
+    def merge(self, lin_args, res_args):
+        """The full argument list from the linear arguments and the others (in order)."""
+        lin_it, res_it = iter(lin_args), iter(res_args)
+        return [next(lin_it) if i in self.lin else next(res_it) for i in range(self.n_args)]
+
+
+_linear_p = Primitive("jsph_native_linear")
+_linear_p.multiple_results = True
+
+
+def _linear_apply(*args, spec):
+    k = len(spec.lin)
+    out = spec.call(*spec.merge(args[:k], args[k:]))
+    return jax.tree_util.tree_leaves(out)
+
+
+def _linear_abstract(*avals, spec):
+    k = len(spec.lin)
+    shapes = spec.out_shapes(*spec.merge(avals[:k], avals[k:]))
+    return [ShapedArray(s.shape, s.dtype) for s in jax.tree_util.tree_leaves(shapes)]
+
+
+def _linear_jvp(primals, tangents, *, spec):
+    k = len(spec.lin)
+    out = _linear_p.bind(*primals, spec=spec)
+    lin_t = [ad.instantiate_zeros(t) for t in tangents[:k]]
+    return out, _linear_p.bind(*lin_t, *primals[k:], spec=spec)
+
+
+def _linear_transpose(cts, *args, spec):
+    k = len(spec.lin)
+    res = args[k:]
+    assert all(ad.is_undefined_primal(a) for a in args[:k])
+    assert not any(ad.is_undefined_primal(a) for a in res)
+    lin_avals = [jax.ShapeDtypeStruct(a.aval.shape, a.aval.dtype) for a in args[:k]]
+    out_avals = _linear_abstract(*[a.aval for a in args[:k]], *[jax.typeof(r) for r in res],
+                                 spec=spec)
+    cts = [jnp.zeros(a.shape, a.dtype) if type(c) is ad.Zero else c
+           for c, a in zip(cts, out_avals)]
+
+    def f(*lin):
+        full = spec.merge(lin, res)
+        return tuple(jax.tree_util.tree_leaves(spec.pure(*full[:spec.n_pure])))
+    # The transpose of a linear map is its vjp at any point; vjp rather than linear_transpose
+    # because the pure loops gather linear and fixed columns in one concatenated row (the
+    # hourglass sums' [x, F, X]), which linear_transpose rejects as not structurally linear.
+    _, pullback = jax.vjp(f, *[jnp.zeros(a.shape, a.dtype) for a in lin_avals])
+    lin_cts = pullback(tuple(cts))
+    return [*lin_cts, *([None] * len(res))]
+
+
+def _linear_batch(args, dims, *, spec):
+    """One native call per batch member (a leading axis moved to 0): each is a native-speed pass;
+    sequential, as the primal FFI calls are batched (`vmap_method="sequential"`)."""
+    size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
+    moved = [a if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args, dims)]
+    mapped = [d is not None for d in dims]
+
+    def one(sl):
+        it = iter(sl)
+        return _linear_p.bind(*[next(it) if m else a for a, m in zip(moved, mapped)], spec=spec)
+    batched = [a for a, m in zip(moved, mapped) if m]
+    if size <= 8:           # short: unrolled, no loop around the FFI calls
+        outs = [one([a[i] for a in batched]) for i in range(size)]
+        outs = [jnp.stack(o) for o in zip(*outs)]
+    else:
+        outs = jax.lax.map(one, batched)
+    return outs, [0] * len(outs)
+
+
+_linear_p.def_impl(_linear_apply)
+_linear_p.def_abstract_eval(_linear_abstract)
+mlir.register_lowering(_linear_p, mlir.lower_fun(_linear_apply, multiple_results=True))
+ad.primitive_jvps[_linear_p] = _linear_jvp
+ad.primitive_transposes[_linear_p] = _linear_transpose
+batching.primitive_batchers[_linear_p] = _linear_batch
+
+
+def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, **attrs):
+    """The native op `jsph_<op>` as a function that is linear in the arguments at positions
+    `lin` (the others fixed data): its value comes from the C++ loop, its JVP is the same loop
+    on the tangents, its transpose the pure-JAX transpose of `pure` (the first `n_pure` arrays).
+    Used as the tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the
+    linear part of a fused op."""
+    call = _native_call(op, out_shapes, attrs)
+
+    def f(*arrays):
+        spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes)
+        lin_args = [arrays[i] for i in spec.lin]
+        res_args = [a for i, a in enumerate(arrays) if i not in spec.lin]
+        flat = _linear_p.bind(*lin_args, *res_args, spec=spec)
+        return jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(out_shapes(*arrays)), flat)
+    return f
+
+
+def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, jvp=None,
+         **attrs):
+    """The native op `jsph_<op>_<dtype>` as a function of arrays: its value comes from the C++
+    loop, its derivatives from `jax.jvp(pure)` of the first `n_pure` arrays (all by default).
+    Arrays past those are read by the native loop only: the reference geometry (X, V, L) from
+    which the packed loops recompute the stored pair weights that `pure` reads; they are fixed
+    data of the model, and their tangents are dropped, as the stored weights' are.
+    `out_shapes(*arrays)` gives the result ShapeDtypeStructs; `attrs` are static numbers passed to
+    the C++ side only (e.g. h; ints as int64, other numbers as float64).
+
+    Native tangents: `linear_in` (positions among the first n_pure) names the arguments in which
+    the op is linear, jointly, for fixed values of the others. Where the others' tangents are
+    zero (the model's reference data, constant in a run) the tangent is the native op on the
+    tangents of those arguments (`linear`); otherwise it is `jax.jvp(pure)`. `jvp(primals,
+    tangents, out)`, where given, is tried first: it gets the tangents with symbolic zeros
+    (`jax.custom_derivatives.SymbolicZero`) and the native outputs, and returns the output
+    tangents, or None for the pure rule."""
+    reason = _load()            # registers the targets (a model may say 'native' without resolve)
+    if reason:
+        raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
+                                f"{reason}")
+    call = _native_call(op, out_shapes, attrs)
+    lin_fn = None if linear_in is None else linear(op, pure, out_shapes, linear_in, n_pure,
+                                                   **attrs)
+
+    @jax.custom_jvp
+    def f(*arrays):
+        return call(*arrays)
+
+    def _jvp(primals, tangents):
+        k = len(primals) if n_pure is None else n_pure
+        if jvp is not None:
+            out = call(*primals)
+            got = jvp(primals, tangents, out)
+            if got is not None:
+                return out, got
+        if lin_fn is not None and all(is_zero(t) for i, t in enumerate(tangents[:k])
+                                      if i not in linear_in):
+            if all(is_zero(tangents[i]) for i in linear_in):
+                out = call(*primals)
+                return out, jax.tree_util.tree_map(jnp.zeros_like, out)
+            lin_t = [instantiate(tangents[i], primals[i]) if i in linear_in else p
+                     for i, p in enumerate(primals)]
+            return call(*primals), lin_fn(*lin_t)
+        return jax.jvp(pure, primals[:k], tuple(instantiate(t, p) for t, p in
+                                                zip(tangents[:k], primals[:k])))
+    f.defjvp(_jvp, symbolic_zeros=True)
+    return f
+
+
+def kernel(model, op: str, pure, out_shapes, native_attrs: dict | None = None, linear_in=None,
+           jvp=None, **attrs):
+    """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
+    `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the op's first
+    `OP_TABLE[op].n_pure` arrays (all where None; the rest are the native side's own, see
+    `wrap`) plus `attrs` as keywords; the native side gets `attrs` and `native_attrs` as FFI
+    attributes. `linear_in` and `jvp` choose native tangents (see `wrap`)."""
+    n_pure = OP_TABLE[op].n_pure
+    bound = functools.partial(pure, **attrs)
+    if model.option("kernels", "jax") == "native":
+        return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp, **attrs,
+                    **(native_attrs or {}))
+    if n_pure is None:
+        return bound
+    return lambda *arrays: bound(*arrays[:n_pure])

@@ -1,0 +1,714 @@
+// Native CPU pair loops of jsph.physics.sph, as XLA FFI custom calls (see jsph/native/).
+//
+// Why: XLA's CPU backend compiles the slot loops of jsph.physics.sph into one elementwise kernel per
+// output component and recomputes the pair arithmetic in each of them (measured: the hourglass
+// term ran 3 x 219 arithmetic ops per 4 slots where 230 are needed), and its gathers materialise
+// every neighbour row. Here each pair is computed once, its neighbour row is read once, and the
+// particles are split into blocks over XLA's own intra-op thread pool.
+//
+// Same formulas as the pure-JAX functions of jsph.physics.sph (which stay the reference and give the
+// derivatives): slot-major pair data (K, n, ...), empty slots point at the particle itself with
+// zero weights, so they add exactly nothing. The portable loops read the same stored pair
+// weights (g, c, hg, dwdr) as the JAX functions and differ from them only by the order of
+// floating-point additions; the packed float32 loops recompute those weights from the reference
+// geometry (X, V, L, h: every op gets it after the JAX function's arrays) and agree to float32
+// rounding (see "The packed loops do not read the stored per-pair weights" in native_packed.h).
+//
+//   jsph_grad       F_i = sum_k (x_j - x_i) (x) g_ki                         (n, d, d)
+//   jsph_grad_viscosity  F and the viscosity sums A, B below in one pass (packed loops; the
+//                   portable path runs the two loops)
+//   jsph_force      f_i = V_i [P_i gsum_i + sum_k P_j c_ki]                   (n, d)
+//   jsph_hourglass  f_i = sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx,  dx = x_j - x_i,
+//                   X_ij = X_j - X_i from the reference positions (cheaper than reading it)
+//   jsph_hourglass_energy  s_i = sum_k hg_ki delta_ki,  Pi_i = sum_k hg_ki delta_ki (x) X_ij,
+//                   delta = 1/2 (F_i + F_j) X_ij - x_ij (the energy-form hourglass control)
+//   jsph_viscosity  A_i = sum_k [v.x < 0] m_j dwdr_ki mu x^,  B_i = the same with mu^2,
+//                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
+//   (float32 in 3-D on a CPU with AVX-512 or AVX2+FMA, chosen at run time: grad,
+//   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
+//   from packed 64-byte rows, see native_simd.h and native_packed.h)
+//   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.physics.contact.solve._jacobi): on
+//                   the compacted list of engaged constraints, until the relative residual is
+//                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <optional>
+#include <vector>
+
+#include "native_common.h"
+#include "native_simd.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using jsph::by_dim;
+using jsph::kBlock;
+using jsph::parallel_blocks;
+
+// Slots a block needs: empty slots point at the particle itself and add exactly zero, so the
+// block's loops can stop after the last slot where one of its particles has a neighbour
+// (correct for any slot order; it pays because the neighbour lists fill their slots in order and
+// the capacity has a margin: at the paper's sphere at most 80 of 92 slots are used, 76 % on
+// average).
+inline int64_t block_slots(const int32_t* __restrict j, int64_t n, int64_t K, int64_t i0,
+                           int64_t i1) {
+  for (int64_t k = K - 1; k >= 0; --k) {
+    const int32_t* jk = j + k * n;
+    for (int64_t i = i0; i < i1; ++i)
+      if (jk[i] != i) return k + 1;
+  }
+  return 0;
+}
+
+template <typename T, int D>
+void grad_block(const T* __restrict x, const int32_t* __restrict j, const T* __restrict g,
+                T* __restrict F, int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  T acc[D * D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* gk = g + k * n * D;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      for (int a = 0; a < D; ++a) {
+        const T dxa = x[jj * D + a] - x[i * D + a];
+        for (int b = 0; b < D; ++b) acc[a * D + b][l] += dxa * gk[i * D + b];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int ab = 0; ab < D * D; ++ab) F[i * D * D + ab] = acc[ab][i - i0];
+}
+
+template <typename T, int D>
+void force_block(const T* __restrict P, const int32_t* __restrict j, const T* __restrict c,
+                 const T* __restrict gsum, const T* __restrict vol, T* __restrict f, int64_t n,
+                 int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* ck = c + k * n * D;
+    for (int64_t i = i0; i < i1; ++i) {
+      const T* Pj = P + int64_t(jk[i]) * D * D;
+      const int64_t l = i - i0;
+      for (int a = 0; a < D; ++a) {
+        T s = 0;
+        for (int b = 0; b < D; ++b) s += Pj[a * D + b] * ck[i * D + b];
+        acc[a][l] += s;
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    const T* Pi = P + i * D * D;
+    for (int a = 0; a < D; ++a) {
+      T own = 0;
+      for (int b = 0; b < D; ++b) own += Pi[a * D + b] * gsum[i * D + b];
+      f[i * D + a] = vol[i] * (own + acc[a][i - i0]);
+    }
+  }
+}
+
+template <typename T, int D>
+void hourglass_block(const T* __restrict x, const T* __restrict F, const int32_t* __restrict j,
+                     const T* __restrict X, const T* __restrict hg, T* __restrict f, int64_t n,
+                     int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T dx[D], Xij[D], r2 = 0, pd = 0;
+      for (int a = 0; a < D; ++a) {
+        dx[a] = x[jj * D + a] - x[i * D + a];
+        Xij[a] = X[jj * D + a] - X[i * D + a];
+        r2 += dx[a] * dx[a];
+      }
+      for (int a = 0; a < D; ++a) {
+        T pred = 0;
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
+        pd += pred * dx[a];
+      }
+      const T s = r2 > 0 ? hk[i] * (pd / r2 - T(2)) : T(0);
+      for (int a = 0; a < D; ++a) acc[a][l] += s * dx[a];
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < D; ++a) f[i * D + a] = acc[a][i - i0];
+}
+
+template <typename T, int D>
+void hourglass_energy_block(const T* __restrict x, const T* __restrict F,
+                            const int32_t* __restrict j, const T* __restrict X,
+                            const T* __restrict hg, T* __restrict s, T* __restrict Pi, int64_t n,
+                            int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {}, accP[D * D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* hk = hg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T Xij[D];
+      for (int b = 0; b < D; ++b) Xij[b] = X[jj * D + b] - X[i * D + b];
+      for (int a = 0; a < D; ++a) {
+        T pred = 0;
+        for (int b = 0; b < D; ++b) pred += (Fi[a * D + b] + Fj[a * D + b]) * Xij[b];
+        const T w = hk[i] * (T(0.5) * pred - (x[jj * D + a] - x[i * D + a]));
+        acc[a][l] += w;
+        for (int b = 0; b < D; ++b) accP[a * D + b][l] += w * Xij[b];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    for (int a = 0; a < D; ++a) s[i * D + a] = acc[a][i - i0];
+    for (int c = 0; c < D * D; ++c) Pi[i * D * D + c] = accP[c][i - i0];
+  }
+}
+
+template <typename T, int D>
+void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
+                     const int32_t* __restrict j, const T* __restrict dwdr, T h,
+                     T* __restrict A, T* __restrict B, int64_t n, int64_t K, int64_t i0,
+                     int64_t i1) {
+  T accA[D][kBlock] = {}, accB[D][kBlock] = {};
+  const T eps2 = T(0.01) * h * h;
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* wk = dwdr + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      T xij[D], r2 = 0, vr = 0;
+      for (int a = 0; a < D; ++a) {
+        xij[a] = x[i * D + a] - x[jj * D + a];
+        r2 += xij[a] * xij[a];
+        vr += (v[i * D + a] - v[jj * D + a]) * xij[a];
+      }
+      const bool on = (vr < 0) && (r2 > 0);
+      const T mu = h * vr / (r2 + eps2);
+      const T w = on ? m[jj] * wk[i] / std::sqrt(on ? r2 : T(1)) : T(0);
+      for (int a = 0; a < D; ++a) {
+        accA[a][l] += w * mu * xij[a];
+        accB[a][l] += w * mu * mu * xij[a];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i)
+    for (int a = 0; a < D; ++a) {
+      A[i * D + a] = accA[a][i - i0];
+      B[i * D + a] = accB[a][i - i0];
+    }
+}
+
+}  // namespace
+
+// The packed loops of native_packed.h, once per ISA, each in its own target region and namespace
+// (native_simd.h says how the variant is chosen at run time).
+#if JSPH_SIMD_X86
+JSPH_SIMD_BEGIN(JSPH_SIMD_TARGET_AVX512)
+#define JSPH_SIMD_NS avx512
+#define JSPH_SIMD_ISA_AVX512
+#include "native_simd.h"
+#include "native_packed.h"
+#undef JSPH_SIMD_ISA_AVX512
+#undef JSPH_SIMD_NS
+JSPH_SIMD_END
+
+JSPH_SIMD_BEGIN(JSPH_SIMD_TARGET_AVX2)
+#define JSPH_SIMD_NS avx2
+#define JSPH_SIMD_ISA_AVX2
+#include "native_simd.h"
+#include "native_packed.h"
+#undef JSPH_SIMD_ISA_AVX2
+#undef JSPH_SIMD_NS
+JSPH_SIMD_END
+#endif
+
+namespace {
+
+namespace simd = jsph::simd;
+
+// The packed loop where it applies (float32 in 3-D on a CPU with a packed variant, see
+// simd::isa()): pack(impl, p, i0, i1) in parallel blocks, then body(impl, p, i0, i1) over the
+// blocks, with impl the variant's simd::<isa>::Loops, and the call's status; nothing where it
+// does not apply (the caller then runs the portable loop). pack and body take
+// `auto impl, const auto& p`, so their bodies are compiled for float32 only.
+template <ffi::DataType DT, class Pack, class Body>
+std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, bool with_cols,
+                                      Pack&& pack, Body&& body) {
+  if constexpr (DT == ffi::F32) {
+#if JSPH_SIMD_X86
+    auto run = [&](auto impl) -> std::optional<ffi::Error> {
+      simd::Packed p;
+      if (!simd::packed(n, with_cols, p))
+        return ffi::Error(ffi::ErrorCode::kResourceExhausted,
+                          "jsph: no memory for the packed rows");
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(impl, p, i0, i1); });
+      simd::zero_tail(p, n);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(impl, p, i0, i1); });
+      return ffi::Error::Success();
+    };
+    if (D == 3) switch (simd::isa()) {
+        case simd::Isa::kAvx512: return run(simd::avx512::Loops{});
+        case simd::Isa::kAvx2: return run(simd::avx2::Loops{});
+        case simd::Isa::kPortable: break;
+      }
+#endif
+  }
+  return std::nullopt;
+}
+
+// Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
+ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
+                int64_t& K, int& D) {
+  if (xd.size() != 2 || jd.size() != 2) return ffi::Error::InvalidArgument("jsph: bad ranks");
+  n = xd[0];
+  D = int(xd[1]);
+  K = jd[0];
+  if (jd[1] != n) return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
+  if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
+  return ffi::Error::Success();
+}
+
+// The pair ops' arguments: the arrays of the pure-JAX function of jsph.physics.sph (which the portable
+// loops read), then the reference geometry the packed loops recompute the pair weights from
+// (X, V and L, with the attribute h).
+template <ffi::DataType DT>
+ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
+                    ffi::Buffer<DT> g, ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                    double h, ffi::ResultBuffer<DT> F) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pg = g.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pF = F->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), nullptr, nullptr, i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.template grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) { grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1); });
+  });
+  return ffi::Error::Success();
+}
+
+// F and the viscosity sums in one pass where the packed loops run, else the two portable loops.
+template <ffi::DataType DT>
+ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                             ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
+                             ffi::Buffer<DT> dwdr, ffi::Buffer<DT> X, ffi::Buffer<DT> vol,
+                             ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> F,
+                             ffi::ResultBuffer<DT> A, ffi::ResultBuffer<DT> B) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pv = v.typed_data(), *pm = m.typed_data(),
+          *pg = g.typed_data(), *pw = dwdr.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *pF = F->typed_data(), *pA = A->typed_data(), *pB = B->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), pv, pm, i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.template grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1);
+      viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
+                     ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
+                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> f) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(gsum.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *pP = P.typed_data(), *pc = c.typed_data(), *ps = gsum.typed_data(),
+          *pv = vol.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pf = f->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.force_block16(p, pj, T(h), pf, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                         ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
+                         ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> f) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = X.typed_data(),
+          *ph = hg.typed_data();
+  const int32_t* pj = j.typed_data();
+  T* pf = f->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.hourglass_block16(p, pj, T(h), pf, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                               ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
+                               ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> s,
+                               ffi::ResultBuffer<DT> Pi) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = X.typed_data(),
+          *ph = hg.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *ps = s->typed_data(), *pP = Pi->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                         ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
+                         ffi::Buffer<DT> X, double h, ffi::ResultBuffer<DT> A,
+                         ffi::ResultBuffer<DT> B) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  const T *px = x.typed_data(), *pv = v.typed_data(), *pm = m.typed_data(),
+          *pw = dwdr.typed_data();
+  const int32_t* pj = j.typed_data();
+  T *pA = A->typed_data(), *pB = B->typed_data();
+  if (auto e = packed_call<DT>(
+          pool, n, D, true,
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.pack_viscosity(p, px, pv, pm, X.typed_data(), i0, i1);
+          },
+          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+            impl.viscosity_block16(p, pj, T(h), pA, pB, n, K, i0, i1);
+          }))
+    return *e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+// The contact solve of jsph.physics.contact.solve (see `_jacobi` there for the formulas): Jacobi sweeps, every
+// constraint re-solved from the same velocities with its own impulse removed, then all applied,
+// starting from the warm-start impulses P0 applied to vs.
+template <typename T, int D>
+void jacobi(T* __restrict vs, const int32_t* __restrict a, const int32_t* __restrict b,
+            const T* __restrict nrm, const T* __restrict ulo, const T* __restrict uhi,
+            const T* __restrict cap, const T* __restrict ws, const T* __restrict wt,
+            const int32_t* __restrict ok, const T* __restrict ims, T vref,
+            const T* __restrict P0, int64_t ns, int64_t ka, double tol, int64_t iters,
+            bool accel, T* __restrict P, T* res, int32_t* it) {
+  std::vector<T> dP(ka, T(0));
+  std::vector<int64_t> list;
+  for (int64_t k = 0; k < ka; ++k)
+    if (ok[k] && a[k] < ns && b[k] < ns) list.push_back(k);
+  for (int64_t k = 0; k < ka; ++k) P[k] = 0;
+  for (int64_t k : list) {
+    P[k] = P0[k];
+    T* va = vs + int64_t(a[k]) * D;
+    T* vb = vs + int64_t(b[k]) * D;
+    for (int c = 0; c < D; ++c) {
+      va[c] += ims[a[k]] * P[k] * nrm[k * D + c];
+      vb[c] -= ims[b[k]] * P[k] * nrm[k * D + c];
+    }
+  }
+  *res = 0;
+  *it = 0;
+  if (accel) {
+    // Nesterov's extrapolation with gradient restart (`_jacobi`): each sweep re-solves every
+    // constraint at Y = P + beta (P - P_prev), whose velocities are v(P) + beta (v(P) - v(P_prev))
+    // (v is affine in P), and restarts the momentum when the step points uphill.
+    std::vector<int64_t> parts;
+    {
+      std::vector<char> seen(ns, 0);
+      for (int64_t k : list)
+        for (int64_t p : {int64_t(a[k]), int64_t(b[k])})
+          if (!seen[p]) { seen[p] = 1; parts.push_back(p); }
+    }
+    std::vector<T> Pm(P, P + ka), Y(ka, T(0)), vm(vs, vs + ns * D), vy(vs, vs + ns * D);
+    T tk = 1;
+    for (int64_t sweep = 0; sweep < iters; ++sweep) {
+      const T tn = (T(1) + std::sqrt(T(1) + T(4) * tk * tk)) / T(2);
+      const T beta = (tk - T(1)) / tn;
+      for (int64_t p : parts)
+        for (int c = 0; c < D; ++c)
+          vy[p * D + c] = vs[p * D + c] + beta * (vs[p * D + c] - vm[p * D + c]);
+      T rmax = 0, descent = 0;
+      for (int64_t k : list) {
+        Y[k] = P[k] + beta * (P[k] - Pm[k]);
+        const T* va = vy.data() + int64_t(a[k]) * D;
+        const T* vb = vy.data() + int64_t(b[k]) * D;
+        T u = 0;
+        for (int c = 0; c < D; ++c) u += nrm[k * D + c] * (va[c] - vb[c]);
+        const T ub = u - Y[k] * ws[k];
+        const T push = std::max(ulo[k] - ub, T(0)) / ws[k];
+        const T pull = std::min(std::max(ub - uhi[k], T(0)) / ws[k], cap[k]);
+        const T Pn = push - pull;
+        dP[k] = Pn - Y[k];
+        rmax = std::max(rmax, std::abs(dP[k]) * wt[k]);
+        descent += ws[k] * dP[k] * (Pn - P[k]);
+        Pm[k] = P[k];
+        P[k] = Pn;
+      }
+      for (int64_t p : parts)
+        for (int c = 0; c < D; ++c) {
+          vm[p * D + c] = vs[p * D + c];
+          vs[p * D + c] = vy[p * D + c];
+        }
+      for (int64_t k : list) {
+        const T f = dP[k];
+        T* va = vs + int64_t(a[k]) * D;
+        T* vb = vs + int64_t(b[k]) * D;
+        for (int c = 0; c < D; ++c) {
+          va[c] += ims[a[k]] * f * nrm[k * D + c];
+          vb[c] -= ims[b[k]] * f * nrm[k * D + c];
+        }
+      }
+      tk = descent < T(0) ? T(1) : tn;
+      const T r_now = rmax / vref;
+      *res = r_now;
+      *it = int32_t(sweep + 1);
+      if (r_now < T(tol)) break;
+    }
+    return;
+  }
+  for (int64_t sweep = 0; sweep < iters; ++sweep) {
+    T rmax = 0;
+    for (int64_t k : list) {
+      const T* va = vs + int64_t(a[k]) * D;
+      const T* vb = vs + int64_t(b[k]) * D;
+      T u = 0;
+      for (int c = 0; c < D; ++c) u += nrm[k * D + c] * (va[c] - vb[c]);
+      const T ub = u - P[k] * ws[k];
+      const T push = std::max(ulo[k] - ub, T(0)) / ws[k];
+      const T pull = std::min(std::max(ub - uhi[k], T(0)) / ws[k], cap[k]);
+      dP[k] = (push - pull) - P[k];
+      rmax = std::max(rmax, std::abs(dP[k]) * wt[k]);
+    }
+    for (int64_t k : list) {
+      const T f = dP[k];
+      P[k] += f;
+      T* va = vs + int64_t(a[k]) * D;
+      T* vb = vs + int64_t(b[k]) * D;
+      for (int c = 0; c < D; ++c) {
+        va[c] += ims[a[k]] * f * nrm[k * D + c];
+        vb[c] -= ims[b[k]] * f * nrm[k * D + c];
+      }
+    }
+    const T r_now = rmax / vref;
+    *res = r_now;
+    *it = int32_t(sweep + 1);
+    if (r_now < T(tol)) break;
+  }
+}
+
+template <ffi::DataType DT>
+ffi::Error JacobiImpl(ffi::Buffer<DT> vs, ffi::Buffer<ffi::S32> a, ffi::Buffer<ffi::S32> b,
+                      ffi::Buffer<DT> nrm, ffi::Buffer<DT> ulo, ffi::Buffer<DT> uhi,
+                      ffi::Buffer<DT> cap, ffi::Buffer<DT> ws, ffi::Buffer<DT> wt,
+                      ffi::Buffer<ffi::S32> ok, ffi::Buffer<DT> ims, ffi::Buffer<DT> vref,
+                      ffi::Buffer<DT> P0, double tol, int64_t iters, int64_t accel,
+                      ffi::ResultBuffer<DT> vs_out,
+                      ffi::ResultBuffer<DT> P, ffi::ResultBuffer<DT> res,
+                      ffi::ResultBuffer<ffi::S32> it) {
+  using T = ffi::NativeType<DT>;
+  auto vd = vs.dimensions();
+  if (vd.size() != 2 || (vd[1] != 2 && vd[1] != 3))
+    return ffi::Error::InvalidArgument("jsph_jacobi: vs must be (n_s, 2 or 3)");
+  const int64_t ns = vd[0], ka = a.element_count();
+  T* v = vs_out->typed_data();
+  std::copy(vs.typed_data(), vs.typed_data() + ns * vd[1], v);
+  const T vr = vref.typed_data()[0];
+  by_dim(int(vd[1]), [&](auto d) {
+    jacobi<T, d.value>(v, a.typed_data(), b.typed_data(), nrm.typed_data(), ulo.typed_data(),
+                       uhi.typed_data(), cap.typed_data(), ws.typed_data(), wt.typed_data(),
+                       ok.typed_data(), ims.typed_data(), vr, P0.typed_data(), ns, ka, tol, iters,
+                       accel != 0,
+                       P->typed_data(), res->typed_data(), it->typed_data());
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+// The pair-loop variant this process runs (simd::Isa: 0 portable, 1 AVX2, 2 AVX-512) and the
+// best one the CPU supports, for jsph/native/library.py (simd_path) through ctypes.
+extern "C" int64_t jsph_simd_isa() { return int64_t(jsph::simd::isa()); }
+extern "C" int64_t jsph_simd_supported() { return int64_t(jsph::simd::supported()); }
+
+// The hash of the native sources this library was compiled from (CMakeLists.txt at install
+// time, jsph/native/library.py's developer build at run time, both with -DJSPH_SOURCE_HASH), so that
+// jsph/native/library.py loads a library only for the sources beside it, never by its file name alone.
+#ifndef JSPH_SOURCE_HASH
+#define JSPH_SOURCE_HASH "unknown"
+#endif
+extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
+
+#define JSPH_HANDLERS(SUFFIX, DT)                                                             \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGrad##SUFFIX, GradImpl<DT>,                               \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosity##SUFFIX, GradViscosityImpl<DT>,             \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForce##SUFFIX, ForceImpl<DT>,                             \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglass##SUFFIX, HourglassImpl<DT>,                     \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergy##SUFFIX, HourglassEnergyImpl<DT>,         \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                     \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphJacobi##SUFFIX, JacobiImpl<DT>,                          \
+                                ffi::Ffi::Bind()                                              \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("tol")                                      \
+                                    .Attr<int64_t>("iters")                                   \
+                                    .Attr<int64_t>("accel")                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<ffi::S32>>());
+
+JSPH_HANDLERS(F32, ffi::F32)
+JSPH_HANDLERS(F64, ffi::F64)

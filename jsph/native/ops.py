@@ -1,0 +1,52 @@
+"""The native ops, each declared once (`Op`: name, array arguments, pure-JAX count, FFI
+attributes, outputs), and the orders the C++ side numbers its choices in: the equations of
+state of the material loop (`NATIVE_EOS`) and the pair-loop variants (`SIMD_PATHS`).
+tests/test_native.py reads the C++ bindings, signatures and enums and compares them with these."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+SIMD_PATHS = ("portable", "avx2", "avx512")     # jsph::simd::Isa order (native_simd.h)
+
+
+class Op(NamedTuple):
+    """One native op, declared once. `args`: the array arguments in call order, an ":i32" suffix
+    for int32 arrays (the rest are the run's float type); the first `n_pure` (all where None)
+    are the pure-JAX function's, the others the native loop's own (`wrap`). `attrs`: the FFI
+    attributes as (name, C type), in the order of the handler's binding. `rets`: the outputs,
+    same suffix rule. The C++ side binds `Jsph<Name>F32` / `F64` with exactly these, in this
+    order; tests/test_native.py::test_op_table_matches_the_cpp_bindings reads the bindings and
+    the implementation signatures from the source and compares, and `_native_call` checks every
+    call against the table, so an order kept in sync by hand fails loudly, not silently."""
+    name: str
+    args: tuple
+    n_pure: int | None
+    attrs: tuple
+    rets: tuple
+
+    @property
+    def symbol(self) -> str:
+        return "Jsph" + "".join(w.capitalize() for w in self.name.split("_"))
+
+
+_H = (("h", "double"),)
+OP_TABLE = {op.name: op for op in (
+    Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _H, ("F",)),
+    Op("grad_viscosity", ("x", "v", "m", "j:i32", "g", "dwdr", "X", "vol", "L"), 6, _H,
+       ("F", "A", "B")),
+    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _H, ("f",)),
+    Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
+    Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
+    Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _H, ("A", "B")),
+    Op("jacobi", ("vs", "a:i32", "b:i32", "nrm", "ulo", "uhi", "cap", "ws", "wt", "ok:i32", "ims",
+                  "vref", "P0"), None,
+       (("tol", "double"), ("iters", "int64_t"), ("accel", "int64_t")),
+       ("vs_out", "P", "res", "it:i32")),
+    Op("material", ("c", "Fo", "Fn", "sig", "Po", "p", "T_", "J0", "V"), None,
+       (("eos_index", "int64_t"), ("softening", "int64_t"), ("iterations", "int64_t")),
+       ("sig_out", "P_out", "p_out", "pdot_out", "T_out", "de_out", "dwp_out", "strain_out")),
+)}
+OPS = tuple(OP_TABLE)
+# The equations of state in the order of the material loop's eos_index (native_material.cc:
+# 0 linear, 1 Mie–Grüneisen), independent of the order of the key's choices.
+NATIVE_EOS = ("linear", "mie-gruneisen")

@@ -1,0 +1,307 @@
+"""Total-Lagrangian SPH with normalized kernel gradients (§2.1; Vignjevic & Campbell 2009,
+doi:10.1007/978-0-387-84878-0_12; Ganzenmüller 2015, doi:10.1016/j.cma.2014.12.005).
+
+With gw_ij = V_j grad W(X_i - X_j) and the correction L_i = B_i^{-T} (`reference.reference_arrays`):
+
+    F_i = sum_j (x_j - x_i) (x) L_i gw_ij                           deformation gradient
+    f_i = V_i sum_j (P_i L_i + P_j L_j) gw_ij                        internal force
+
+The force is minus the derivative of the discrete strain energy sum_i V_i psi(F_i) with respect to
+x_i (symmetric neighbour lists), so a pair's contributions are equal and opposite and a
+frame-invariant energy conserves linear and angular momentum.
+
+Layout (why it is faster on CPU): XLA's CPU gather costs about 1.3 ns per gathered row of 3 floats
+and 3.4 ns per row of 9 (measured here), and materialising (n, K, d, d) intermediates or small
+batched matrix products (einsum) cost far more than the arithmetic. So
+the pair sums are loops over the K neighbour slots (`lax.fori_loop`, partly unrolled): slot k
+gathers one row per particle (n, c) and adds its contribution to an (n, ...) accumulator that
+stays in cache. The per-pair reference data is precomputed once, slot-major, by
+`reference.pair_arrays` (`model.pairs`), and read as contiguous (n, d) slabs. Empty slots point
+at the particle itself (x_j - x_i = 0) and carry zero reference weights, so they add exactly
+nothing and no sentinel row has to be padded onto the gathered arrays.
+
+Two implementations of the pair sums (option ``kernels``, key ``numerics.kernels``):
+- the pure-JAX slot loops below: the reference, and the source of every derivative;
+- native C++ loops (`jsph.native`, default where they build; chosen by `native.kernel`): the
+  same formulas as XLA FFI calls, each pair computed once; where they run packed (float32,
+  3-D, AVX-512) they recompute the per-pair weights from the reference geometry instead of
+  reading them, and F and the viscosity share one pass
+  (`deformation_gradient_and_viscosity`). Why native: the slot loops below are the best layout
+  found for XLA, but XLA's CPU backend still emits one elementwise kernel per output component
+  and recomputes the pair arithmetic in each (3 x 219 ops per 4 slots of the hourglass term,
+  where ~230 are needed: read off the compiled HLO). At 17,007 particles, float32, the four sums
+  take 91 ms per step in these slot loops and 12 ms natively (results/step_terms.json, portable
+  C++ loops).
+
+Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/vmap/grad-safe.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import native
+from .model import Model
+from .reference import pair_arrays  # noqa: F401 (sph.pair_arrays: the layout the loops read)
+
+
+UNROLL = 4      # slots per loop iteration: amortises the loop overhead, keeps code size small
+
+
+def _slot_sum(fn, K, init):
+    """sum_k fn(k) over the K neighbour slots, accumulated in a loop (no (K, n, ...) arrays)."""
+    if K == 0:
+        return init
+    return jax.lax.fori_loop(0, K, lambda k, acc: jax.tree_util.tree_map(jnp.add, acc, fn(k)),
+                             init, unroll=min(UNROLL, K))
+
+
+# Inside the slot loops every small vector/matrix is a list of (n,) columns: XLA's CPU emitter
+# vectorises along n, while reductions over a trailing axis of size 3 (or broadcasts into one)
+# compile to scalar code that ran 10x slower here.
+def _cols(a, lo, hi):
+    return [a[..., c] for c in range(lo, hi)]
+
+
+def _dot(u, w):
+    return sum(a * b for a, b in zip(u, w))
+
+
+def _unit_cols(u):
+    """Unit vector (columns) and squared length of the columns u; zero and gradient-safe (double
+    `where`) where u = 0. One rsqrt instead of a sqrt and a division."""
+    r2 = _dot(u, u)
+    ok = r2 > 0
+    inv = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, r2, 1.0)), 0.0)
+    return [a * inv for a in u], r2
+
+
+# ---------------------------------------------------------------------------------------------
+# The pair sums, as pure functions of arrays. They are the reference implementation and give
+# the derivatives; with option kernels = 'native' the forward values come from the C++ loops of
+# `jsph.native` (same formulas; the packed ones recompute the stored weights), see `native.kernel`.
+# ---------------------------------------------------------------------------------------------
+def _grad_sum(x, j, g):
+    """sum_k (x_j - x_i) (x) g_ki, (n, d, d)."""
+    n, d = x.shape
+
+    def slot(k):
+        dx = x[j[k]] - x                                          # x_j - x_i, (n, d)
+        return dx[:, :, None] * g[k][:, None, :]                  # (x_j - x_i) (x) L_i gw_ij
+    return _slot_sum(slot, j.shape[0], jnp.zeros((n, d, d), x.dtype))
+
+
+def _force_sum(P, j, c, gsum, vol):
+    """V_i [P_i gsum_i + sum_k P_j c_ki], (n, d)."""
+    n, d = gsum.shape
+    own = jnp.einsum("iab,ib->ia", P, gsum)                      # P_i sum_j L_i gw_ij
+    P2 = P.reshape(n, d * d)
+
+    def slot(k):
+        Pj, ck = P2[j[k]], _cols(c[k], 0, d)                        # (n, d*d), d x (n,)
+        return tuple(_dot(_cols(Pj, a * d, a * d + d), ck) for a in range(d))   # P_j L_j gw_ij
+    nb = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, P.dtype) for _ in range(d)))
+    return vol[:, None] * (own + jnp.stack(nb, axis=-1))
+
+
+def _hourglass_sum(x, F, j, X, hg):
+    """sum_k hg_ki (((F_i + F_j) X_ij) . dx / |dx|^2 - 2) dx with dx = x_j - x_i and
+    X_ij = X_j - X_i, (n, d): the pair's error along x^ times x^, written without the square root
+    (see `hourglass_force`). X_ij is formed from the reference positions X in the same row gather
+    as x_j and F_j: reading a stored (K, n, d) X_ij cost more memory traffic than the subtraction."""
+    n, d = x.shape
+    xFX = jnp.concatenate([x, F.reshape(n, d * d), X], axis=1)   # one row gather per slot
+    xi, Fi, Xi = _cols(x, 0, d), F.reshape(n, d * d), _cols(X, 0, d)
+
+    def slot(k):
+        row = xFX[j[k]]                                            # (n, d + d*d + d)
+        dx = [row[..., a] - xi[a] for a in range(d)]
+        r2 = _dot(dx, dx)
+        Xk = [row[..., d + d * d + b] - Xi[b] for b in range(d)]
+        pd = 0.0
+        for a in range(d):
+            pred = _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], Xk)
+            pd = pd + pred * dx[a]                                 # ((F_i + F_j) X_ij) . x_ij
+        ok = r2 > 0
+        s = jnp.where(ok, hg[k] * (pd / jnp.where(ok, r2, 1.0) - 2.0), 0.0)
+        return tuple(s * dx[a] for a in range(d))
+    f = _slot_sum(slot, j.shape[0], tuple(jnp.zeros(n, x.dtype) for _ in range(d)))
+    return jnp.stack(f, axis=-1)
+
+
+def _hourglass_energy_sums(x, F, j, X, hg):
+    """(s, Pi) = (sum_k hg_ki delta_ki, sum_k hg_ki delta_ki (x) X_ij), (n, d) and (n, d, d), with
+    the pair's error delta_ij = 1/2 (F_i + F_j) X_ij - x_ij, x_ij = x_j - x_i, X_ij = X_j - X_i
+    (see `hourglass_energy_force`). One row gather per slot, as `_hourglass_sum`."""
+    n, d = x.shape
+    xFX = jnp.concatenate([x, F.reshape(n, d * d), X], axis=1)
+    xi, Fi, Xi = _cols(x, 0, d), F.reshape(n, d * d), _cols(X, 0, d)
+
+    def slot(k):
+        row = xFX[j[k]]
+        Xk = [row[..., d + d * d + b] - Xi[b] for b in range(d)]
+        dl = [0.5 * _dot([Fi[:, a * d + b] + row[..., d + a * d + b] for b in range(d)], Xk)
+              - (row[..., a] - xi[a]) for a in range(d)]
+        w = [hg[k] * dl[a] for a in range(d)]
+        return tuple(w), tuple(w[a] * Xk[b] for a in range(d) for b in range(d))
+    z = lambda m: tuple(jnp.zeros(n, x.dtype) for _ in range(m))
+    s, Pi = _slot_sum(slot, j.shape[0], (z(d), z(d * d)))
+    return jnp.stack(s, axis=-1), jnp.stack(Pi, axis=-1).reshape(n, d, d)
+
+
+def _viscosity_sums(x, v, m, j, dwdr, *, h):
+    """(A, B) = sum_k [v_ij.x_ij < 0] m_j dwdr_ki (mu, mu^2) x^_ij, (n, d) each, with
+    mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2), x_ij = x_i - x_j, v_ij = v_i - v_j. Pi_ij is linear
+    in (mu, mu^2), so the coefficients alpha, beta, c0, rho are applied outside the loop."""
+    n, d = x.shape
+    xvm = jnp.concatenate([x, v, m[:, None]], axis=1)            # one row gather per slot
+    xi, vi = _cols(x, 0, d), _cols(v, 0, d)
+
+    def slot(k):
+        row = xvm[j[k]]                                            # (n, 2d + 1)
+        xij = [xi[a] - row[..., a] for a in range(d)]
+        vij = [vi[a] - row[..., d + a] for a in range(d)]
+        e, r2 = _unit_cols(xij)
+        vr = _dot(vij, xij)
+        mu = h * vr / (r2 + 0.01 * h * h)
+        w = jnp.where(vr < 0, row[..., 2 * d] * dwdr[k] * mu, 0.0)
+        return (tuple(w * e[a] for a in range(d)), tuple(w * mu * e[a] for a in range(d)))
+    z = tuple(jnp.zeros(n, x.dtype) for _ in range(d))
+    A, B = _slot_sum(slot, j.shape[0], (z, z))
+    return jnp.stack(A, axis=-1), jnp.stack(B, axis=-1)
+
+
+def _like(a):
+    return jax.ShapeDtypeStruct(a.shape, a.dtype)
+
+
+def _tensor(x):
+    n, d = x.shape
+    return jax.ShapeDtypeStruct((n, d, d), x.dtype)
+
+
+# The native ops take the pure functions' arrays and then the reference geometry: the AVX-512
+# loops recompute the pair weights g, c, hg, dwdr from X, V and L (with h) instead of reading
+# them, which is less memory traffic (native_simd.h, `spline16`); the pure-JAX functions and the
+# portable C++ loops read the stored weights. Each call passes only what its op does not have.
+def deformation_gradient(model: Model, x):
+    """F (n, d, d) from current positions x (n, d)."""
+    pr = model.pairs
+    grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
+                         native_attrs={"h": model.h}, linear_in=(0,))
+    return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
+                model.L.astype(x.dtype))
+
+
+def internal_force(model: Model, P):
+    """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
+    pr = model.pairs
+    force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
+                          native_attrs={"h": model.h}, linear_in=(0,))
+    return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
+                 model.X.astype(P.dtype), model.L.astype(P.dtype))
+
+
+def hourglass_force(model: Model, x, F, E, alpha):
+    """Ganzenmüller (2015) hourglass control: penalises the part of each pair's separation that the
+    particle's own F does not predict,
+
+        f_i = sum_j 1/2 alpha E V_i V_j W_ij / |X_ij|^2 * ((F_i + F_j) X_ij - 2 x_ij) . x^_ij  (-x^_ij)
+
+    with X_ij = X_j - X_i, x_ij = x_j - x_i. Zero for any affine motion; central and pairwise
+    antisymmetric, so momentum (linear and angular) is conserved. alpha is dimensionless.
+    (delta . x^) x^ = (delta . x_ij) x_ij / |x_ij|^2, so no square root is needed (1.4x faster
+    in the pure-JAX loop, measured)."""
+    pr = model.pairs
+    hourglass = native.kernel(model, "hourglass", _hourglass_sum, lambda x, *_: _like(x),
+                              native_attrs={"h": model.h})
+    f = hourglass(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], model.volume.astype(x.dtype))
+    return -(0.5 * alpha * E) * f
+
+
+def hourglass_energy_split(model: Model, x, F, E, alpha):
+    """The two parts of `hourglass_energy_force`: (pair force -alpha E s (n, d), hourglass stress
+    Q = alpha E / 2 Pi / V (n, d, d)), with s_i = sum_j hg_ij delta_ij and
+    Pi_i = sum_j hg_ij delta_ij (x) X_ij; the force is the pair force plus internal_force(Q). The
+    step applies Q through the material's own internal-force pass (`step.sph_internal`)."""
+    pr = model.pairs
+    vol = model.volume.astype(x.dtype)
+    sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
+                         lambda x, *_: (_like(x), _tensor(x)),
+                         native_attrs={"h": model.h}, linear_in=(0, 1))
+    s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
+    return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
+
+
+def hourglass_energy_force(model: Model, x, F, E, alpha):
+    """Energy-consistent hourglass control (option hourglass_form = 'energy'): the force is minus
+    the gradient of the hourglass energy
+
+        E_hg = alpha E / 4 sum_i sum_j hg_ij |delta_ij|^2,   delta_ij = 1/2 (F_i + F_j) X_ij - x_ij
+
+    (hg_ij = V_i V_j W_ij / |X_ij|^2, the weight of `hourglass_force`; each pair is counted from
+    both ends, delta_ji = -delta_ij). Differentiating through x_ij gives the pair forces
+    -alpha E sum_j hg_ij delta_ij (Ganzenmüller's force without the projection on x^); through
+    F_i = F(x) it gives an hourglass stress dE_hg/dF_i = alpha E / 2 sum_j hg_ij delta_ij (x) X_ij,
+    whose nodal forces are those of `internal_force` with P = that / V_i. Zero for any affine
+    motion (delta = 0: the corrected gradient is exact there); E_hg is invariant under rigid
+    motions (delta -> R delta), so linear and angular momentum are conserved although the pair
+    part is not central; and conservative: the hourglass term can store and return energy but not create it (up to the
+    integrator's O(dt^2) error), which the projected force of `hourglass_force` (not the gradient
+    of anything) can. tests/test_sph.py checks this force against jax.grad of `hourglass_energy`
+    and the O(dt^2) energy error of a free block. Cost: a (d + d^2)-wide pair accumulation per
+    step, plus one internal-force pass here; the step instead adds the stress part to the
+    material's stress before its own pass (`step.sph_internal`), so it pays no second pass."""
+    pair, Q = hourglass_energy_split(model, x, F, E, alpha)
+    return pair + internal_force(model, Q)
+
+
+def hourglass_energy(model: Model, x, E, alpha):
+    """E_hg [J] of `hourglass_energy_force` at positions x (F from x)."""
+    pr = model.pairs
+    F = deformation_gradient(model, x)
+    X = model.X.astype(x.dtype)
+    j = pr["j"]
+    dX = X[j] - X[None]                                           # (K, n, d)
+    Fm = 0.5 * (F[None] + F[j])                                   # (K, n, d, d)
+    delta = jnp.einsum("kiab,kib->kia", Fm, dX) - (x[j] - x[None])
+    return 0.25 * alpha * E * jnp.sum(pr["hg"] * jnp.sum(delta * delta, axis=-1))
+
+
+def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
+    """Monaghan artificial viscosity on approaching pairs, evaluated with the reference kernel
+    slope along the current pair direction (as in LAMMPS SMD's TLSPH):
+
+        mu_ij = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  Pi_ij = (-alpha c0 mu_ij + beta mu_ij^2)/rho
+        f_i = -sum_j m_i m_j Pi_ij dW/dr(R_ij) x^_ij,   only where v_ij.x_ij < 0
+
+    x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
+    pr = model.pairs
+    sums = native.kernel(model, "viscosity", _viscosity_sums,
+                         lambda x, *_: (_like(x), _like(x)), h=model.h)
+    A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
+    return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
+
+
+def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
+    return -mass[:, None] * ((-alpha * c0 / rho) * A + (beta / rho) * B)
+
+
+def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha, beta):
+    """(F, viscosity force) of `deformation_gradient`(x) and `viscosity_force`(x, v, ...), in one
+    pass over the pairs where the packed native loops run: both sums read the neighbour rows of
+    x and the kernel slope of the same reference pairs, so the fused loop reads and recomputes
+    them once (paper's sphere, one thread: 2.35 + 2.65 ms for the two packed loops apart, 3.22 ms
+    fused; results/pair_loops_recompute.json). The pure-JAX path and the portable C++ build run
+    the two sums one after the other."""
+    pr = model.pairs
+
+    def pure(x, v, m, j, g, dwdr, *, h):
+        return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
+
+    sums = native.kernel(model, "grad_viscosity", pure,
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h)
+    dt = x.dtype
+    F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
+                   model.volume.astype(dt), model.L.astype(dt))
+    return F, _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
