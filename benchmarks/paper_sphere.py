@@ -11,8 +11,9 @@ Outputs under benchmarks/results/, paper_sphere<suffix>.json with suffix _quick 
 _<tag> (--tag); a figure is paper_sphere_<part><suffix>.png, or paper_sphere<suffix>.png when the
 tag starts with the part's name:
 - the JSON: every run's summary fields (outcome, stuck fractions, sticks and sticks_paper, the
-  stuck_nodes series, rebound velocity in the lab and relative to the substrate, maxima of
-  plastic strain and temperature, energy parts, runtime), the paper's Table 3 and the agreement;
+  stuck_nodes series as its change points `stuck_nodes_steps`, rebound velocity in the lab and
+  relative to the substrate, maxima of plastic strain and temperature, energy parts, runtime),
+  the paper's Table 3 and the agreement;
 - table3: Table 3 as a heatmap beside the paper's;
 - fig8: rebound velocity / impact velocity against sigma_c (elastic, 20 m/s, yield x1000 as in
   the paper), built-in base and absorbing boundaries;
@@ -61,7 +62,7 @@ SIGMA_C = [100e6, 200e6, 300e6, 400e6, 500e6, 600e6, 700e6, 800e6, 900e6, 1000e6
 OUTCOME_MARK = {"stick": "S", "bounce": "B", "not_separated": "N"}
 QUICK = ["discretization.spacing=5e-6", "geometry.target_size=[40e-6, 40e-6, 20e-6]"]
 KEEP = ("outcome", "stuck_fraction", "stuck_fraction_of_max", "sticks", "sticks_paper",
-        "stuck_nodes_end", "stuck_nodes_max", "stuck_nodes", "stuck_nodes_t",
+        "stuck_nodes_end", "stuck_nodes_max",
         "rebound_velocity", "rebound_velocity_relative", "rebound_vector", "impactor_spin", "max_plastic_strain", "max_temperature", "max_von_mises",
         "rereferences", "error", "steps", "wall_seconds", "compile_seconds", "min_gap_over_spacing",
         "adhesion_energy_consumed", "separated_at", "simulated_time",
@@ -92,8 +93,20 @@ def chunk_for(cfl: float | None) -> int:
     return max(50, round(250 * 0.2 / (cfl or scene_value("run.cfl"))))
 
 
+def stuck_steps(n, t) -> list:
+    """The summary's stuck_nodes series (one value per record) as its change points [[t, n], ...]:
+    the count at any end time t' is the n of the last point with t <= t' (Table 3 read at 35 ns
+    or 0.35 µs), at a few hundred bytes per run instead of one line per step."""
+    out = []
+    for ti, ni in zip(t or (), n or ()):
+        if not out or ni != out[-1][1]:
+            out.append([ti, ni])
+    return out
+
+
 def _row(s):
     out = {k: s.get(k) for k in KEEP}
+    out["stuck_nodes_steps"] = stuck_steps(s.get("stuck_nodes"), s.get("stuck_nodes_t"))
     out["energy"] = s.get("energy")
     return out
 
@@ -238,16 +251,19 @@ def replot(path):
 
 
 def combine(paths, tag):
-    """One Table 3 from the columns of several written paper_sphere*.json (no runs): each cell
-    from the last file that has it (so a rerun listed later replaces the first run), with the
-    file it came from in the row's "source". Writes paper_sphere_<tag>.json and its heatmap."""
+    """One Table 3 from the columns of several written paper_sphere*.json (no runs), all at the
+    paper's resolution with the same --set keys: each cell from the last file that has it (so a
+    rerun listed later replaces the first run), with the file it came from in the row's
+    "source". Writes paper_sphere_<tag>.json and its heatmap."""
     import json
-    cells = {}
+    cells, sets, machine = {}, None, None
     for path in map(pathlib.Path, paths):
         d = json.loads(path.read_text())
-        if d.get("resolution") != "paper (2.5 µm)" or d.get("sets"):
-            raise SystemExit(f"{path}: not a default paper-resolution run (resolution "
-                             f"{d.get('resolution')!r}, sets {d.get('sets')!r}); not combined")
+        if d.get("resolution") != "paper (2.5 µm)" or (sets is not None and d.get("sets") != sets):
+            raise SystemExit(f"{path}: resolution {d.get('resolution')!r}, sets {d.get('sets')!r}: "
+                             f"not a paper-resolution run with the same sets as the first file "
+                             f"({sets!r}); not combined")
+        sets, machine = d.get("sets") or [], machine or d.get("machine")
         for r in d["table3"]:
             cells[(int(r["velocity"]), r["G_c"])] = {**r, "source": path.name}
     rows3 = [cells[k] for k in sorted(cells)]
@@ -255,8 +271,8 @@ def combine(paths, tag):
     gcs = sorted({g for _, g in cells})
     suffix = f"_{tag}"
     out = write(f"paper_sphere{suffix}.json", {
-        "resolution": "paper (2.5 µm)", "sets": [], "combined_from": [pathlib.Path(p).name
-                                                                     for p in paths],
+        "machine": machine, "resolution": "paper (2.5 µm)", "sets": sets,
+        "combined_from": [pathlib.Path(p).name for p in paths],
         "table3": rows3, "table3_seconds": sum(r.get("runtime_seconds") or 0.0 for r in rows3),
         "fig8": [], "paper_table3": {"velocities": VELOCITIES, "G_c": GC,
                                      "percent": PAPER_TABLE3.tolist()},

@@ -523,11 +523,12 @@ def _table3_gap_case():
     """The README's row for Table 3 under adhesion.work = "gap"."""
     d = load("paper_sphere_table3_work_gap.json")
     fin = [r for r in d["table3"] if not _failed(r)]
-    gcs = "/".join(f"{g:g}" for g in sorted({r["G_c"] for r in d["table3"]}))
+    cols = sorted({r["G_c"] for r in d["table3"]})
+    gcs = ": G_C " + "/".join(f"{g:g}" for g in cols) if len(cols) < len(d["paper_table3"]["G_c"]) else ""
     paper = sum(_paper_cell(d, r) > 1 for r in fin)
     ours = sum(bool(r["sticks"]) for r in fin)
     agree = sum(bool(r["sticks"]) == (_paper_cell(d, r) > 1) for r in fin)
-    return (f"Sphere, Table 3, `adhesion.work = \"gap\"` ({len(d['table3'])} cells: G_C {gcs})",
+    return (f"Sphere, Table 3, `adhesion.work = \"gap\"` ({len(d['table3'])} cells{gcs})",
             f"sticks in {paper} of them", f"{len(fin)} of {len(d['table3'])} finish, {ours} stick",
             f"{agree} of {len(fin)} cells", "validation.md#table-3-with-the-gap-booking-at-the-papers-resolution")
 
