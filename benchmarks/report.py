@@ -533,6 +533,21 @@ def _table3_gap_case():
             f"{agree} of {len(fin)} cells", "validation.md#table-3-with-the-gap-booking-at-the-papers-resolution")
 
 
+def _fig8_gap_case():
+    """The README's row for Fig. 8 under adhesion.work = "gap" (the full sigma_c sweep)."""
+    f8 = load("paper_sphere_fig8_work_gap.json")["fig8"]
+
+    def ends(absorbing):
+        by = [r["rebound_over_impact"] for _, r in sorted((r["sigma_c"], r) for r in f8
+                                                            if r["absorbing"] == absorbing)]
+        return f"{by[0]:.3f} → {by[-1]:.3f}"
+    sig = sorted({r["sigma_c"] for r in f8})
+    return (f"Sphere, Fig. 8, `adhesion.work = \"gap\"` ({len(sig)} σ_c, "
+            f"{sig[0] / 1e6:g}–{sig[-1] / 1e6:g} MPa)", "falls to ≈0.30 of the impact velocity",
+            f"falls with σ_c: {ends(False)} (built-in base), {ends(True)} (absorbing)",
+            "trend: yes; level: no", "validation.md#readings-of-eq-13")
+
+
 def paper_cases() -> str:
     """The README's one-line-per-case summary."""
     cyl = load("paper_cylinder_autodt.json")["cases"]
@@ -570,6 +585,7 @@ def paper_cases() -> str:
          f"same order; strain {100 * (p700 / 1.47 - 1):.0f} % higher", "validation.md#sphere-figs-9-11"),
         ("Sphere, Fig. 8 (elastic, 20 m/s, σ_c 100–1600 MPa)", "falls to ≈0.30 of the impact velocity",
          f"{_range(base, '{:.3f}')}, flat in σ_c", "no", "validation.md#sphere-fig-8"),
+        _fig8_gap_case(),
     ]
     out = ["| case | paper | jsph | agree? | details |", "|---|---|---|---|---|"]
     out += [f"| {c} | {p} | {j} | {ag} | [{l.split('#')[1]}](docs/{l}) |" for c, p, j, ag, l in rows]
@@ -582,18 +598,21 @@ def work_rules() -> str:
     imp = load("paper_cylinder_autodt.json")["cases"]
     gap = load("paper_cylinder_autodt_work_gap.json")["cases"]
     rel = load("paper_cylinder_autodt_relink.json")["cases"]
+    pred = load("paper_cylinder_autodt_work_predicted.json")["cases"]
     paper = load("paper_cylinder_autodt.json")["paper"]
 
     def cyl(r):
         if r["sticks"]:
             return f"stuck ({100 * r['stuck_fraction']:.0f} %), {100 * r['adhesion_energy_consumed_fraction']:.1f} % consumed"
         return f"leaves at {r['rebound_velocity']:.2f} m/s"
-    out = ["| case | paper | `impulse` (default) | `impulse` + `relink` | `gap` |", "|---|---|---|---|---|"]
+    out = ["| case | paper | `impulse` (default) | `impulse` + `relink` | `gap` | `predicted` |",
+           "|---|---|---|---|---|---|"]
     for s_ in ("1", "10", "100"):
         p = (f"stuck, {100 * paper['consumed_fraction'][s_]:g} % consumed" if paper["sticks"][s_]
              else f"leaves at {paper['rebound_x100_adhesion']:g} m/s")
         k = f"x{s_}_adhesion"
-        out.append(f"| cylinder ×{s_}, G_C 0.02, 2.5 µm | {p} | {cyl(imp[k])} | {cyl(rel[k])} | {cyl(gap[k])} |")
+        out.append(f"| cylinder ×{s_}, G_C 0.02, 2.5 µm | {p} | {cyl(imp[k])} | {cyl(rel[k])} | "
+                   f"{cyl(gap[k])} | {cyl(pred[k])} |")
     qi = load("paper_sphere_quick_work_impulse.json")
     qg = load("paper_sphere_quick_work_gap.json")
     f8g = load("paper_sphere_quick_fig8_work_gap.json")["fig8"]
@@ -604,14 +623,16 @@ def work_rules() -> str:
     sig = ", ".join(f"{sc / 1e6:g}" for sc in sorted({r["sigma_c"] for r in f8g}))
     for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
         out.append(f"| Fig. 8, 5 µm, {name}, σ_c = {sig} MPa: rebound / 20 m/s | falls to ≈0.30 | "
-                   f"{f8(qi['fig8'], absorbing)} | — | {f8(f8g, absorbing)} |")
-    f8pg = load("paper_sphere_fig8_work_gap.json")["fig8"]
-    sig_p = sorted({r["sigma_c"] for r in f8pg})
+                   f"{f8(qi['fig8'], absorbing)} | — | {f8(f8g, absorbing)} | — |")
+    # the three sigma_c of the predicted runs, picked from the full impulse and gap sweeps
+    f8pp = load("paper_sphere_fig8_work_predicted.json")["fig8"]
+    sig_p = sorted({r["sigma_c"] for r in f8pp})
+    f8pg = [r for r in load("paper_sphere_fig8_work_gap.json")["fig8"] if r["sigma_c"] in sig_p]
     f8pi = [r for r in load("paper_sphere_fig8.json")["fig8"] if r["sigma_c"] in sig_p]
     for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
         out.append(f"| Fig. 8, 2.5 µm, {name}, σ_c = {', '.join(f'{x / 1e6:g}' for x in sig_p)} MPa: "
                    f"rebound / 20 m/s | falls to ≈0.30 | {f8(f8pi, absorbing)} | — | "
-                   f"{f8(f8pg, absorbing)} |")
+                   f"{f8(f8pg, absorbing)} | {f8(f8pp, absorbing)} |")
 
     def t3(d):
         cells = d["table3"]
@@ -624,13 +645,28 @@ def work_rules() -> str:
     gcs = sorted({r["G_c"] for r in qg["table3"]})
     out.append(f"| Table 3, 5 µm, {'/'.join(map(str, vel))} m/s × G_C {'/'.join(f'{g:g}' for g in gcs)} | "
                f"sticks in {sum(1 for r in qg['table3'] if _paper_cell(qg, r) > 1)} of {len(qg['table3'])} | "
-               f"{t3(qi)} | — | {t3(qg)} |")
+               f"{t3(qi)} | — | {t3(qg)} | — |")
+    # Table 3 at the paper's resolution: the columns of the predicted run, from all three bookings
+    tp = load("paper_sphere_table3_work_predicted.json")
+    keys = {(int(r["velocity"]), r["G_c"]) for r in tp["table3"]}
+
+    def subset(d):
+        cells = [r for r in d["table3"] if (int(r["velocity"]), r["G_c"]) in keys]
+        return {"table3": cells, "agreement_with_paper": {
+            "cells": len(cells), "same_stick_or_bounce": sum(
+                bool(r["sticks"]) == (_paper_cell(d, r) > 1) for r in cells)}}
+    t3i, t3g = subset(load("paper_sphere_table3.json")), subset(load("paper_sphere_table3_work_gap.json"))
+    vel = sorted({v for v, _ in keys})
+    gcs = sorted({g for _, g in keys})
+    out.append(f"| Table 3, 2.5 µm, {vel[0]}–{vel[-1]} m/s × G_C {'/'.join(f'{g:g}' for g in gcs)} | "
+               f"sticks in {sum(1 for r in tp['table3'] if _paper_cell(tp, r) > 1)} of {len(keys)} | "
+               f"{t3(t3i)} | — | {t3(t3g)} | {t3(subset(tp))} |")
     walls = [r["wall_seconds"] for d in (gap, rel) for r in d.values()]
     out += ["", "Cylinder: float64, run.cfl 0.2 for the paper's 0.14 µs × size, "
             f"{min(walls):.0f}–{max(walls):.0f} s per run; sphere at 5 µm: `--quick` (81 + 338 "
             "particles), `geometry.placement = \"centred\"`; sphere at 2.5 µm: the paper's "
-            "resolution, the impulse runs centred with plain contact sweeps, the gap runs with the "
-            "scene's defaults."]
+            "resolution, Fig. 8's impulse runs centred with plain contact sweeps, all other runs "
+            "with the scene's defaults."]
     return "\n".join(out)
 
 
@@ -643,10 +679,14 @@ TABLES = {
     "work_rules": (work_rules, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
                                 "paper_cylinder_autodt_relink.json", "paper_sphere_quick_work_impulse.json",
                                 "paper_sphere_quick_work_gap.json", "paper_sphere_quick_fig8_work_gap.json",
-                                "paper_sphere_fig8.json", "paper_sphere_fig8_work_gap.json"]),
+                                "paper_sphere_fig8.json", "paper_sphere_fig8_work_gap.json",
+                                "paper_cylinder_autodt_work_predicted.json",
+                                "paper_sphere_fig8_work_predicted.json",
+                                "paper_sphere_table3_work_predicted.json",
+                                "paper_sphere_table3.json", "paper_sphere_table3_work_gap.json"]),
     "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
                                   "paper_sphere_table3.json", "paper_sphere_fig8.json",
-                                  "paper_sphere_table3_work_gap.json"]),
+                                  "paper_sphere_table3_work_gap.json", "paper_sphere_fig8_work_gap.json"]),
     "table3": (table3, ["paper_sphere_table3.json"]),
     "table3_default": (table3_default, ["paper_sphere_table3_default_hourglass.json"]),
     "cylinder": (cylinder, ["paper_cylinder_autodt.json"]),

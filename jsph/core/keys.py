@@ -163,7 +163,7 @@ KEYS: dict[str, Key] = {
     "numerics.visc_alpha": Key(float, "", "artificial viscosity, linear coefficient (0 with beta 0: off)", **NONNEG, param=True, default=0.0),
     "numerics.visc_beta": Key(float, "", "artificial viscosity, quadratic coefficient", **NONNEG, param=True, default=0.0),
     "numerics.precision": Key(str, "", "floating point precision", choices=("float32", "float64"), default="float32"),
-    "numerics.kernels": Key(str, "", "SPH pair loops, contact sweeps and material update: 'native' C++ loops (compiled on first use, CPU only), 'jax', or 'auto' (native where it builds, else jax with a warning)", choices=("auto", "native", "jax"), default="auto"),
+    "numerics.kernels": Key(str, "", "SPH pair loops, contact sweeps and material update: 'native' C++ loops (built when jsph is installed, CPU only), 'jax', or 'auto' (native where the library is there, else jax with a warning)", choices=("auto", "native", "jax"), default="auto"),
     "numerics.rereference": Key(bool, "", "Johnson–Cook: update the reference configuration when the distortion passes numerics.rereference_strain", default=True),
     # default 100 %: accurate impacts close to ~1 %; a blown-up hourglass or contact term gives
     # 100 % and more (seen at 900-1000 m/s at the paper's resolution)

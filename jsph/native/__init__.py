@@ -1,10 +1,10 @@
 """Native CPU loops (option ``numerics.kernels``): the SPH pair sums of `jsph.physics.sph`, the
 contact solver sweeps of `jsph.physics.contact` (`native_pairs.cc`) and the Johnson–Cook
 material-point update of `jsph.physics.plasticity` (`native_material.cc`) as XLA FFI custom calls
-written in C++, compiled on first use into one library. The same library holds the host-side
-rebuild of the reference-configuration data (`native_reference.cc`, a plain C function called
-through ctypes by `reference_data`), used by the builder and by every reference update of a native
-model.
+written in C++, compiled into one library when jsph is installed (CMakeLists.txt). The same
+library holds the host-side rebuild of the reference-configuration data (`native_reference.cc`, a
+plain C function called through ctypes by `reference_data`), used by the builder and by every
+reference update of a native model.
 
 Why: on CPU, XLA compiles each slot of the pure-JAX pair loops into one elementwise kernel per
 output component and recomputes the pair arithmetic in each; the native loops compute each pair
