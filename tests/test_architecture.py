@@ -79,10 +79,10 @@ def analyse(root: pathlib.Path):
         tree = ast.parse(f.read_text(), filename=str(f))
         for node in ast.walk(tree):
             if isinstance(node, (ast.Import, ast.ImportFrom)):
-                # a package's face (__init__) runs before any of its modules and re-exports
-                # them: importing the package itself (or any package above) is no edge
-                edges[m].update(t for t in _targets(mods, m, node)
-                                if t != pkg and not m.startswith(t + "."))
+                # the root package face (__init__) re-exports the modules; importing it is no
+                # edge. A subpackage's face is a module like any other: a module of
+                # jsph/native/ importing jsph.native, whose __init__ imports it, is a cycle.
+                edges[m].update(t for t in _targets(mods, m, node) if t != pkg)
             elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
                   and node.func.attr in ("import_module", "find_spec")):
                 dynamic.append((m, node.lineno))

@@ -43,6 +43,7 @@ import os
 import pathlib
 import shutil
 import subprocess
+import sys
 import warnings
 
 import jax
@@ -52,8 +53,12 @@ from ..core.errors import SingularReference
 from ..core.keys import KEYS
 from .ops import OP_TABLE, SIMD_PATHS
 
-try:    # the record CMakeLists.txt writes at install time; absent from a source checkout
-    from . import _native_build as BUILD_INFO
+# The record CMakeLists.txt writes at install time (absent from a source checkout), imported as a
+# submodule rather than by `from . import`, which would make this module import the package face
+# (jsph/native/__init__.py) that imports it: an import cycle.
+try:
+    from ._native_build import SOURCE_HASH as _RECORDED_HASH  # noqa: F401
+    BUILD_INFO = sys.modules[f"{__package__}._native_build"]
 except ImportError:
     BUILD_INFO = None
 
