@@ -7,8 +7,11 @@ same load. Also the compiled temporary memory of reverse mode against the step c
 without checkpointing.
 
     python benchmarks/gradients.py [--scene sphere] [--quick] [--steps 200]
+    python benchmarks/gradients.py --plastic --steps 200 --out gradients_plastic.json
 
-Writes benchmarks/results/gradients.json (or --out NAME.json).
+The sphere is elastic (material.plastic = false) unless --plastic: then it is the scene's
+Johnson–Cook sphere with contact and adhesion, as Table 3 runs it (the paper's resolution
+without --quick, 17,007 particles). Writes benchmarks/results/gradients.json (or --out NAME.json).
 """
 from __future__ import annotations
 
@@ -59,6 +62,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="sphere")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--plastic", action="store_true",
+                    help="the scene's Johnson–Cook sphere (default: elastic)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--iterations", type=int, default=30,
                     help="contact sweeps per step in the reverse-mode program")
@@ -69,7 +74,8 @@ def main():
     import jax
     import jsph
     from jsph.runs import gradients
-    sets = ["material.plastic=false"] + (["discretization.spacing=5e-6"] if args.quick else [])
+    sets = ([] if args.plastic else ["material.plastic=false"]) + (
+        ["discretization.spacing=5e-6"] if args.quick else [])
     sets.append("numerics.precision=float32")
     sim = jsph.build(jsph.load_scene(args.scene, sets))
     sim.n_steps = args.steps
@@ -93,7 +99,8 @@ def main():
     except (OSError, StopIteration):
         model = "unknown"
     out = {"scene": args.scene, "overrides": sets, "reverse_overrides": fixed,
-           "particles": sim.model.n, "steps": args.steps, "of": of, "one_direction": one,
+           "particles": sim.model.n, "steps": args.steps, "repeats": args.repeats, "of": of,
+           "one_direction": one,
            "three_directions": three, "kernels": sim.model.option("kernels"),
            "lscpu_model": model, "load_average_start": os.getloadavg()}
     log = lambda k, v: print(json.dumps({k: {"seconds": v["seconds"],

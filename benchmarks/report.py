@@ -145,7 +145,23 @@ def table3() -> str:
 
 def table3_work_gap() -> str:
     """Table 3 with Eq. (13) booked on the gap change (adhesion.work = "gap")."""
-    d = load("paper_sphere_table3_work_gap.json")
+    return _table3_variant("paper_sphere_table3_work_gap.json")
+
+
+def table3_work_predicted() -> str:
+    """Table 3 with the literal trapezoid on the predicted opening (adhesion.work = "predicted")."""
+    return _table3_variant("paper_sphere_table3_work_predicted.json")
+
+
+def table3_relink() -> str:
+    """Table 3 with re-linking on re-contact (adhesion.relink = true, impulse booking)."""
+    return _table3_variant("paper_sphere_table3_relink.json")
+
+
+def _table3_variant(name: str) -> str:
+    """Table 3 of a run with changed adhesion keys: the percentages beside the paper's, the
+    outcome per cell, and the agreement by each reading of the 1 % rule."""
+    d = load(name)
     cells = d["table3"]
     out = _table3_grid(d, [("rebound (relative) [m/s]", _span("rebound_velocity_relative", "{:+.1f}"))],
                        gc_label="G_C ", outcomes=True)
@@ -439,7 +455,15 @@ def pair_loops() -> str:
 
 
 def gradients() -> str:
-    d = load("gradients.json")
+    return _gradients("gradients.json")
+
+
+def gradients_plastic() -> str:
+    return _gradients("gradients_plastic.json")
+
+
+def _gradients(name: str) -> str:
+    d = load(name)
     fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
     out = ["| | native tangents [s] | × forward | pure-JAX tangents [s] | × forward | goal |",
            "|---|---|---|---|---|---|",
@@ -454,8 +478,11 @@ def gradients() -> str:
         out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {p_:.2f} | "
                    f"{p_ / base['seconds']:.1f}× | ≤ {goal:g}× |")
     la, lb = d["load_average_start"], d["load_average_end"]
-    out += ["", f"d {d['of']} / d the parameters, {d['scene']} ({d['particles']} particles), "
-            f"{d['steps']} steps; one timed run each, native and pure interleaved; "
+    kind = "elastic" if "material.plastic=false" in d["overrides"] else "Johnson–Cook"
+    out += ["", f"d {d['of']} / d the parameters, {kind} {d['scene']} ({d['particles']} particles), "
+            f"{d['steps']} steps; "
+            + ("one timed run each" if d.get("repeats", 1) == 1 else f"median of {d['repeats']} timed runs each")
+            + ", native and pure interleaved; "
             f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
     return "\n".join(out)
 
@@ -624,15 +651,16 @@ def work_rules() -> str:
     for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
         out.append(f"| Fig. 8, 5 µm, {name}, σ_c = {sig} MPa: rebound / 20 m/s | falls to ≈0.30 | "
                    f"{f8(qi['fig8'], absorbing)} | — | {f8(f8g, absorbing)} | — |")
-    # the three sigma_c of the predicted runs, picked from the full impulse and gap sweeps
-    f8pp = load("paper_sphere_fig8_work_predicted.json")["fig8"]
-    sig_p = sorted({r["sigma_c"] for r in f8pp})
+    # three sigma_c (100, 400, 1600 MPa), picked from each rule's sweep
+    sig_p = [1e8, 4e8, 1.6e9]
+    f8pp = [r for r in load("paper_sphere_fig8_work_predicted.json")["fig8"] if r["sigma_c"] in sig_p]
     f8pg = [r for r in load("paper_sphere_fig8_work_gap.json")["fig8"] if r["sigma_c"] in sig_p]
     f8pi = [r for r in load("paper_sphere_fig8.json")["fig8"] if r["sigma_c"] in sig_p]
+    f8pr = [r for r in load("paper_sphere_fig8_relink.json")["fig8"] if r["sigma_c"] in sig_p]
     for absorbing, name in ((False, "built-in base"), (True, "absorbing")):
         out.append(f"| Fig. 8, 2.5 µm, {name}, σ_c = {', '.join(f'{x / 1e6:g}' for x in sig_p)} MPa: "
-                   f"rebound / 20 m/s | falls to ≈0.30 | {f8(f8pi, absorbing)} | — | "
-                   f"{f8(f8pg, absorbing)} | {f8(f8pp, absorbing)} |")
+                   f"rebound / 20 m/s | falls to ≈0.30 | {f8(f8pi, absorbing)} | "
+                   f"{f8(f8pr, absorbing)} | {f8(f8pg, absorbing)} | {f8(f8pp, absorbing)} |")
 
     def t3(d):
         cells = d["table3"]
@@ -660,7 +688,8 @@ def work_rules() -> str:
     gcs = sorted({g for _, g in keys})
     out.append(f"| Table 3, 2.5 µm, {vel[0]}–{vel[-1]} m/s × G_C {'/'.join(f'{g:g}' for g in gcs)} | "
                f"sticks in {sum(1 for r in tp['table3'] if _paper_cell(tp, r) > 1)} of {len(keys)} | "
-               f"{t3(t3i)} | — | {t3(t3g)} | {t3(subset(tp))} |")
+               f"{t3(t3i)} | {t3(subset(load('paper_sphere_table3_relink.json')))} | {t3(t3g)} | "
+               f"{t3(subset(tp))} |")
     walls = [r["wall_seconds"] for d in (gap, rel) for r in d.values()]
     out += ["", "Cylinder: float64, run.cfl 0.2 for the paper's 0.14 µs × size, "
             f"{min(walls):.0f}–{max(walls):.0f} s per run; sphere at 5 µm: `--quick` (81 + 338 "
@@ -683,7 +712,8 @@ TABLES = {
                                 "paper_cylinder_autodt_work_predicted.json",
                                 "paper_sphere_fig8_work_predicted.json",
                                 "paper_sphere_table3_work_predicted.json",
-                                "paper_sphere_table3.json", "paper_sphere_table3_work_gap.json"]),
+                                "paper_sphere_table3.json", "paper_sphere_table3_work_gap.json",
+                                "paper_sphere_fig8_relink.json", "paper_sphere_table3_relink.json"]),
     "paper_cases": (paper_cases, ["paper_cylinder_autodt.json", "paper_cylinder_autodt_work_gap.json",
                                   "paper_sphere_table3.json", "paper_sphere_fig8.json",
                                   "paper_sphere_table3_work_gap.json", "paper_sphere_fig8_work_gap.json"]),
@@ -698,12 +728,15 @@ TABLES = {
     "scaling": (scaling, ["scaling.json"]),
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
     "gradients": (gradients, ["gradients.json"]),
+    "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
     "contact_solve": (contact_solve, ["contact_solve.json"]),
     "convergence": (convergence, ["convergence.json"]),
     "table3_work_gap": (table3_work_gap, ["paper_sphere_table3_work_gap.json"]),
+    "table3_work_predicted": (table3_work_predicted, ["paper_sphere_table3_work_predicted.json"]),
+    "table3_relink": (table3_relink, ["paper_sphere_table3_relink.json"]),
     "collapse": (collapse, ["convergence.json"]),
 }
 

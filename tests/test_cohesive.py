@@ -348,19 +348,19 @@ def test_window_loss_is_the_documented_logistic_mean():
     assert np.all(np.isfinite(np.asarray(g))) and np.any(np.abs(np.asarray(g)) > 0)
 
 
-def test_calibration_says_which_model_it_fitted():
-    """The fit's differentiable rollout makes no reference update (calibrate's docstring): on a
-    Johnson–Cook scene that re-references, the summary says so, and the hard check run as fitted
-    (numerics.rereference = false, the host driver's ordinary runs) reproduces the fit's margins
-    at every velocity. Two code paths, the scanned rollout of jsph.runs.gradients and the driver's
-    chunked runs, give the same numbers."""
+def test_calibration_fits_the_scene_model_with_its_reference_updates():
+    """The fit's differentiable rollout makes the scene's reference updates inside the scan
+    (`jsph.physics.traced_reference`): on a Johnson–Cook scene that re-references (the disc at
+    700 m/s updates once), the summary says so, and the hard check, run by the host driver with
+    its own update (numpy, k-d tree, between compiled chunks), reproduces the fit's margins at
+    every velocity. Two code paths give the same numbers."""
     flat = jsph.load_scene("disc2d", DISC)
     out = calibrate.calibrate(flat, [300.0, 700.0], window=(650.0, math.inf),
                               fit=["adhesion.G_c"], iterations=0, log=None)
-    assert out["scene_rereference"] is True and out["fit_rereference"] is False
-    fitted = [r["sticking_margin"] for r in out["hard_check_as_fitted"]]
-    assert fitted == pytest.approx(out["final_sticking_margin"], rel=1e-6, abs=1e-6)
-    assert len(out["hard_check"]) == 2
+    assert out["scene_rereference"] is True and out["fit_rereference"] is True
+    hard = [r["sticking_margin"] for r in out["hard_check"]]
+    assert hard == pytest.approx(out["final_sticking_margin"], rel=1e-6, abs=1e-6)
+    assert "hard_check_as_fitted" not in out
 
 
 @pytest.mark.parametrize("argv, words", [

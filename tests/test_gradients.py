@@ -101,10 +101,11 @@ def test_gradients_finite_through_plasticity_and_breaking():
     def f(p):
         o = gradients.outcomes(sim, p)
         return jnp.stack([o["rebound_velocity"], o["soft_stuck_fraction"], o["max_plastic_strain"]])
+    jvp = jax.jit(lambda p, t: jax.jvp(f, (p,), (t,)))      # one program for the three tangents
     for key in ("adhesion.G_c", "material.A", "impact.velocity"):
         tangent = {k: jnp.zeros_like(v) for k, v in sim.params.items()}
         tangent[key] = jnp.ones_like(tangent[key])
-        _, d = jax.jit(lambda p, t: jax.jvp(f, (p,), (t,)))(sim.params, tangent)
+        _, d = jvp(sim.params, tangent)
         assert np.all(np.isfinite(np.asarray(d))), (key, d)
 
 

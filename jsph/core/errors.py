@@ -27,7 +27,8 @@ class ErrorBit(enum.IntFlag):
     CONTACT_SOLVE = 16      # contact iterations did not converge
     DISTORTION = 32         # reference configuration too distorted (see plasticity)
     ENERGY = 64             # energy balance diverged (host check, numerics.energy_guard)
-    REFERENCE = 128         # a reference update found a degenerate neighbourhood (host check)
+    REFERENCE = 128         # a reference update found a degenerate neighbourhood
+    NEIGHBOR_OVERFLOW = 256  # a traced reference update needed more neighbour (or cell) slots
 
 
 ERR_NONFINITE = ErrorBit.NONFINITE
@@ -38,6 +39,7 @@ ERR_CONTACT_SOLVE = ErrorBit.CONTACT_SOLVE
 ERR_DISTORTION = ErrorBit.DISTORTION
 ERR_ENERGY = ErrorBit.ENERGY
 ERR_REFERENCE = ErrorBit.REFERENCE
+ERR_NEIGHBOR_OVERFLOW = ErrorBit.NEIGHBOR_OVERFLOW
 
 # Bits that a larger capacity cures (the host can rebuild with the capacity the message names).
 CAPACITY_BITS = ErrorBit.CONTACT_OVERFLOW | ErrorBit.LINK_OVERFLOW
@@ -49,7 +51,11 @@ ERROR_NAMES = {ERR_NONFINITE: "non-finite value", ERR_DET_F: "det F <= 0 (invert
                ERR_DISTORTION: "excessive distortion of the reference configuration",
                ERR_ENERGY: "energy balance diverged",
                ERR_REFERENCE: "reference update failed: too few neighbours for the kernel-gradient "
-                              "correction (the particle has separated from its body)"}
+                              "correction (the particle has separated from its body)",
+               ERR_NEIGHBOR_OVERFLOW: "reference update inside a differentiated rollout needed "
+                                      "more neighbour slots than the model has "
+                                      "(discretization.neighbor_capacity), or a cell held more "
+                                      "particles than its cell list's capacity"}
 
 
 def flag_error(state, bits, bad_mask):

@@ -33,14 +33,11 @@ The fit ends with a hard check: the fitted parameters run as ordinary single run
 velocity of the fit and of `check_velocities`; per velocity it reports the run's `outcome`, its
 margin and whether it agrees with the window.
 
-Reference-configuration updates (`numerics.rereference`, Johnson–Cook) are host-side steps
-between compiled chunks: the differentiable rollout the fit runs does not make them. Where the
-scene re-references, the fit therefore optimises the model without them, and the two differ
-once the distortion passes `numerics.rereference_strain` (on the quick sphere from about
-500 m/s: margins -9.3 / -8.9 / -7.9 without against -7.0 / -1.9 / +4.3 with, at 500 / 700 /
-900 m/s; benchmarks/calibrate_model.py). The summary then says so (`fit_rereference` false,
-`scene_rereference` true), and the hard check runs both: `hard_check` the scene's model,
-`hard_check_as_fitted` the model the fit saw (its margins equal the fit's).
+Reference-configuration updates (`numerics.rereference`, Johnson–Cook): the fit's rollout makes
+them inside the scan, at the steps where the host driver makes them, and differentiates through
+them (`jsph.physics.traced_reference`), so the fit and its hard check run the same model; the
+summary's `scene_rereference` and `fit_rereference` say whether it did (the hard check's margins
+equal the fit's final margins, tests/test_cohesive.py).
 """
 from __future__ import annotations
 
@@ -52,7 +49,7 @@ import numpy as np
 
 from . import sharding
 from ..scenes.build import build
-from .gradients import outcomes
+from .gradients import FAILED_UPDATE, outcomes_batch
 from ..core.keys import value
 from ..scenes.scene import SceneError, validate
 from .sweep import member_params, stack, sweep
@@ -100,10 +97,9 @@ def make_loss(sim, n_max, fit_keys, mode, width, observable="soft_stuck_fraction
     `mesh` the per-velocity rollouts run as a shard_map over it (`sharding.over_batch`), each
     device computing its own velocities."""
     def per_velocity(theta, P, n_end):
-        def one(p, ne):
-            p = {**p, **{k: jnp.exp(theta[i]).astype(p[k].dtype) for i, k in enumerate(fit_keys)}}
-            return outcomes(sim, p, n_steps=n_max, n_end=ne)[observable]
-        return jax.vmap(one)(P, n_end)
+        P = {**P, **{k: jnp.broadcast_to(jnp.exp(theta[i]).astype(P[k].dtype), P[k].shape)
+                     for i, k in enumerate(fit_keys)}}
+        return outcomes_batch(sim, P, n_steps=n_max, n_end=n_end)[observable]
     outcome = sharding.over_batch(per_velocity, mesh, (False, True, True))
 
     def loss(theta, batch):
@@ -199,6 +195,7 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
     t0 = time.perf_counter()
     for it in range(iterations):
         (val, s), g = value_and_jac(theta)
+        _finite(val, sim)
         vals = {k: float(jnp.exp(theta[i])) for i, k in enumerate(fit)}
         # d loss / d value = d loss / d theta / value
         grads = {k: float(g[i]) / vals[k] for i, k in enumerate(fit)}
@@ -211,6 +208,7 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
         updates, state = opt.update(g, state, theta)
         theta = jnp.clip(optax.apply_updates(theta, updates), theta_lo, theta_hi)
     (val, s), _ = value_and_jac(theta)
+    _finite(val, sim)
     history.append({"iteration": iterations, "loss": float(val),
                     "params": {k: float(jnp.exp(theta[i])) for i, k in enumerate(fit)},
                     "gradients": None, observable: [float(x) for x in s],
@@ -230,19 +228,21 @@ def calibrate(flat: dict, velocities, *, window=None, targets=None, fit=("adhesi
            "iterations": iterations, "learning_rate": learning_rate,
            "final_" + observable: [float(x) for x in s],
            "wall_seconds": time.perf_counter() - t0}
-    # The differentiable rollout makes no reference update (module docstring).
+    # The fit's rollout makes the scene's reference updates, traced (module docstring).
     reref = getattr(sim, "rereference", None) is not None
-    out["scene_rereference"], out["fit_rereference"] = reref, False
-    if reref and log:
-        log("note: the scene updates its reference configuration (numerics.rereference) and the "
-            "fit's rollout does not; the hard check runs both models")
+    out["scene_rereference"] = out["fit_rereference"] = reref
     if hard_check:
         check = velocities + [float(v) for v in check_velocities if float(v) not in velocities]
         out["hard_check"] = hard_sweep({**flat, **fitted}, check, window, devices)
-        if reref:
-            out["hard_check_as_fitted"] = hard_sweep(
-                {**flat, **fitted, "numerics.rereference": False}, check, window, devices)
     return out
+
+
+def _finite(loss, sim) -> None:
+    """Stop where the fit's rollout failed a traced reference update (its outcomes are NaN)."""
+    if not np.isfinite(float(loss)):
+        why = FAILED_UPDATE if getattr(sim, "rereference", None) is not None else \
+            "the fit's loss is not finite (a rollout went unstable)"
+        raise SceneError(f"calibrate: {why}")
 
 
 def hard_sweep(flat: dict, velocities, window, devices=None) -> list:

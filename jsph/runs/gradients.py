@@ -15,9 +15,15 @@ Two modes:
   price of one extra forward pass.
 
 `check(sim, of, wrt)` compares AD with a central finite difference (what `jsph grad` prints).
+
+A scene that updates its reference configuration (Johnson–Cook, numerics.rereference) makes
+the updates inside the rollout, traced and differentiated (`jsph.physics.traced_reference`), so
+the derivative is that of the scene's model; `outcomes_batch` is the batched rollout of a
+calibration, which runs an update only at the steps where some member needs one.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -25,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..physics import terms
+from ..core.errors import ERR_DISTORTION, ERR_NEIGHBOR_OVERFLOW, ERR_REFERENCE
+from ..physics import terms, traced_reference
 from ..diagnostics import impactor_velocity, make_observe
 from ..step import make_step
 
@@ -63,6 +70,19 @@ def rollout_plain(step, params, state, n_steps: int, observe, n_end=None):
                         state, None, length=n_steps)
 
 
+# Failures of a traced reference update: the rollout went on from a stale reference, so its
+# outcomes are marked NaN (`_failed_update`) and the callers stop with `FAILED_UPDATE`.
+_UPDATE_BITS = int(ERR_NEIGHBOR_OVERFLOW | ERR_REFERENCE)
+FAILED_UPDATE = ("a reference update inside the differentiated rollout failed (a neighbour row or "
+                 "cell over capacity, or a degenerate neighbourhood), so its outcomes are NaN: "
+                 "raise discretization.neighbor_capacity, or run without numerics.rereference")
+
+
+def _failed_update(state, out: dict) -> dict:
+    bad = (state.error & _UPDATE_BITS) != 0
+    return {k: jnp.where(bad, jnp.nan, v) for k, v in out.items()}
+
+
 def outcomes_from(sim, params, state, series) -> dict:
     out = {"rebound_velocity": impactor_velocity(series["com_velocity"][-1], sim.model.impactor),
            "kinetic_energy": series["kinetic"][-1].sum(),
@@ -73,19 +93,88 @@ def outcomes_from(sim, params, state, series) -> dict:
     return out
 
 
+def rereferences(sim) -> bool:
+    """True when the scene updates its reference configuration (numerics.rereference, a
+    Johnson–Cook body): its differentiated rollout then makes the same updates, traced
+    (`jsph.physics.traced_reference`)."""
+    return getattr(sim, "rereference", None) is not None
+
+
 def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,
              n_end=None) -> dict:
     """All scalar outcomes of a full run from sim.init(params) (pure, differentiable). `n_steps`
-    is the scan length (default sim.n_steps); a traced `n_end` <= n_steps stops a member early."""
-    step = make_step(sim.model)
-    observe = make_observe(sim.model)
+    is the scan length (default sim.n_steps); a traced `n_end` <= n_steps stops a member early.
+
+    A scene that updates its reference configuration makes the updates inside the scan, at the
+    steps where the host driver makes them, with their derivative (`traced_reference`): the
+    rollout is the scene's model, not one without updates."""
     state = sim.init(params)
     n = n_steps or sim.n_steps
+    if rereferences(sim):
+        step = traced_reference.make_step(sim.model, make_step)
+        state = state.replace(terms={**state.terms,
+                                     "reference": traced_reference.carried(sim.model)})
+
+        def observe(p, s):
+            return make_observe(traced_reference.model_of(sim.model, s.terms["reference"]))(p, s)
+    else:
+        step, observe = make_step(sim.model), make_observe(sim.model)
     if checkpoint:
         final, series = rollout_sqrt(step, params, state, n, observe, n_end)
     else:
         final, series = rollout_plain(step, params, state, n, observe, n_end)
+    if rereferences(sim):      # the outcomes read the final reference, as the driver's summary
+        sim = dataclasses.replace(
+            sim, model=traced_reference.model_of(sim.model, final.terms["reference"]))
+        final = final.replace(terms={k: v for k, v in final.terms.items() if k != "reference"})
+        return _failed_update(final, outcomes_from(sim, params, final, series))
     return outcomes_from(sim, params, final, series)
+
+
+def outcomes_batch(sim, P, n_steps: int | None = None, n_end=None) -> dict:
+    """`outcomes` of a batch of members (Params `P` with a leading member axis, step counts
+    `n_end` (B,) or None), as `jax.vmap(outcomes)` gives them. On a scene that updates its
+    reference configuration the members step together and a step's updates run only when some
+    member needs one (a `lax.cond` on the batch, outside the members' `vmap`): under a `vmap` of
+    `outcomes` the per-member cond would become a select and rebuild every member's reference
+    at every step."""
+    n = n_steps or sim.n_steps
+    if not rereferences(sim):
+        if n_end is None:
+            return jax.vmap(lambda p: outcomes(sim, p, n_steps=n))(P)
+        return jax.vmap(lambda p, ne: outcomes(sim, p, n_steps=n, n_end=ne))(P, n_end)
+    base = sim.model
+    sizes = traced_reference.plan(base)
+    model = lambda s: traced_reference.model_of(base, s.terms["reference"])
+
+    def init(p):
+        s = sim.init(p)
+        return s.replace(terms={**s.terms, "reference": traced_reference.carried(base)})
+
+    def member_step(p, s, ne):
+        return jax.lax.cond(s.step < ne, lambda s: make_step(model(s))(p, s), lambda s: s, s)
+
+    def member_update(s, due):
+        return jax.lax.cond(due, lambda s: traced_reference.update(model(s), s, sizes),
+                            lambda s: s, s)
+
+    ne = jnp.full(jax.tree_util.tree_leaves(P)[0].shape[:1], n, jnp.int32) if n_end is None \
+        else n_end
+
+    def body(S, _):
+        S = jax.vmap(member_step)(P, S, ne)
+        due = (S.error & int(ERR_DISTORTION)) != 0
+        S = jax.lax.cond(jnp.any(due), lambda S: jax.vmap(member_update)(S, due),
+                         lambda S: S, S)
+        return S, jax.vmap(lambda p, s: make_observe(model(s))(p, s))(P, S)
+
+    final, series = jax.lax.scan(body, jax.vmap(init)(P), None, length=n)
+
+    def finish(p, s, ser):
+        m = dataclasses.replace(sim, model=model(s))
+        s = s.replace(terms={k: v for k, v in s.terms.items() if k != "reference"})
+        return _failed_update(s, outcomes_from(m, p, s, ser))
+    return jax.vmap(finish, in_axes=(0, 0, 1))(P, final, series)
 
 
 def available(sim) -> list[str]:
@@ -198,6 +287,8 @@ def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> d
     ad_comp, t_compile = _compiled(derivative_fn(sim, of, wrts, mode), xs)
     (val, ad), t_ad = _timed(ad_comp, xs)
     val = float(val)
+    if not np.isfinite(val) and rereferences(sim):
+        raise ValueError(FAILED_UPDATE)
     out = {k: {} for k in ("at", "ad", "fd", "fd_step", "relative_error")}
     t_fd = 0.0
     for k in wrts:
