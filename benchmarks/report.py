@@ -458,10 +458,6 @@ def gradients() -> str:
     return _gradients("gradients.json")
 
 
-def gradients_plastic() -> str:
-    return _gradients("gradients_plastic.json")
-
-
 def _gradients(name: str) -> str:
     d = load(name)
     fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
@@ -728,7 +724,6 @@ TABLES = {
     "scaling": (scaling, ["scaling.json"]),
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
     "gradients": (gradients, ["gradients.json"]),
-    "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
