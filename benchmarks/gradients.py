@@ -7,7 +7,8 @@ same load. Also the compiled temporary memory of reverse mode against the step c
 without checkpointing.
 
     python benchmarks/gradients.py [--scene sphere] [--quick] [--steps 200]
-    python benchmarks/gradients.py --plastic --steps 200 --out gradients_plastic.json
+    python benchmarks/gradients.py --plastic --steps 200 --repeats 1 --no-memory --programs jvp_1 \
+        --out gradients_plastic.json
 
 The sphere is elastic (material.plastic = false) unless --plastic: then it is the scene's
 Johnson–Cook sphere with contact and adhesion, as Table 3 runs it (the paper's resolution
@@ -69,6 +70,9 @@ def main():
                     help="contact sweeps per step in the reverse-mode program")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs of each derivative program")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory-vs-steps table")
+    ap.add_argument("--programs", nargs="*", default=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
+                    choices=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
+                    help="the derivative programs to time (default all three)")
     ap.add_argument("--out", default="gradients.json")
     args = ap.parse_args()
     import jax
@@ -113,6 +117,7 @@ def main():
     log("forward_run_fixed_iterations", out["forward_run_fixed_iterations"])
     progs = {"jvp_1": (sim, one, xs1, "forward"), "jvp_3": (sim, three, xs3, "forward"),
              "reverse_sqrt_checkpoint": (sim_fixed, one, xs1, "reverse")}
+    progs = {k: v for k, v in progs.items() if k in args.programs}
     for name, (s, keys, xs, mode) in progs.items():
         for rule in ("native_tangents", "pure_tangents"):      # interleaved: same load
             with pure_tangents(rule == "pure_tangents"):
@@ -120,10 +125,9 @@ def main():
                 out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
             log(f"{name}/{rule}", out[name][rule])
     fwd, fwd_fixed = out["forward_run"]["seconds"], out["forward_run_fixed_iterations"]["seconds"]
-    out["ratios"] = {rule: {"jvp_1_over_forward": out["jvp_1"][rule]["seconds"] / fwd,
-                            "jvp_3_over_forward": out["jvp_3"][rule]["seconds"] / fwd,
-                            "reverse_over_forward":
-                                out["reverse_sqrt_checkpoint"][rule]["seconds"] / fwd_fixed}
+    over = {"jvp_1": ("jvp_1_over_forward", fwd), "jvp_3": ("jvp_3_over_forward", fwd),
+            "reverse_sqrt_checkpoint": ("reverse_over_forward", fwd_fixed)}
+    out["ratios"] = {rule: {over[k][0]: out[k][rule]["seconds"] / over[k][1] for k in progs}
                      for rule in ("native_tangents", "pure_tangents")}
     out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
     print(json.dumps(out["ratios"]), flush=True)

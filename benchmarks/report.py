@@ -458,6 +458,10 @@ def gradients() -> str:
     return _gradients("gradients.json")
 
 
+def gradients_plastic() -> str:
+    return _gradients("gradients_plastic.json")
+
+
 def _gradients(name: str) -> str:
     d = load(name)
     fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
@@ -467,6 +471,8 @@ def _gradients(name: str) -> str:
     for key, label, base in (("jvp_1", f"forward mode, 1 direction ({', '.join(d['one_direction'])})", fw),
                              ("jvp_3", f"forward mode, {len(d['three_directions'])} directions in one pass", fw),
                              ("reverse_sqrt_checkpoint", "reverse mode, √n checkpoints", fwi)):
+        if key not in d:
+            continue
         r = d[key]
         goal = d["goals"][{"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
                            "reverse_sqrt_checkpoint": "reverse_over_forward"}[key]]
@@ -724,6 +730,7 @@ TABLES = {
     "scaling": (scaling, ["scaling.json"]),
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
     "gradients": (gradients, ["gradients.json"]),
+    "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
