@@ -398,19 +398,29 @@ def rereference(model: Model, state: State):
         changes = reference_fields(x, vol, body, model.h, None, dtype, native)
     changes.update(X=jnp.asarray(x, dtype), volume=jnp.asarray(vol, dtype))
     new_model = dataclasses.replace(model, **changes)
-    d = model.dim
-    eye = jnp.broadcast_to(jnp.eye(d, dtype=dtype), (model.n, d, d))
-    new_sub = dict(sub, F=eye, P=sub["sigma"][:, :d, :d])
-    if "hg_Q" in sub:       # energy-form hourglass stress (step._hourglass_energy_parts): as P,
-        F = jnp.asarray(sub["F"])      # Q F^T / J, so its stress power holds with the new operators
-        new_sub["hg_Q"] = (jnp.einsum("nab,ncb->nac", sub["hg_Q"], F)
-                           / jnp.asarray(detF, dtype)[:, None, None]).astype(dtype)
+    new_sub = restarted_substate(sub, jnp.asarray(sub["F"]), jnp.asarray(detF, dtype), dtype)
     terms = dict(state.terms, sph=new_sub)
     err = int(state.error) & ~int(ERR_DISTORTION)
     new_state = state.replace(terms=terms, error=jnp.asarray(err, jnp.int32),
                               err_step=jnp.full((), -1, jnp.int32),
                               err_index=jnp.full((), -1, jnp.int32))
     return new_model, new_state
+
+
+def restarted_substate(sub: dict, F, detF, dtype) -> dict:
+    """The material sub-state relative to the current configuration as the new reference (the
+    host update above and the traced one of `traced_reference` share it): F <- I, P <- sigma
+    (F = I, J = 1), the energy-form hourglass stress Q <- Q F^T / J (step._hourglass_energy_parts:
+    as P, so its stress power holds with the new operators); sigma, p, T, e_int, w_p carry over.
+    F and detF are the old deformation gradient and its determinant, in the precision the caller
+    computes them in."""
+    d = sub["F"].shape[-1]
+    new = dict(sub, F=jnp.broadcast_to(jnp.eye(d, dtype=dtype), sub["F"].shape),
+               P=sub["sigma"][:, :d, :d])
+    if "hg_Q" in sub:
+        new["hg_Q"] = (jnp.einsum("nab,ncb->nac", sub["hg_Q"], F)
+                       / detF[:, None, None]).astype(dtype)
+    return new
 
 
 def min_pair_distance(x, idx, mask) -> float:

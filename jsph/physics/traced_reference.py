@@ -45,6 +45,7 @@ import numpy as np
 from ..core import kernel
 from ..core.errors import ERR_DISTORTION, ERR_NEIGHBOR_OVERFLOW, ERR_REFERENCE
 from .model import Model, State
+from .plasticity import restarted_substate
 
 # The fields of Model that a reference update replaces.
 FIELDS = ("X", "volume", "nbr", "nbr_mask", "L", "pairs")
@@ -169,7 +170,6 @@ def update(model: Model, state: State, sizes: dict) -> State:
     wd = _work_dtype(dtype)
     ref = state.terms["reference"]
     sub = state.terms["sph"]
-    d = model.dim
     F = sub["F"].astype(wd)
     detF = jnp.linalg.det(F)
     X = state.x.astype(wd)
@@ -184,11 +184,7 @@ def update(model: Model, state: State, sizes: dict) -> State:
     new_ref = {"X": cast(X), "volume": cast(vol), "nbr": idx.astype(ref["nbr"].dtype),
                "nbr_mask": mask, "L": cast(L),
                "pairs": {k: cast(pairs[k]) for k in ref["pairs"]}}
-    new_sub = dict(sub, F=jnp.broadcast_to(jnp.eye(d, dtype=dtype), sub["F"].shape),
-                   P=sub["sigma"][:, :d, :d])
-    if "hg_Q" in sub:       # as P: Q F^T / J (plasticity.rereference)
-        new_sub["hg_Q"] = (jnp.einsum("nab,ncb->nac", sub["hg_Q"].astype(wd), F)
-                           / detF[:, None, None]).astype(dtype)
+    new_sub = restarted_substate(sub, F, detF, dtype)
     pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
     terms = dict(state.terms, reference=pick(new_ref, ref), sph=pick(new_sub, sub))
     bad = jnp.where(overflow, int(ERR_NEIGHBOR_OVERFLOW), 0) | jnp.where(
