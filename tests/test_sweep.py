@@ -110,3 +110,83 @@ def test_with_capacity_adds_nothing():
     a, b = roll(sim.model, s0), roll(big, s0)
     assert float(jnp.max(jnp.abs(a.x - sim.model.X))) > 0
     assert float(jnp.max(jnp.abs(b.x - a.x))) <= 1e-12 * float(jnp.max(jnp.abs(a.x - sim.model.X)))
+
+
+def test_member_cond_branches_only_for_the_members_that_need_it():
+    """jsph.core.batching.member_cond under vmap: the branch runs once per member whose predicate
+    holds (a plain lax.cond, select-converted, runs it for every member), not at all when none
+    holds, also inside an outer batched lax.cond (the driver's guarded step), and every member
+    gets what its own lax.cond gives."""
+    import jax
+    import jax.numpy as jnp
+    from jsph.core.batching import member_cond
+    ran = []
+
+    def fn(o):
+        # one row per member the branch runs for (a batched callback gets all rows at once)
+        jax.debug.callback(lambda a: ran.append(np.atleast_2d(np.asarray(a)).shape[0]), o[0])
+        return {"x": o[0] * 2.0 + jnp.asarray([1.0, 2.0]), "n": o[1] + 1}
+
+    keep = lambda o: {"x": o[0], "n": o[1]}
+    x = jnp.asarray([[1.0, 2.0], [-3.0, 4.0], [0.5, 1.0]])
+    plain = jax.jit(jax.vmap(lambda x: jax.lax.cond(x[0] > 0.6, fn, keep, (x, jnp.int32(0)))))
+    ours = jax.jit(jax.vmap(lambda x, k: member_cond(x[0] > k, fn, keep, (x, jnp.int32(0))),
+                            in_axes=(0, None)))
+    jax.block_until_ready(plain(x))
+    assert sum(ran) == 3                           # the select runs the branch for all three
+    ran.clear()
+    got = ours(x, 0.6)
+    jax.block_until_ready(got)
+    assert sum(ran) == 1                           # only member 0 needs it
+    for b in range(3):
+        want = jax.lax.cond(x[b, 0] > 0.6, fn, keep, (x[b], jnp.int32(0)))
+        np.testing.assert_array_equal(got["x"][b], want["x"])
+        assert int(got["n"][b]) == int(want["n"])
+    ran.clear()
+    jax.block_until_ready(ours(x, 5.0))
+    assert ran == []                               # no member needs it: not run at all
+    outer = jax.jit(jax.vmap(lambda x, go: jax.lax.cond(
+        go, lambda x: member_cond(x[0] > 0.0, fn, keep, (x, jnp.int32(0)))["x"], lambda x: x, x)))
+    ran.clear()
+    y = outer(x, jnp.asarray([True, True, False]))
+    jax.block_until_ready(y)
+    assert sum(ran) == 2                           # members 0 and 2 (the select keeps 2's input)
+    np.testing.assert_array_equal(y[1], x[1])
+    np.testing.assert_array_equal(y[2], x[2])
+    np.testing.assert_array_equal(y[0], x[0] * 2.0 + jnp.asarray([1.0, 2.0]))
+
+
+def test_vmapped_contact_step_rebuilds_candidates_only_in_a_branch(monkeypatch):
+    """The contact candidate rebuild (an argsort of the surface particles) of a vmapped step
+    stays inside a branch taken only when a member needs a rebuild: the vmapped step sorts
+    unconditionally (outside every branch) exactly as often as a single step does (the warm
+    start's key sort), where a select-converted lax.cond would add the rebuild's sort."""
+    import jax
+    import jax.numpy as jnp
+    from jsph.step import make_step
+    sim = jsph.build(coarse_scene())
+    step = make_step(sim.model)
+    P = {k: jnp.stack([v, v]) for k, v in sim.params.items()}
+    S = jax.vmap(sim.init)(P)
+    top = jax.make_jaxpr(jax.vmap(step))(P, S).jaxpr
+    single = jax.make_jaxpr(step)(sim.params, sim.init(sim.params)).jaxpr
+
+    def walk(jaxpr, in_branch=False):
+        n = 0
+        for eqn in jaxpr.eqns:
+            n += eqn.primitive.name == "sort" and not in_branch
+            branch = in_branch or eqn.primitive.name == "cond"
+            for p in eqn.params.values():
+                for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+                    inner = getattr(sub, "jaxpr", None)
+                    if inner is not None and hasattr(inner, "eqns"):
+                        n += walk(inner, branch)
+                    elif hasattr(sub, "eqns"):
+                        n += walk(sub, branch)
+        return n
+    assert walk(top) == walk(single)
+    # and the check can fail: the same step with the rebuild as a plain lax.cond sorts at the top
+    from jsph.physics.contact import candidates
+    monkeypatch.setattr(candidates, "member_cond", lambda p, f, k, o: jax.lax.cond(p, f, k, o))
+    plain = jax.make_jaxpr(jax.vmap(make_step(sim.model)))(P, S).jaxpr
+    assert walk(plain) > walk(single)

@@ -24,6 +24,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 
+from ...core.batching import member_cond
 from ..model import Model
 
 
@@ -31,10 +32,11 @@ from ..model import Model
 GRID = {1: 1 << 30, 2: 1 << 15, 3: 1 << 10}
 
 
-def build_candidates(model: Model, xs):
+def build_candidates(model: Model, xs, body=None):
     """Candidate pairs of surface particles of different bodies closer than r_c.
 
-    xs: (n_s, d) surface positions [m]. Returns (cand (rows, Kc) int32 partner surface index with
+    xs: (n_s, d) surface positions [m]; body: (n_s,) body index of each (the model's by
+    default; passed in where the model's arrays are batched, `_maybe_rebuild`). Returns (cand (rows, Kc) int32 partner surface index with
     sentinel n_s, in the row of the lower index (rows = `pair_rows`: only those rows can hold a
     pair, so only they query the grid); need_rows () int32 longest row; need_cells () int32
     busiest cell). Integer work only: no gradient flows through it."""
@@ -45,7 +47,7 @@ def build_candidates(model: Model, xs):
     kc = model.option("contact.capacity")
     nr = model.option("contact.rows", ns)
     G = GRID[d]
-    body = model.extra["contact_body"]
+    body = model.extra["contact_body"] if body is None else body
     lo = jnp.min(xs, axis=0) - rc
     c = jnp.clip(jnp.floor((xs - lo) / rc), 0, G - 1).astype(jnp.int32)
     strides = jnp.asarray([G**k for k in range(d)], jnp.int32)
@@ -82,8 +84,15 @@ def _maybe_rebuild(model: Model, sub: dict, xs, xs_pred, step):
                         jnp.sum((xs_pred - sub["x_build"]) ** 2, axis=1))
     need = (jnp.max(disp2) > (0.5 * skin) ** 2) | (step - sub["build_step"] >= every)
 
-    def rebuild(s):
-        cand, nr, ncell = build_candidates(model, xs)
-        return {**s, "cand": cand, "x_build": jax.lax.stop_gradient(xs), "build_step": step,
+    # The list's own entries go through the branch, nothing with a tangent (member_cond: a
+    # sweep member rebuilds when it needs to, not at every step as a vmapped lax.cond would).
+    keys = ("cand", "x_build", "build_step", "rebuilds", "need_rows", "need_cells")
+    lst = {k: jax.lax.stop_gradient(sub[k]) for k in keys}
+    operand = (lst, jax.lax.stop_gradient(xs), step, model.extra["contact_body"])
+
+    def rebuild(o):
+        s, xs, step, body = o
+        cand, nr, ncell = build_candidates(model, xs, body)
+        return {**s, "cand": cand, "x_build": xs, "build_step": step,
                 "rebuilds": s["rebuilds"] + 1, "need_rows": nr, "need_cells": ncell}
-    return jax.lax.cond(need, rebuild, lambda s: s, sub)
+    return {**sub, **member_cond(need, rebuild, lambda o: o[0], operand)}
