@@ -515,7 +515,8 @@ def _op_inputs(model, seed):
 
 
 # Each op of jsph.physics.sph as a function of (x, v, m, P, F); the linear ones (F, force, the
-# energy-form hourglass sums) get native tangents, the others the pure-JAX ones.
+# energy-form hourglass sums) get native tangents, and so do the viscosity sums (and the fused
+# F + viscosity op) where the masses are fixed; the others take the pure-JAX ones.
 OPS = {
     "F": lambda M, x, v, m, P, F: sph.deformation_gradient(M, x),
     "force": lambda M, x, v, m, P, F: sph.internal_force(M, P),
@@ -538,7 +539,9 @@ def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
     """Per op, float64, on an irregular reference: the JVP through the native op (the native
     loop on the tangents where the op is linear) equals the pure-JAX JVP to 1e-10, for one
     direction and for three directions at once (vmap over a leading direction axis), and the
-    reverse-mode gradient (the pure transpose) equals the pure-JAX one."""
+    reverse-mode gradient (the pure transpose) equals the pure-JAX one. The masses have a
+    tangent here, so the viscosity ops take the pure rule (their native kernel:
+    test_native_viscosity_tangent_kernel_equals_jax)."""
     a, b = _irregular_models(dim)
     p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
     t0[0] = t0[0] - a.X                       # tangents of the size of the fields' variations
@@ -560,6 +563,46 @@ def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
     ga = jax.jit(jax.grad(loss(fa), argnums=tuple(used)))(*p0)
     gb = jax.jit(jax.grad(loss(fb), argnums=tuple(used)))(*p0)
     assert _max_rel(ga, gb) < 1e-10, name
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("name", ["viscosity", "fused"])
+def test_native_viscosity_tangent_kernel_equals_jax(dim, name):
+    """The viscosity sums' native tangent kernel (jsph_viscosity_jvp, and jsph_grad_viscosity_jvp
+    for the fused F + viscosity op), float64 on an irregular reference, tangents in x and v
+    (masses fixed, as in a run): equal to the pure-JAX JVP to 1e-10 for one direction, for five
+    directions pushed in one native call (a vmap over directions: one primitive in the program,
+    no pair gather), and for three sweep members with two directions each (vmap over members of
+    a vmap over directions: the kernel's member groups); reverse mode equals the pure one."""
+    a, b = _irregular_models(dim)
+    p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
+    t0[0] = t0[0] - a.X
+    g = lambda M: (lambda x, v: OPS[name](M, x, v, *p0[2:]))
+    P, Tn = tuple(p0[:2]), tuple(t0[:2])
+    ja = jax.jit(lambda: jax.jvp(g(a), P, Tn)[1])()
+    jb = jax.jit(lambda: jax.jvp(g(b), P, Tn)[1])()
+    assert all(float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(ja))
+    assert _max_rel(ja, jb) < 1e-10
+    T = tuple(jnp.stack([t, -0.5 * t, t * t, 2.0 * t, jnp.roll(t, 1, axis=0)]) for t in Tn)
+    dirs = lambda M: jax.vmap(lambda *t: jax.jvp(g(M), P, t)[1])
+    va, vb = jax.jit(dirs(a))(*T), jax.jit(dirs(b))(*T)
+    for r in range(5):
+        assert _max_rel(jax.tree.map(lambda u: u[r], va), jax.tree.map(lambda u: u[r], vb)) < 1e-10
+    text = str(jax.make_jaxpr(dirs(b))(*T))
+    assert text.count("jsph_native_linear") == 1 and "gather" not in text
+    # members: each its own positions and velocities, two directions each
+    Pm = tuple(jnp.stack([p, p + 1e-6 * jnp.cos(p), p * 1.01]) for p in P)
+    Tm = tuple(jnp.stack([t[:2], t[1:3], t[2:4]]) for t in T)
+    mem = lambda M: jax.vmap(lambda p, t: jax.vmap(lambda *d: jax.jvp(g(M), p, d)[1])(*t))
+    ma, mb = jax.jit(mem(a))(Pm, Tm), jax.jit(mem(b))(Pm, Tm)
+    for q in range(3):
+        for r in range(2):
+            assert _max_rel(jax.tree.map(lambda u: u[q, r], ma),
+                            jax.tree.map(lambda u: u[q, r], mb)) < 1e-10
+    w = [jnp.asarray(np.random.default_rng(3).standard_normal(u.shape)) for u in jax.tree.leaves(ja)]
+    loss = lambda M: (lambda x, v: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(g(M)(x, v)))))
+    assert _max_rel(jax.jit(jax.grad(loss(a), argnums=(0, 1)))(*P),
+                    jax.jit(jax.grad(loss(b), argnums=(0, 1)))(*P)) < 1e-10
 
 
 def test_linear_ops_take_the_native_tangent():

@@ -59,7 +59,7 @@ def _native_call(op: str, out_shapes, attrs: dict):
                 raise TypeError(f"native op {op!r}: argument {name.split(':')[0]!r} has dtype "
                                 f"{jnp.asarray(a).dtype}")
         fn = jax.ffi.ffi_call(f"jsph_{op}_{_suffix(arrays[0].dtype)}", out_shapes(*arrays),
-                              vmap_method="sequential")
+                              vmap_method="expand_dims" if spec.batched else "sequential")
         return fn(*arrays, **_ffi_attrs(attrs))
     return call
 
@@ -89,11 +89,12 @@ def instantiate(t, p):
 # ---------------------------------------------------------------------------------------------
 class _LinearSpec:
     """The static description of one linear native op (a primitive parameter: hashed by id)."""
-    __slots__ = ("call", "pure", "lin", "n_args", "n_pure", "out_shapes", "treedef")
+    __slots__ = ("call", "pure", "lin", "n_args", "n_pure", "out_shapes", "treedef", "batched")
 
-    def __init__(self, call, pure, lin, n_args, n_pure, out_shapes):
+    def __init__(self, call, pure, lin, n_args, n_pure, out_shapes, batched=False):
         self.call, self.pure, self.lin, self.n_pure = call, pure, tuple(lin), n_pure
         self.n_args, self.out_shapes, self.treedef = n_args, out_shapes, None
+        self.batched = batched
 
     def merge(self, lin_args, res_args):
         """The full argument list from the linear arguments and the others (in order)."""
@@ -147,11 +148,24 @@ def _linear_transpose(cts, *args, spec):
 
 
 def _linear_batch(args, dims, *, spec):
-    """One native call per batch member (a leading axis moved to 0): each is a native-speed pass;
-    sequential, as the primal FFI calls are batched (`vmap_method="sequential"`)."""
+    """For an op whose C++ side takes the batch axes (`Op.batched`): the same primitive on the
+    batched arrays, with the call and the pure function vmapped (one native call for all
+    members, e.g. every tangent direction in one pass). Otherwise one native call per batch
+    member (a leading axis moved to 0), each a native-speed pass; sequential, as the primal FFI
+    calls are batched (`vmap_method="sequential"`)."""
     size = next(a.shape[d] for a, d in zip(args, dims) if d is not None)
     moved = [a if d is None else jnp.moveaxis(a, d, 0) for a, d in zip(args, dims)]
     mapped = [d is not None for d in dims]
+    if spec.batched:
+        k = len(spec.lin)
+        axes = spec.merge([0 if m else None for m in mapped[:k]],
+                          [0 if m else None for m in mapped[k:]])
+        call = jax.vmap(spec.call, in_axes=axes)
+        pure = jax.vmap(spec.pure, in_axes=axes[:spec.n_pure])
+        bspec = _LinearSpec(call, pure, spec.lin, spec.n_args, spec.n_pure,
+                            lambda *a: jax.eval_shape(call, *a), batched=True)
+        return _linear_p.bind(*moved, spec=bspec), [0] * len(_linear_abstract(
+            *[jax.typeof(a) for a in moved], spec=bspec))
 
     def one(sl):
         it = iter(sl)
@@ -180,9 +194,11 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, **attrs):
     Used as the tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the
     linear part of a fused op."""
     call = _native_call(op, out_shapes, attrs)
+    batched = OP_TABLE[op].batched
 
     def f(*arrays):
-        spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes)
+        spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes,
+                           batched)
         lin_args = [arrays[i] for i in spec.lin]
         res_args = [a for i, a in enumerate(arrays) if i not in spec.lin]
         flat = _linear_p.bind(*lin_args, *res_args, spec=spec)

@@ -27,6 +27,8 @@
 //   (float32 in 3-D on a CPU with AVX-512 or AVX2+FMA, chosen at run time: grad,
 //   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
 //   from packed 64-byte rows, see native_simd.h and native_packed.h)
+//   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
+//                   directions (dx, dv), several directions per pass (viscosity_jvp_block)
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.physics.contact.solve._jacobi): on
 //                   the compacted list of engaged constraints, until the relative residual is
 //                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
@@ -34,6 +36,7 @@
 #include <cmath>
 #include <cstdint>
 #include <optional>
+#include <tuple>
 #include <vector>
 
 #include "native_common.h"
@@ -210,6 +213,78 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
     }
 }
 
+
+// The tangent of the viscosity sums (and with kGrad of F) in the directions (dx, dv): per pair,
+// with e = x_ij / r, P = r^2 + 0.01 h^2, mu = h v_ij.x_ij / P and c = [v_ij.x_ij < 0] m_j dwdr,
+//   d(r^2) = 2 x_ij.dx_ij,  d(vr) = dv_ij.x_ij + v_ij.dx_ij,  dmu = (h d(vr) - mu d(r^2)) / P,
+//   de = (dx_ij - e (e.dx_ij)) / r,
+//   dA += c (dmu e + mu de),  dB += c (2 mu dmu e + mu^2 de),  dF += (dx_j - dx_i) (x) g,
+// the derivative of the pure-JAX `_viscosity_sums` (and `_grad_sum`) away from the switch
+// v_ij.x_ij = 0, where the pure function's derivative is that of its branch too. m and the
+// reference weights are fixed data (their tangents are zero; `sph` falls back to the pure rule
+// otherwise). The pair's own quantities are computed once for all nt directions of the call:
+// dx, dv and the outputs hold nt directions at a stride of n D (tangent batch, `TangentBatch`).
+template <typename T, int D, bool kGrad>
+void viscosity_jvp_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
+                         const int32_t* __restrict j, const T* __restrict g,
+                         const T* __restrict dwdr, const T* const* dx, const T* const* dv,
+                         T h, T* const* dF, T* const* dA, T* const* dB, int nt, int64_t n,
+                         int64_t K, int64_t i0, int64_t i1) {
+  constexpr int kDir = 4;                    // directions per pass (the accumulators' size)
+  T accA[kDir][D][kBlock] = {}, accB[kDir][D][kBlock] = {};
+  T accF[kGrad ? kDir : 1][kGrad ? D * D : 1][kBlock] = {};
+  const T eps2 = T(0.01) * h * h;
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* wk = dwdr + k * n;
+    const T* gk = kGrad ? g + k * n * D : nullptr;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      T xij[D], vij[D], r2 = 0, vr = 0;
+      for (int a = 0; a < D; ++a) {
+        xij[a] = x[i * D + a] - x[jj * D + a];
+        vij[a] = v[i * D + a] - v[jj * D + a];
+        r2 += xij[a] * xij[a];
+        vr += vij[a] * xij[a];
+      }
+      const bool on = (vr < 0) && (r2 > 0);
+      const T P = r2 + eps2, mu = h * vr / P;
+      const T s = T(1) / std::sqrt(on ? r2 : T(1));
+      const T c = on ? m[jj] * wk[i] : T(0);
+      T e[D];
+      for (int a = 0; a < D; ++a) e[a] = xij[a] * s;
+      for (int t = 0; t < nt; ++t) {
+        T dxij[D], dr2 = 0, dvr = 0, edx = 0;
+        for (int a = 0; a < D; ++a) {
+          dxij[a] = dx[t][i * D + a] - dx[t][jj * D + a];
+          const T dvij = dv[t][i * D + a] - dv[t][jj * D + a];
+          dr2 += T(2) * xij[a] * dxij[a];
+          dvr += dvij * xij[a] + vij[a] * dxij[a];
+          edx += e[a] * dxij[a];
+        }
+        const T dmu = (h * dvr - mu * dr2) / P;
+        for (int a = 0; a < D; ++a) {
+          const T de = (dxij[a] - e[a] * edx) * s;
+          accA[t][a][l] += c * (dmu * e[a] + mu * de);
+          accB[t][a][l] += c * (T(2) * mu * dmu * e[a] + mu * mu * de);
+        }
+        if constexpr (kGrad)
+          for (int a = 0; a < D; ++a)
+            for (int b = 0; b < D; ++b) accF[t][a * D + b][l] += -dxij[a] * gk[i * D + b];
+      }
+    }
+  }
+  for (int t = 0; t < nt; ++t)
+    for (int64_t i = i0; i < i1; ++i) {
+      for (int a = 0; a < D; ++a) {
+        dA[t][i * D + a] = accA[t][a][i - i0];
+        dB[t][i * D + a] = accB[t][a][i - i0];
+      }
+      if constexpr (kGrad)
+        for (int ab = 0; ab < D * D; ++ab) dF[t][i * D * D + ab] = accF[t][ab][i - i0];
+    }
+}
 }  // namespace
 
 // The packed loops of native_packed.h, once per ISA, each in its own target region and namespace
@@ -456,6 +531,122 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
   return ffi::Error::Success();
 }
 
+// The tangent ops are called with vmap_method "expand_dims" (jsph/native/ffi.py): under vmap
+// every argument gets the leading batch axes, of size 1 where it is not batched, and the outputs
+// have them in full. The tangent directions of one primal (a vmap of jvp, or of jacfwd, over
+// directions: the last batch axis, where no primal argument is batched) are computed in one pass
+// over the pairs; other batch axes (sweep members) are separate groups of blocks of one parallel
+// loop.
+struct TangentBatch {
+  static constexpr int kMaxAxes = 6;
+  int L = 0;                        // batch axes
+  int64_t shape[kMaxAxes] = {};     // their sizes (the outputs')
+  int64_t size = 1;                 // their product
+
+  // Strides (elements) of an argument of base rank `base` over the batch axes (0 where size 1).
+  ffi::Error strides(ffi::AnyBuffer::Dimensions d, int base, int64_t* st) const {
+    if (int(d.size()) != L + base)
+      return ffi::Error::InvalidArgument("jsph: a tangent op's arguments have other batch axes");
+    int64_t acc = 1;
+    for (size_t r = L; r < d.size(); ++r) acc *= d[r];
+    for (int a = L - 1; a >= 0; --a) {
+      if (d[a] != 1 && d[a] != shape[a])
+        return ffi::Error::InvalidArgument("jsph: a tangent op's batch axes do not broadcast");
+      st[a] = d[a] == 1 ? 0 : acc;
+      acc *= d[a];
+    }
+    return ffi::Error::Success();
+  }
+  int64_t offset(int64_t b, const int64_t* st) const {
+    int64_t off = 0;
+    for (int a = L - 1; a >= 0; --a) off += (b % shape[a]) * st[a], b /= shape[a];
+    return off;
+  }
+};
+
+// viscosity_jvp (kGrad false): x, v, m, j, dwdr, dx, dv -> dA, dB;
+// grad_viscosity_jvp (kGrad true): the same with g after j, -> dF, dA, dB.
+template <ffi::DataType DT, bool kGrad>
+ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>& v,
+                              ffi::Buffer<DT>& m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>* g,
+                              ffi::Buffer<DT>& dwdr, ffi::Buffer<DT>& dx, ffi::Buffer<DT>& dv,
+                              double h, ffi::ResultBuffer<DT>* dF, ffi::ResultBuffer<DT>& dA,
+                              ffi::ResultBuffer<DT>& dB) {
+  using T = ffi::NativeType<DT>;
+  auto od = dA->dimensions();
+  TangentBatch tb;
+  tb.L = int(od.size()) - 2;
+  if (tb.L < 0 || tb.L > TangentBatch::kMaxAxes)
+    return ffi::Error::InvalidArgument("jsph: bad ranks of a tangent op");
+  for (int a = 0; a < tb.L; ++a) tb.shape[a] = od[a], tb.size *= od[a];
+  const int64_t n = od[tb.L];
+  const int D = int(od[tb.L + 1]);
+  auto jd = j.dimensions();
+  if (int(jd.size()) != tb.L + 2 || jd[tb.L + 1] != n)
+    return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
+  if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
+  const int64_t K = jd[tb.L];
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], sdx[kA], sdv[kA];
+  for (auto [buf, base, st] : {std::tuple{x.dimensions(), 2, sx}, {v.dimensions(), 2, sv},
+                               {m.dimensions(), 1, sm}, {jd, 2, sj}, {dwdr.dimensions(), 2, sw},
+                               {dx.dimensions(), 2, sdx}, {dv.dimensions(), 2, sdv}})
+    if (auto e = tb.strides(buf, base, st); e.failure()) return e;
+  if (g)
+    if (auto e = tb.strides(g->dimensions(), 3, sg); e.failure()) return e;
+  // Directions: the last batch axis, when no primal argument is batched along it.
+  const int last = tb.L - 1;
+  const bool shared = tb.L > 0 && sx[last] == 0 && sv[last] == 0 && sm[last] == 0 &&
+                      sj[last] == 0 && sw[last] == 0 && (!g || sg[last] == 0);
+  const int64_t nd = shared ? tb.shape[last] : 1, groups = tb.size / nd;
+  constexpr int kDir = 4;
+  const int64_t chunks = (nd + kDir - 1) / kDir, nb = (n + kBlock - 1) / kBlock;
+  const int64_t tasks = groups * chunks * nb;
+  parallel_blocks(pool, tasks * kBlock, [&](int64_t t0, int64_t) {
+    const int64_t task = t0 / kBlock, b = task % nb, c = (task / nb) % chunks,
+                  grp = task / (nb * chunks);
+    const int64_t first = grp * nd + c * kDir;              // flat batch index of direction 0
+    const int nt = int(std::min<int64_t>(kDir, nd - c * kDir));
+    const T* pdx[kDir];
+    const T* pdv[kDir];
+    T *pdF[kDir] = {}, *pdA[kDir], *pdB[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pdx[t] = dx.typed_data() + tb.offset(first + t, sdx);
+      pdv[t] = dv.typed_data() + tb.offset(first + t, sdv);
+      pdA[t] = dA->typed_data() + (first + t) * n * D;
+      pdB[t] = dB->typed_data() + (first + t) * n * D;
+      if (dF) pdF[t] = (*dF)->typed_data() + (first + t) * n * D * D;
+    }
+    const T* pg = g ? g->typed_data() + tb.offset(first, sg) : nullptr;
+    by_dim(D, [&](auto d) {
+      viscosity_jvp_block<T, d.value, kGrad>(
+          x.typed_data() + tb.offset(first, sx), v.typed_data() + tb.offset(first, sv),
+          m.typed_data() + tb.offset(first, sm), j.typed_data() + tb.offset(first, sj), pg,
+          dwdr.typed_data() + tb.offset(first, sw), pdx, pdv, T(h), pdF, pdA, pdB, nt, n, K,
+          b * kBlock, std::min(n, (b + 1) * kBlock));
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                            ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
+                            ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, double h,
+                            ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
+  return viscosity_jvp_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, dx, dv, h, nullptr, dA,
+                                       dB);
+}
+
+template <ffi::DataType DT>
+ffi::Error GradViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                                ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
+                                ffi::Buffer<DT> dwdr, ffi::Buffer<DT> dx, ffi::Buffer<DT> dv,
+                                double h, ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
+                                ffi::ResultBuffer<DT> dB) {
+  return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, h, &dF, dA, dB);
+}
+
 // The contact solve of jsph.physics.contact.solve (see `_jacobi` there for the formulas): Jacobi sweeps, every
 // constraint re-solved from the same velocities with its own impulse removed, then all applied,
 // starting from the warm-start impulses P0 applied to vs.
@@ -685,6 +876,34 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosityJvp##SUFFIX, ViscosityJvpImpl<DT>,               \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosityJvp##SUFFIX, GradViscosityJvpImpl<DT>,       \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphJacobi##SUFFIX, JacobiImpl<DT>,                          \

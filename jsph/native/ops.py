@@ -14,7 +14,8 @@ class Op(NamedTuple):
     for int32 arrays (the rest are the run's float type); the first `n_pure` (all where None)
     are the pure-JAX function's, the others the native loop's own (`wrap`). `attrs`: the FFI
     attributes as (name, C type), in the order of the handler's binding. `rets`: the outputs,
-    same suffix rule. The C++ side binds `Jsph<Name>F32` / `F64` with exactly these, in this
+    same suffix rule. `batched`: the handler takes vmap's batch axes (leading axes, size 1 where
+    an argument is not batched) and computes the members in one call. The C++ side binds `Jsph<Name>F32` / `F64` with exactly these, in this
     order; tests/test_native.py::test_op_table_matches_the_cpp_bindings reads the bindings and
     the implementation signatures from the source and compares, and `_native_call` checks every
     call against the table, so an order kept in sync by hand fails loudly, not silently."""
@@ -23,6 +24,8 @@ class Op(NamedTuple):
     n_pure: int | None
     attrs: tuple
     rets: tuple
+    batched: bool = False   # the C++ side takes vmap's batch axes itself (vmap_method
+                            # "expand_dims"); the others run once per member ("sequential")
 
     @property
     def symbol(self) -> str:
@@ -38,6 +41,11 @@ OP_TABLE = {op.name: op for op in (
     Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
     Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _H, ("A", "B")),
+    # The tangents of viscosity (and of F with it) in directions (dx, dv), several per pass.
+    Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv"), None, _H, ("dA", "dB"),
+       batched=True),
+    Op("grad_viscosity_jvp", ("x", "v", "m", "j:i32", "g", "dwdr", "dx", "dv"), None, _H,
+       ("dF", "dA", "dB"), batched=True),
     Op("jacobi", ("vs", "a:i32", "b:i32", "nrm", "ulo", "uhi", "cap", "ws", "wt", "ok:i32", "ims",
                   "vref", "P0"), None,
        (("tol", "double"), ("iters", "int64_t"), ("accel", "int64_t")),

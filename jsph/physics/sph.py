@@ -278,9 +278,42 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
     x_ij = x_i - x_j, v_ij = v_i - v_j. Central and antisymmetric in the pair."""
     pr = model.pairs
     sums = native.kernel(model, "viscosity", _viscosity_sums,
-                         lambda x, *_: (_like(x), _like(x)), h=model.h)
+                         lambda x, *_: (_like(x), _like(x)), h=model.h,
+                         jvp=_viscosity_tangent(model, grad=False))
     A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
     return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
+
+
+def _viscosity_tangent(model: Model, grad: bool):
+    """The `jvp` hook (`native.wrap`) of the viscosity sums (and of F with them, `grad`): the
+    native tangent kernel (`jsph_viscosity_jvp`, `jsph_grad_viscosity_jvp`: the derivative of
+    the pure sums, written out in native_pairs.cc) on the tangents of x and v, every direction
+    of a vmap in one pass, where the masses, the neighbour list and the reference weights are
+    fixed (zero tangents, as in every run); else None, the pure rule. It is linear in the
+    tangents (`native.linear`), so reverse mode transposes the pure tangent map."""
+    h = model.h
+    if grad:
+        def pure(x, v, m, j, g, dwdr, dx, dv):
+            return jax.jvp(lambda x, v: (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h)),
+                           (x, v), (dx, dv))[1]
+        shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
+        op, fixed = "grad_viscosity_jvp", (2, 3, 4, 5)          # m, j, g, dwdr
+    else:
+        def pure(x, v, m, j, dwdr, dx, dv):
+            return jax.jvp(lambda x, v: _viscosity_sums(x, v, m, j, dwdr, h=h), (x, v), (dx, dv))[1]
+        shapes = lambda x, *_: (_like(x), _like(x))
+        op, fixed = "viscosity_jvp", (2, 3, 4)                  # m, j, dwdr
+    tangent = native.linear(op, pure, shapes, lin=(len(fixed) + 2, len(fixed) + 3), h=h)
+
+    def jvp(primals, tangents, out):
+        if not all(native.is_zero(tangents[i]) for i in fixed):
+            return None
+        if native.is_zero(tangents[0]) and native.is_zero(tangents[1]):
+            return tuple(jnp.zeros_like(o) for o in out)
+        x, v = primals[0], primals[1]
+        dx, dv = native.instantiate(tangents[0], x), native.instantiate(tangents[1], v)
+        return tuple(tangent(x, v, *[primals[i] for i in fixed], dx, dv))
+    return jvp
 
 
 def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
@@ -300,7 +333,8 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
         return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
 
     sums = native.kernel(model, "grad_viscosity", pure,
-                         lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h)
+                         lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h,
+                         jvp=_viscosity_tangent(model, grad=True))
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))
