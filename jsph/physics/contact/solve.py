@@ -185,19 +185,21 @@ def _nesterov_betas(iters: int) -> np.ndarray:
     return np.asarray(out)
 
 
-def _jacobi_tangent(primals, tangents, out, *, iters, accel=False):
+def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False):
     """Tangent of the converged solve of `_jacobi` (its implicit derivative), from its optimality
     conditions instead of its sweeps. At the fixed point each constraint k is in one of three
     states: P_k > 0 (pushing: u_k = ulo_k), P_k < 0 below the cap (pulling: u_k = uhi_k), capped
     (P_k = -cap_k) or free (P_k = 0), with u_k = n_k.(v_a - v_b) of the solved velocities
     vs + ims J^T P. Holding that active set, dP is zero on free constraints, -dcap on capped
     ones, and on the equality set E solves the linear system (J M^-1 J^T)_EE dP_E = dtarget_E -
-    (the change of u_E with P held), solved by the same mass-split Jacobi sweeps as the primal
-    (`iters` of them, a static trip count: transposable, so reverse mode works through it with
-    the primal's early exit); with `accel`, Nesterov's extrapolation on its fixed schedule (no
-    restart, so the sweeps stay linear in the right-hand side and transposable). The split weights w, wt and vref only steer the iteration: they
-    do not move the fixed point and have no tangent here. Returns the tangents of (vs, P, res,
-    sweeps). The warm start P0 only steers the iteration too: no tangent."""
+    (the change of u_E with P held). That system is a `lax.custom_linear_solve` (symmetric: its
+    transpose is itself), so reverse mode transposes the solve, not its sweeps, and both modes
+    run the sweeps the system needs: the same mass-split Jacobi sweeps as the primal (with
+    `accel`, Nesterov's extrapolation on its fixed schedule), in a while loop that stops at the
+    primal's relative residual `tol` or after `iters` sweeps. The split weights w, wt and vref
+    only steer the iteration: they do not move the fixed point and have no tangent here. Returns
+    the tangents of (vs, P, res, sweeps). The warm start P0 only steers the iteration too: no
+    tangent."""
     vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, _ = primals
     dvs, _, _, dnrm, dulo, duhi, dcap, _, _, _, dims, _, _ = (
         native.instantiate(t, p) for t, p in zip(tangents, primals))
@@ -220,15 +222,25 @@ def _jacobi_tangent(primals, tangents, out, *, iters, accel=False):
     _, r0 = jax.jvp(post, (vs, nrm, ims, P), (dvs, dnrm, dims, dP0))
     rhs = jnp.where(eq, dtarget - r0, 0.0)
     zero_v = jnp.zeros_like(vs)
-
+    # (J M^-1 J^T)_EE on E, the identity elsewhere (where the right-hand side and dP are zero):
+    # linear and symmetric, the operator of custom_linear_solve.
+    A = lambda y: jnp.where(eq, rel_u(_apply(zero_v, ims, jnp.where(eq, y, 0.0), nrm, a, b), nrm), y)
     betas = jnp.asarray(_nesterov_betas(iters) if accel else np.zeros(iters), P.dtype)
 
-    def sweep(k, c):
-        x, x_prev = c
-        y = x + betas[k] * (x - x_prev)
-        du = rel_u(_apply(zero_v, ims, y, nrm, a, b), nrm)         # (J M^-1 J^T) y
-        return jnp.where(eq, y + (rhs - du) / w, 0.0), x
-    dPe = jax.lax.fori_loop(0, iters, sweep, (jnp.zeros_like(P), jnp.zeros_like(P)))[0]
+    def sweeps(A, rhs):
+        scale = jnp.max(jnp.abs(rhs))
+
+        def go(c):
+            return (c[0] < iters) & (c[3] > tol * scale)
+
+        def sweep(c):
+            k, x, x_prev, _ = c
+            y = x + betas[k] * (x - x_prev)
+            r = rhs - A(y)
+            return k + 1, jnp.where(eq, y + r / w, 0.0), x, jnp.max(jnp.abs(jnp.where(eq, r, 0.0)))
+        z = jnp.zeros_like(rhs)
+        return jax.lax.while_loop(go, sweep, (0, z, z, scale))[1]
+    dPe = jax.lax.custom_linear_solve(A, rhs, sweeps, symmetric=True)
     dP = dP0 + dPe
     _, dvs_out = jax.jvp(lambda vs, nrm, ims, P: _apply(vs, ims, P, nrm, a, b),
                          (vs, nrm, ims, P), (dvs, dnrm, dims, dP))
@@ -244,5 +256,5 @@ def _jacobi_implicit(*arrays, tol, iters, fixed, accel=False):
     @solve.defjvp
     def _(primals, tangents):
         out = solve(*primals)
-        return out, _jacobi_tangent(primals, tangents, out, iters=iters, accel=accel)
+        return out, _jacobi_tangent(primals, tangents, out, iters=iters, tol=tol, accel=accel)
     return solve(*arrays)
