@@ -47,16 +47,21 @@ def timed(fn, *args, repeats=3):
 
 @contextlib.contextmanager
 def pure_tangents(on: bool):
-    """With on: every native op takes its tangent from the pure-JAX function (no native tangents),
-    by dropping wrap's linear_in / jvp arguments while the programs are traced."""
-    from jsph import native
-    orig = native.wrap
+    """With on: every native pair op takes its tangent from the pure-JAX function (no native
+    tangents), by dropping wrap's linear_in / jvp arguments while the programs are traced; the
+    contact solve keeps its implicit derivative (its `jvp`), which defines the derivative. The
+    patch is on jsph.native.ffi.wrap, the name `native.kernel` calls."""
+    from jsph.native import ffi
+    orig = ffi.wrap
+
+    def pure_wrap(op, *a, linear_in=None, jvp=None, **k):
+        return orig(op, *a, jvp=jvp if op == "jacobi" else None, **k)
     if on:
-        native.wrap = lambda *a, linear_in=None, jvp=None, **k: orig(*a, **k)
+        ffi.wrap = pure_wrap
     try:
         yield
     finally:
-        native.wrap = orig
+        ffi.wrap = orig
 
 
 def main():

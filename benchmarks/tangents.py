@@ -1,7 +1,8 @@
 """Per-op cost of the tangents of the native pair sums: the JVP (one direction, and three
 directions in one vmapped pass) of each op of jsph.physics.sph with the native tangent rule (the
 native loop on the tangents where the op is linear) against the pure-JAX tangent rule, and the
-native forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median.
+native forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median. Tangents
+in x, v, P and F; the masses are fixed, as in a run.
 
     python benchmarks/tangents.py [--spacing 5e-4] [--rounds 7]
 
@@ -40,6 +41,7 @@ def main():
           f32(1e-6 * (1 + r.random(n))), f32(1e8 * r.standard_normal((n, d, d))),
           f32(np.eye(d) + 0.01 * r.standard_normal((n, d, d)))]
     t0 = [f32(r.standard_normal(a.shape)) for a in p0]
+    t0[2] = jnp.zeros_like(t0[2])       # the masses are fixed in a run (the viscosity kernel's case)
     ops = {
         "F": lambda x, v, m, P, F: sph.deformation_gradient(model, x),
         "force": lambda x, v, m, P, F: sph.internal_force(model, P),
