@@ -204,6 +204,56 @@ def test_gradients_finite_at_zero_stress_and_match_fd():
     assert np.isfinite(ad) and abs(ad - fd) < 1e-4 * abs(fd), (ad, fd)
 
 
+def test_radial_return_implicit_derivative_equals_finite_differences_of_an_independent_root():
+    """plasticity.radial_return is differentiated implicitly (g(dp; theta) = 0 at the root). Its
+    JVP in every input (trial stress, plastic strain, temperature, G, dt and the constants A, B,
+    N, C) equals central differences of the root found by scipy's brentq on Eq. (9) written out
+    independently, at yielding points (slow and fast rates, cold and hot, p = 0 and p > 0), and
+    is zero at points that stay elastic; reverse mode gives the same numbers. float64."""
+    c = dict(TABLE2)
+    G = c["E"] / (2 * (1 + c["nu"]))
+    pts = [(4e8, 0.0, 300.0, 1e-9), (3e8, 0.2, 500.0, 1e-7), (6e8, 0.05, 350.0, 1e-5),
+           (2.5e8, 0.4, 800.0, 1e-9), (1e8, 0.3, 300.0, 1e-9)]    # the last stays elastic
+
+    def root(q, p0, T, dt, G=G, **k):
+        cc = dict(c, **k)
+        f = lambda x: q - 3 * G * x - jc_closed_form(cc, p0 + x, x / dt, T)
+        return brentq(f, 0.0, q / (3 * G), xtol=1e-30, rtol=1e-15) if f(0.0) > 0 else 0.0
+
+    names = ("q", "p", "T", "G", "dt", "A", "B", "N", "C")
+
+    def jsph_root(z, pt):
+        q, p0, T, dt = pt
+        th = dict(zip(names, (q, p0, T, G, dt, c["A"], c["B"], c["N"], c["C"])))
+        th = {k: v * (1 + z[i]) for i, (k, v) in enumerate(th.items())}
+        pr = params(A=th["A"], B=th["B"], N=th["N"], C=th["C"])
+        one = lambda a: jnp.asarray([a], jnp.float64)
+        return plasticity.radial_return(pr, one(th["q"]), one(th["p"]), one(th["T"]), th["G"],
+                                        th["dt"])[0]
+
+    z0 = jnp.zeros(len(names))
+    for pt in pts:
+        jac = np.asarray(jax.jit(jax.jacfwd(lambda z: jsph_root(z, pt)))(z0))
+        rev = np.asarray(jax.jit(jax.grad(lambda z: jsph_root(z, pt)))(z0))
+        np.testing.assert_allclose(rev, jac, rtol=1e-12, atol=1e-30)
+        q, p0, T, dt = pt
+        base = dict(zip(names, (q, p0, T, G, dt, c["A"], c["B"], c["N"], c["C"])))
+        x0 = root(q, p0, T, dt)
+        if x0 == 0.0:
+            assert np.all(jac == 0.0)
+            continue
+        for i, k in enumerate(names):
+            if (k == "p" and p0 == 0.0) or (k == "T" and T == c["T0"]):
+                continue              # p = 0 and T = T0 are kinks (p^N and the clipped theta^M)
+            h = 1e-6
+            up = {kk: v * (1 + h) if kk == k else v for kk, v in base.items()}
+            dn = {kk: v * (1 - h) if kk == k else v for kk, v in base.items()}
+            args = lambda b: (b["q"], b["p"], b["T"], b["dt"])
+            kw = lambda b: {"G": b["G"], "A": b["A"], "B": b["B"], "N": b["N"], "C": b["C"]}
+            fd = (root(*args(up), **kw(up)) - root(*args(dn), **kw(dn))) / (2 * h)
+            assert abs(jac[i] - fd) <= 1e-6 * abs(x0) + 1e-7 * abs(fd), (pt, k, jac[i], fd)
+
+
 def test_linear_eos_and_mie_gruneisen_hugoniot():
     """Linear: p = K mu. Mie–Grüneisen: with the heat equal to the Hugoniot energy
     e_H = p_H eta / 2 (per reference volume, Rankine–Hugoniot, eta = 1 - rho0/rho), p equals the

@@ -53,6 +53,7 @@ F resets to I, and the Cauchy stress, p, T and energies carry over unchanged; P 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -174,7 +175,39 @@ def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=
 
     (elastic, dp = 0, when q_tr <= sigma_Y(p, 0, T)). g(dp) = q_tr - 3G dp - sigma_Y is strictly
     decreasing, g(0) > 0 when yielding and g(q_tr/3G) <= 0: the root is bracketed; Newton steps that
-    leave the bracket are replaced by bisection."""
+    leave the bracket are replaced by bisection.
+
+    Derivative: implicit, from g(dp; theta) = 0 at the root, d dp = -(dg/dtheta . dtheta) /
+    (dg/d dp) where yielding and 0 where not (`_return_tangent`), instead of through the
+    iterations: one evaluation of g's derivatives instead of the tangents of `iterations` Newton
+    steps, and exact at the converged root whatever path the iterations took."""
+    return _return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
+
+
+def _g(params, q_tr, p, T, G, dt, x, thermal_softening):
+    """The consistency residual q_tr - 3 G x - sigma_Y(p + x, x / dt, T) of `radial_return`."""
+    return q_tr - 3.0 * G * x - flow_stress(params, p + x, x / dt, T, thermal_softening)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7))
+def _return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
+    return _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
+
+
+@_return.defjvp
+def _return_tangent(ts, iterations, primals, tangents):
+    x = _return(*primals, ts, iterations)
+    g = lambda th, x: _g(*th, x, ts)
+    theta, dtheta = tuple(primals), tuple(tangents)
+    _, dg = jax.jvp(lambda *th: g(th, x), theta, dtheta)
+    # the exact slope of g in x (the iteration's slope is only a guide near p = 0); at x > 0
+    x_safe = jnp.where(x > 0, x, 1.0)
+    _, dgdx = jax.jvp(lambda x: g(theta, x), (x_safe,), (jnp.ones_like(x),))
+    return x, jnp.where(x > 0, -dg / dgdx, 0.0)
+
+
+def _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
+    """The root of `radial_return` by bracketed Newton iterations (its value only)."""
     y0 = flow_stress(params, p, jnp.zeros_like(p), T, thermal_softening)
     yielding = q_tr > y0
     lo = jnp.zeros_like(q_tr)
