@@ -41,13 +41,13 @@ def main():
           f32(1e-6 * (1 + r.random(n))), f32(1e8 * r.standard_normal((n, d, d))),
           f32(np.eye(d) + 0.01 * r.standard_normal((n, d, d)))]
     t0 = [f32(r.standard_normal(a.shape)) for a in p0]
-    t0[2] = jnp.zeros_like(t0[2])       # the masses are fixed in a run (the viscosity kernel's case)
     ops = {
         "F": lambda x, v, m, P, F: sph.deformation_gradient(model, x),
         "force": lambda x, v, m, P, F: sph.internal_force(model, P),
         "hourglass_energy": lambda x, v, m, P, F: sph.hourglass_energy_split(model, x, F, 7e10, 1.0),
+        # the masses are fixed data here, as in a run (no tangent: the viscosity kernel's case)
         "F_and_viscosity": lambda x, v, m, P, F: sph.deformation_gradient_and_viscosity(
-            model, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+            model, x, v, p0[2], 2700.0, 6000.0, 1.0, 2.0),
     }
     T3 = [jnp.stack([t, -t, 2 * t]) for t in t0]
     out = {"particles": n, "neighbour_slots": int(model.pairs["j"].shape[0]),
