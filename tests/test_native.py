@@ -605,6 +605,43 @@ def test_native_viscosity_tangent_kernel_equals_jax(dim, name):
                     jax.jit(jax.grad(loss(b), argnums=(0, 1)))(*P)) < 1e-10
 
 
+def test_packed_viscosity_tangent_equals_jax():
+    """float32 in 3-D: the viscosity tangent kernels take the packed rows where simd_path() names
+    a packed variant (the pair weights recomputed from X, V, L: doubling the stored ones leaves
+    the native tangent bit-identical, and changes the pure-JAX one), and equal the pure-JAX JVP
+    to float32 rounding (2e-5 of the largest entry, the forward loops' bound), for one direction
+    and three in a vmap, viscosity alone and fused with F."""
+    import dataclasses
+    _, a, b = _models(3, jnp.float32, size=(12e-3, 9e-3, 7e-3))
+    x, v, m, _ = _fields(a, seed=5)
+    r = np.random.default_rng(6)
+    dx = jnp.asarray(1e-5 * r.standard_normal(x.shape), jnp.float32)
+    dv = jnp.asarray(10.0 * r.standard_normal(v.shape), jnp.float32)
+    ops = {"viscosity": lambda M, x, v: sph.viscosity_force(M, x, v, m, 2700.0, 6000.0, 1.0, 2.0),
+           "fused": lambda M, x, v: sph.deformation_gradient_and_viscosity(
+               M, x, v, m, 2700.0, 6000.0, 1.0, 2.0)}
+    pr = dict(a.pairs)
+    pr.update({k: 2 * pr[k] for k in ("g", "dwdr")})
+    packed = native.simd_path() != "portable"
+    for name, f in ops.items():
+        one = lambda M: jax.jit(lambda x, v, t, u: jax.jvp(lambda x, v: f(M, x, v), (x, v), (t, u))[1])
+        ja, jb = one(a)(x, v, dx, dv), one(b)(x, v, dx, dv)
+        assert _max_rel(ja, jb) < 2e-5, name
+        jb2 = one(dataclasses.replace(b, pairs=pr))(x, v, dx, dv)
+        ja2 = one(dataclasses.replace(a, pairs=pr))(x, v, dx, dv)
+        assert not all(np.array_equal(np.asarray(p), np.asarray(q))
+                       for p, q in zip(jax.tree.leaves(ja), jax.tree.leaves(ja2)))
+        assert all(np.array_equal(np.asarray(p), np.asarray(q)) for p, q in
+                   zip(jax.tree.leaves(jb), jax.tree.leaves(jb2))) == packed, (name, packed)
+        T = (jnp.stack([dx, -2.0 * dx, jnp.roll(dx, 1, axis=0)]),
+             jnp.stack([dv, 0.5 * dv, jnp.roll(dv, 2, axis=0)]))
+        three = lambda M: jax.jit(jax.vmap(
+            lambda t, u: jax.jvp(lambda x, v: f(M, x, v), (x, v), (t, u))[1]))
+        va, vb = three(a)(*T), three(b)(*T)
+        for q in range(3):
+            assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 2e-5
+
+
 def test_linear_ops_take_the_native_tangent():
     """The tangent programs of the linear ops call the native loop (the linear primitive of
     jsph.native), once per direction, and no pure-JAX pair gather; the nonlinear hourglass

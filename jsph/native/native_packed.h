@@ -276,6 +276,75 @@ struct Loops {
     }
   }
 
+  // Row layout of the viscosity tangent loop: x (0-2), v (3-5), m (6), X (7-9), and one
+  // direction's dx (10-12), dv (13-15).
+  static void pack_viscosity_jvp(const Packed& p, const float* x, const float* v, const float* m,
+                                 const float* X, const float* dx, const float* dv, int64_t i0,
+                                 int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[16];
+      for (int a = 0; a < 3; ++a) {
+        r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a], r[7 + a] = X[i * 3 + a];
+        r[10 + a] = dx[i * 3 + a], r[13 + a] = dv[i * 3 + a];
+      }
+      r[6] = m[i];
+      pack_row(p, i, r, 16);
+    }
+  }
+
+  // The tangent (dA, dB) of viscosity_block16's sums in one direction (dx, dv): the formulas of
+  // native_pairs.cc's viscosity_jvp_block, on the packed rows, dW/dR recomputed from X.
+  static void viscosity_jvp_block16(const Packed& p, const int32_t* __restrict j, float h,
+                                    float* __restrict dA, float* __restrict dB, int64_t n,
+                                    int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
+    const Spline16 S(h);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), two = set1(2.f);
+    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
+                                           const V* r) {
+      V xij[3], vij[3], dxij[3], r2 = zr, vr = zr, R2 = zr;
+      for (int a = 0; a < 3; ++a) {
+        xij[a] = sub(col(p, a, i), r[a]);
+        vij[a] = sub(col(p, 3 + a, i), r[3 + a]);
+        dxij[a] = sub(col(p, 10 + a, i), r[10 + a]);
+        r2 = fmadd(xij[a], xij[a], r2);
+        vr = fmadd(vij[a], xij[a], vr);
+        const V Xa = sub(col(p, 7 + a, i), r[7 + a]);
+        R2 = fmadd(Xa, Xa, R2);
+      }
+      const Mask real = real_pairs(R2, m);
+      V dw, dw_r;
+      spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
+      const Mask on = lt(vr, zr) & gt(r2, zr) & real;
+      const V P = add(r2, eps2);
+      const V mu = div(mul(hv, vr), P);
+      const V inv_r = maskz_div(on, set1(1.f), sqrt(r2));    // 0 off the pairs that act
+      const V c = mul(r[6], dw);
+      V e[3], dr2 = zr, dvr = zr, edx = zr;
+      for (int a = 0; a < 3; ++a) {
+        e[a] = mul(xij[a], inv_r);
+        const V dvij = sub(col(p, 13 + a, i), r[13 + a]);
+        dr2 = fmadd(xij[a], dxij[a], dr2);
+        dvr = fmadd(dvij, xij[a], fmadd(vij[a], dxij[a], dvr));
+        edx = fmadd(e[a], dxij[a], edx);
+      }
+      const V dmu = div(fnmadd(mu, mul(two, dr2), mul(hv, dvr)), P);   // (h dvr - mu dr2) / P
+      const V cdmu = mul(c, dmu), cmu = mul(c, mu);
+      for (int a = 0; a < 3; ++a) {
+        const V de = mul(fnmadd(e[a], edx, dxij[a]), inv_r);          // (dx - e (e.dx)) / r
+        const V gA = fmadd(cdmu, e[a], mul(cmu, de));
+        const V gB = fmadd(mul(two, mul(cdmu, mu)), e[a], mul(mul(cmu, mu), de));
+        store(accA[a] + l, add(load(accA[a] + l), gA));
+        store(accB[a] + l, add(load(accB[a] + l), gB));
+      }
+    });
+    for (int64_t i = i0; i < i1; ++i)
+      for (int a = 0; a < 3; ++a) {
+        dA[i * 3 + a] = accA[a][i - i0];
+        dB[i * 3 + a] = accB[a][i - i0];
+      }
+  }
+
   static void viscosity_block16(const Packed& p, const int32_t* __restrict j, float h,
                                 float* __restrict A, float* __restrict B, int64_t n, int64_t K,
                                 int64_t i0, int64_t i1) {

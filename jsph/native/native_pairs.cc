@@ -28,7 +28,8 @@
 //   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
 //   from packed 64-byte rows, see native_simd.h and native_packed.h)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
-//                   directions (dx, dv), several directions per pass (viscosity_jvp_block)
+//                   directions (dx, dv), several directions per call (viscosity_jvp_block;
+//                   float32 3-D: viscosity_jvp_block16 on packed rows, one pass per direction)
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.physics.contact.solve._jacobi): on
 //                   the compacted list of engaged constraints, until the relative residual is
 //                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
@@ -570,6 +571,7 @@ template <ffi::DataType DT, bool kGrad>
 ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>& v,
                               ffi::Buffer<DT>& m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>* g,
                               ffi::Buffer<DT>& dwdr, ffi::Buffer<DT>& dx, ffi::Buffer<DT>& dv,
+                              ffi::Buffer<DT>& X, ffi::Buffer<DT>* vol, ffi::Buffer<DT>* L,
                               double h, ffi::ResultBuffer<DT>* dF, ffi::ResultBuffer<DT>& dA,
                               ffi::ResultBuffer<DT>& dB) {
   using T = ffi::NativeType<DT>;
@@ -587,18 +589,65 @@ ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Bu
   if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
   const int64_t K = jd[tb.L];
   constexpr int kA = TangentBatch::kMaxAxes;
-  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], sdx[kA], sdv[kA];
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], sdx[kA], sdv[kA], sX[kA], sV[kA],
+      sL[kA];
   for (auto [buf, base, st] : {std::tuple{x.dimensions(), 2, sx}, {v.dimensions(), 2, sv},
                                {m.dimensions(), 1, sm}, {jd, 2, sj}, {dwdr.dimensions(), 2, sw},
-                               {dx.dimensions(), 2, sdx}, {dv.dimensions(), 2, sdv}})
+                               {dx.dimensions(), 2, sdx}, {dv.dimensions(), 2, sdv},
+                               {X.dimensions(), 2, sX}})
     if (auto e = tb.strides(buf, base, st); e.failure()) return e;
   if (g)
-    if (auto e = tb.strides(g->dimensions(), 3, sg); e.failure()) return e;
+    for (auto [buf, base, st] : {std::tuple{g->dimensions(), 3, sg}, {vol->dimensions(), 1, sV},
+                                 {L->dimensions(), 3, sL}})
+      if (auto e = tb.strides(buf, base, st); e.failure()) return e;
   // Directions: the last batch axis, when no primal argument is batched along it.
   const int last = tb.L - 1;
   const bool shared = tb.L > 0 && sx[last] == 0 && sv[last] == 0 && sm[last] == 0 &&
-                      sj[last] == 0 && sw[last] == 0 && (!g || sg[last] == 0);
+                      sj[last] == 0 && sw[last] == 0 && sX[last] == 0 &&
+                      (!g || (sg[last] == 0 && sV[last] == 0 && sL[last] == 0));
   const int64_t nd = shared ? tb.shape[last] : 1, groups = tb.size / nd;
+  // float32 in 3-D with a packed variant: each direction its own packed pass (the rows hold one
+  // direction's dx, dv beside x, v, m, X), F's tangent the packed F loop on dx.
+  if constexpr (DT == ffi::F32) {
+    bool packed = false;
+    for (int64_t grp = 0; grp < groups; ++grp)
+      for (int64_t t = 0; t < nd; ++t) {
+        const int64_t b = grp * nd + t;
+        const T *px = x.typed_data() + tb.offset(b, sx), *pv = v.typed_data() + tb.offset(b, sv),
+                *pm = m.typed_data() + tb.offset(b, sm), *pX = X.typed_data() + tb.offset(b, sX),
+                *pdx = dx.typed_data() + tb.offset(b, sdx),
+                *pdv = dv.typed_data() + tb.offset(b, sdv);
+        const int32_t* pj = j.typed_data() + tb.offset(b, sj);
+        T *pdA = dA->typed_data() + b * n * D, *pdB = dB->typed_data() + b * n * D;
+        auto e = packed_call<DT>(
+            pool, n, D, true,
+            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+              impl.pack_viscosity_jvp(p, px, pv, pm, pX, pdx, pdv, i0, i1);
+            },
+            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+              impl.viscosity_jvp_block16(p, pj, T(h), pdA, pdB, n, K, i0, i1);
+            });
+        if (!e) break;                     // no packed variant here: the portable loop below
+        if (e->failure()) return *e;
+        packed = true;
+        if constexpr (kGrad) {
+          const T *pV = vol->typed_data() + tb.offset(b, sV),
+                  *pL = L->typed_data() + tb.offset(b, sL);
+          T* pdF = (*dF)->typed_data() + b * n * D * D;
+          auto f = packed_call<DT>(
+              pool, n, D, true,
+              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+                impl.pack_grad(p, pdx, pX, pV, T(h), nullptr, nullptr, i0, i1);
+              },
+              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+                impl.template grad_block16<false>(p, pj, pL, T(h), pdF, nullptr, nullptr, n, K,
+                                                  i0, i1);
+              });
+          if (f && f->failure()) return *f;
+        }
+      }
+    if (packed) return ffi::Error::Success();
+  }
   constexpr int kDir = 4;
   const int64_t chunks = (nd + kDir - 1) / kDir, nb = (n + kBlock - 1) / kBlock;
   const int64_t tasks = groups * chunks * nb;
@@ -632,19 +681,21 @@ ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Bu
 template <ffi::DataType DT>
 ffi::Error ViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                             ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
-                            ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, double h,
-                            ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
-  return viscosity_jvp_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, dx, dv, h, nullptr, dA,
-                                       dB);
+                            ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, ffi::Buffer<DT> X,
+                            double h, ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
+  return viscosity_jvp_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, dx, dv, X, nullptr,
+                                       nullptr, h, nullptr, dA, dB);
 }
 
 template <ffi::DataType DT>
 ffi::Error GradViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                                 ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
                                 ffi::Buffer<DT> dwdr, ffi::Buffer<DT> dx, ffi::Buffer<DT> dv,
+                                ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
                                 double h, ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
                                 ffi::ResultBuffer<DT> dB) {
-  return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, h, &dF, dA, dB);
+  return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, X, &vol, &L, h, &dF,
+                                      dA, dB);
 }
 
 // The contact solve of jsph.physics.contact.solve (see `_jacobi` there for the formulas): Jacobi sweeps, every
@@ -888,6 +939,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
@@ -898,6 +950,9 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \

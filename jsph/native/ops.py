@@ -41,11 +41,11 @@ OP_TABLE = {op.name: op for op in (
     Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
     Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _H, ("A", "B")),
-    # The tangents of viscosity (and of F with it) in directions (dx, dv), several per pass.
-    Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv"), None, _H, ("dA", "dB"),
+    # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.
+    Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv", "X"), 7, _H, ("dA", "dB"),
        batched=True),
-    Op("grad_viscosity_jvp", ("x", "v", "m", "j:i32", "g", "dwdr", "dx", "dv"), None, _H,
-       ("dF", "dA", "dB"), batched=True),
+    Op("grad_viscosity_jvp", ("x", "v", "m", "j:i32", "g", "dwdr", "dx", "dv", "X", "vol", "L"),
+       8, _H, ("dF", "dA", "dB"), batched=True),
     Op("jacobi", ("vs", "a:i32", "b:i32", "nrm", "ulo", "uhi", "cap", "ws", "wt", "ok:i32", "ims",
                   "vref", "P0"), None,
        (("tol", "double"), ("iters", "int64_t"), ("accel", "int64_t")),

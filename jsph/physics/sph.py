@@ -288,7 +288,7 @@ def _viscosity_tangent(model: Model, grad: bool):
     """The `jvp` hook (`native.wrap`) of the viscosity sums (and of F with them, `grad`): the
     native tangent kernel (`jsph_viscosity_jvp`, `jsph_grad_viscosity_jvp`: the derivative of
     the pure sums, written out in native_pairs.cc) on the tangents of x and v, every direction
-    of a vmap in one pass, where the masses, the neighbour list and the reference weights are
+    of a vmap in one call, where the masses, the neighbour list and the reference weights are
     fixed (zero tangents, as in every run); else None, the pure rule. It is linear in the
     tangents (`native.linear`), so reverse mode transposes the pure tangent map."""
     h = model.h
@@ -297,13 +297,16 @@ def _viscosity_tangent(model: Model, grad: bool):
             return jax.jvp(lambda x, v: (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h)),
                            (x, v), (dx, dv))[1]
         shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
-        op, fixed = "grad_viscosity_jvp", (2, 3, 4, 5)          # m, j, g, dwdr
+        op, fixed, geometry = "grad_viscosity_jvp", (2, 3, 4, 5), (6, 7, 8)   # m, j, g, dwdr; X, V, L
     else:
         def pure(x, v, m, j, dwdr, dx, dv):
             return jax.jvp(lambda x, v: _viscosity_sums(x, v, m, j, dwdr, h=h), (x, v), (dx, dv))[1]
         shapes = lambda x, *_: (_like(x), _like(x))
-        op, fixed = "viscosity_jvp", (2, 3, 4)                  # m, j, dwdr
-    tangent = native.linear(op, pure, shapes, lin=(len(fixed) + 2, len(fixed) + 3), h=h)
+        op, fixed, geometry = "viscosity_jvp", (2, 3, 4), (5,)                # m, j, dwdr; X
+    k = len(fixed) + 2
+    # linear in (dx, dv); the pure tangent map takes the arrays before the reference geometry,
+    # which only the packed loops read (they recompute the pair weights from it)
+    tangent = native.linear(op, pure, shapes, lin=(k, k + 1), n_pure=k + 2, h=h)
 
     def jvp(primals, tangents, out):
         if not all(native.is_zero(tangents[i]) for i in fixed):
@@ -312,7 +315,8 @@ def _viscosity_tangent(model: Model, grad: bool):
             return tuple(jnp.zeros_like(o) for o in out)
         x, v = primals[0], primals[1]
         dx, dv = native.instantiate(tangents[0], x), native.instantiate(tangents[1], v)
-        return tuple(tangent(x, v, *[primals[i] for i in fixed], dx, dv))
+        return tuple(tangent(x, v, *[primals[i] for i in fixed], dx, dv,
+                             *[primals[i] for i in geometry]))
     return jvp
 
 
