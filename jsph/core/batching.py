@@ -66,8 +66,10 @@ def member_cond(pred, fn, keep, operand):
             return jax.lax.cond(p, lambda: fn_x(c_fn, o), lambda: keep_x(c_keep, o))
 
         def keep_all(m):
-            return jax.vmap(lambda s: keep_x(member(s)[0][1], member(s)[1]),
-                            axis_size=axis_size)(m)
+            def one_keep(sliced):
+                (_, c_keep), o = member(sliced)
+                return keep_x(c_keep, o)
+            return jax.vmap(one_keep, axis_size=axis_size)(m)
         out = jax.lax.cond(jnp.any(pred), lambda m: jax.lax.map(lambda a: one(*a), (pred, m)),
                            keep_all, mapped)
         return out, jax.tree_util.tree_map(lambda _: True, out)

@@ -15,8 +15,8 @@ class Op(NamedTuple):
     are the pure-JAX function's, the others the native loop's own (`wrap`). `attrs`: the FFI
     attributes as (name, C type), in the order of the handler's binding. `rets`: the outputs,
     same suffix rule. `batched`: the handler takes vmap's batch axes (leading axes, size 1 where
-    an argument is not batched) and computes the members in one call. The C++ side binds `Jsph<Name>F32` / `F64` with exactly these, in this
-    order; tests/test_native.py::test_op_table_matches_the_cpp_bindings reads the bindings and
+    an argument is not batched) and computes the members in one call. The C++ side binds
+    `Jsph<Name>F32` / `F64` with exactly these, in this order; tests/test_native.py::test_op_table_matches_the_cpp_bindings reads the bindings and
     the implementation signatures from the source and compares, and `_native_call` checks every
     call against the table, so an order kept in sync by hand fails loudly, not silently."""
     name: str

@@ -294,15 +294,16 @@ def _viscosity_tangent(model: Model, grad: bool):
     h = model.h
     if grad:
         def pure(x, v, m, j, g, dwdr, dx, dv):
-            return jax.jvp(lambda x, v: (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h)),
-                           (x, v), (dx, dv))[1]
+            sums = lambda x, v: (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
+            return jax.jvp(sums, (x, v), (dx, dv))[1]
         shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
-        op, fixed, geometry = "grad_viscosity_jvp", (2, 3, 4, 5), (6, 7, 8)   # m, j, g, dwdr; X, V, L
+        # fixed: m, j, g, dwdr; geometry: X, V, L
+        op, fixed, geometry = "grad_viscosity_jvp", (2, 3, 4, 5), (6, 7, 8)
     else:
         def pure(x, v, m, j, dwdr, dx, dv):
             return jax.jvp(lambda x, v: _viscosity_sums(x, v, m, j, dwdr, h=h), (x, v), (dx, dv))[1]
         shapes = lambda x, *_: (_like(x), _like(x))
-        op, fixed, geometry = "viscosity_jvp", (2, 3, 4), (5,)                # m, j, dwdr; X
+        op, fixed, geometry = "viscosity_jvp", (2, 3, 4), (5,)        # m, j, dwdr; X
     k = len(fixed) + 2
     # linear in (dx, dv); the pure tangent map takes the arrays before the reference geometry,
     # which only the packed loops read (they recompute the pair weights from it)

@@ -36,8 +36,8 @@ def build_candidates(model: Model, xs, body=None):
     """Candidate pairs of surface particles of different bodies closer than r_c.
 
     xs: (n_s, d) surface positions [m]; body: (n_s,) body index of each (the model's by
-    default; passed in where the model's arrays are batched, `_maybe_rebuild`). Returns (cand (rows, Kc) int32 partner surface index with
-    sentinel n_s, in the row of the lower index (rows = `pair_rows`: only those rows can hold a
+    default; passed in where the model's arrays are batched, `_maybe_rebuild`). Returns (cand
+    (rows, Kc) int32 partner surface index with sentinel n_s, in the row of the lower index (rows = `pair_rows`: only those rows can hold a
     pair, so only they query the grid); need_rows () int32 longest row; need_cells () int32
     busiest cell). Integer work only: no gradient flows through it."""
     xs = jax.lax.stop_gradient(xs)

@@ -224,7 +224,8 @@ def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False):
     zero_v = jnp.zeros_like(vs)
     # (J M^-1 J^T)_EE on E, the identity elsewhere (where the right-hand side and dP are zero):
     # linear and symmetric, the operator of custom_linear_solve.
-    A = lambda y: jnp.where(eq, rel_u(_apply(zero_v, ims, jnp.where(eq, y, 0.0), nrm, a, b), nrm), y)
+    def A(y):
+        return jnp.where(eq, rel_u(_apply(zero_v, ims, jnp.where(eq, y, 0.0), nrm, a, b), nrm), y)
     betas = jnp.asarray(_nesterov_betas(iters) if accel else np.zeros(iters), P.dtype)
 
     def sweeps(A, rhs):
