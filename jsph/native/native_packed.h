@@ -276,6 +276,29 @@ struct Loops {
     }
   }
 
+  // The pair quantities both viscosity loops start from, on rows laid out as pack_viscosity's
+  // (x 0-2, v 3-5, m 6, X 7-9): x_ij, v_ij, r^2 = |x_ij|^2, v_ij.x_ij, dW/dR recomputed from
+  // X_ij, and the mask of the pairs that act (approaching, apart, real).
+  static void viscosity_pair16(const Packed& p, const V* r, int64_t i, int64_t m,
+                               const Spline16& S, V xij[3], V vij[3], V& r2, V& vr, V& dw,
+                               Mask& on) {
+    const V zr = zero();
+    V R2 = zr;
+    r2 = zr, vr = zr;
+    for (int a = 0; a < 3; ++a) {
+      xij[a] = sub(col(p, a, i), r[a]);
+      vij[a] = sub(col(p, 3 + a, i), r[3 + a]);
+      r2 = fmadd(xij[a], xij[a], r2);
+      vr = fmadd(vij[a], xij[a], vr);
+      const V Xa = sub(col(p, 7 + a, i), r[7 + a]);
+      R2 = fmadd(Xa, Xa, R2);
+    }
+    const Mask real = real_pairs(R2, m);
+    V dw_r;
+    spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
+    on = lt(vr, zr) & gt(r2, zr) & real;
+  }
+
   // Row layout of the viscosity tangent loop: x (0-2), v (3-5), m (6), X (7-9), and one
   // direction's dx (10-12), dv (13-15).
   static void pack_viscosity_jvp(const Packed& p, const float* x, const float* v, const float* m,
@@ -302,20 +325,10 @@ struct Loops {
     const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), two = set1(2.f);
     for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                            const V* r) {
-      V xij[3], vij[3], dxij[3], r2 = zr, vr = zr, R2 = zr;
-      for (int a = 0; a < 3; ++a) {
-        xij[a] = sub(col(p, a, i), r[a]);
-        vij[a] = sub(col(p, 3 + a, i), r[3 + a]);
-        dxij[a] = sub(col(p, 10 + a, i), r[10 + a]);
-        r2 = fmadd(xij[a], xij[a], r2);
-        vr = fmadd(vij[a], xij[a], vr);
-        const V Xa = sub(col(p, 7 + a, i), r[7 + a]);
-        R2 = fmadd(Xa, Xa, R2);
-      }
-      const Mask real = real_pairs(R2, m);
-      V dw, dw_r;
-      spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
-      const Mask on = lt(vr, zr) & gt(r2, zr) & real;
+      V xij[3], vij[3], dxij[3], r2, vr, dw;
+      Mask on;
+      viscosity_pair16(p, r, i, m, S, xij, vij, r2, vr, dw, on);
+      for (int a = 0; a < 3; ++a) dxij[a] = sub(col(p, 10 + a, i), r[10 + a]);
       const V P = add(r2, eps2);
       const V mu = div(mul(hv, vr), P);
       const V inv_r = maskz_div(on, set1(1.f), sqrt(r2));    // 0 off the pairs that act
@@ -350,21 +363,12 @@ struct Loops {
                                 int64_t i0, int64_t i1) {
     alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
     const Spline16 S(h);
-    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h);
+    const V hv = set1(h), eps2 = set1(0.01f * h * h);
     for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
                                            const V* r) {
-      V xij[3], r2 = zr, vr = zr, R2 = zr;
-      for (int a = 0; a < 3; ++a) {
-        xij[a] = sub(col(p, a, i), r[a]);
-        r2 = fmadd(xij[a], xij[a], r2);
-        vr = fmadd(sub(col(p, 3 + a, i), r[3 + a]), xij[a], vr);
-        const V Xa = sub(col(p, 7 + a, i), r[7 + a]);
-        R2 = fmadd(Xa, Xa, R2);
-      }
-      const Mask real = real_pairs(R2, m);
-      V dw, dw_r;
-      spline16(S, safe_r2(real, R2), dw, dw_r, nullptr);
-      const Mask on = lt(vr, zr) & gt(r2, zr) & real;
+      V xij[3], vij[3], r2, vr, dw;
+      Mask on;
+      viscosity_pair16(p, r, i, m, S, xij, vij, r2, vr, dw, on);
       const V mu = div(mul(hv, vr), add(r2, eps2));
       const V w = maskz_div(on, mul(r[6], dw), sqrt(r2));
       const V wm = mul(w, mu), wmm = mul(wm, mu);
