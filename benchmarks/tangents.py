@@ -4,9 +4,12 @@ native loop on the tangents where the op is linear) against the pure-JAX tangent
 native forward call alone, on a 3-D float32 lattice; interleaved A/B rounds, median. Tangents
 in x, v, P and F; the masses are fixed, as in a run.
 
-    python benchmarks/tangents.py [--spacing 5e-4] [--rounds 7]
+    python benchmarks/tangents.py [--spacing 5e-4] [--rounds 7] [--reference]
 
-Writes benchmarks/results/tangents.json.
+Writes benchmarks/results/tangents.json. With --reference the reference data (X, V, L and the
+pair weights) carry tangents too, as after a traced reference update
+(`jsph.physics.traced_reference`): the native rule then adds the stored-weight parts and the
+hourglass sums' reference kernel; writes tangents_reference.json.
 """
 from __future__ import annotations
 
@@ -23,6 +26,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--spacing", type=float, default=8e-4)
     ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--reference", action="store_true",
+                    help="tangents in the reference data as well (after a traced update)")
     args = ap.parse_args()
     import numpy as np
     import jax
@@ -41,17 +46,37 @@ def main():
           f32(1e-6 * (1 + r.random(n))), f32(1e8 * r.standard_normal((n, d, d))),
           f32(np.eye(d) + 0.01 * r.standard_normal((n, d, d)))]
     t0 = [f32(r.standard_normal(a.shape)) for a in p0]
-    ops = {
-        "F": lambda x, v, m, P, F: sph.deformation_gradient(model, x),
-        "force": lambda x, v, m, P, F: sph.internal_force(model, P),
-        "hourglass_energy": lambda x, v, m, P, F: sph.hourglass_energy_split(model, x, F, 7e10, 1.0),
+    base = {
+        "F": lambda M, x, v, m, P, F: sph.deformation_gradient(M, x),
+        "force": lambda M, x, v, m, P, F: sph.internal_force(M, P),
+        "hourglass_energy": lambda M, x, v, m, P, F: sph.hourglass_energy_split(M, x, F, 7e10, 1.0),
         # the masses are fixed data here, as in a run (no tangent: the viscosity kernel's case)
-        "F_and_viscosity": lambda x, v, m, P, F: sph.deformation_gradient_and_viscosity(
-            model, x, v, p0[2], 2700.0, 6000.0, 1.0, 2.0),
+        "F_and_viscosity": lambda M, x, v, m, P, F: sph.deformation_gradient_and_viscosity(
+            M, x, v, p0[2], 2700.0, 6000.0, 1.0, 2.0),
     }
-    T3 = [jnp.stack([t, -t, 2 * t]) for t in t0]
+    if args.reference:
+        import dataclasses
+        from jsph.physics import traced_reference
+
+        def ref_of(X, V):
+            L, pairs, _ = traced_reference.kernel_data(X, V, model.nbr, model.nbr_mask, model.h)
+            return {"X": X, "volume": V, "L": L, "pairs": {k: pairs[k] for k in model.pairs}}
+        X0, V0 = f32(model.X), f32(model.volume)
+        ref0, dref = jax.jvp(ref_of, (X0, V0), (f32(1e-5 * r.standard_normal(X0.shape)),
+                                                 f32(0.05 * r.standard_normal(V0.shape)) * V0))
+        p0.append(ref0)
+        t0.append(dref)
+        ops = {k: (lambda f: lambda x, v, m, P, F, ref: f(dataclasses.replace(model, **ref),
+                                                          x, v, m, P, F))(f)
+               for k, f in base.items()}
+    else:
+        ops = {k: (lambda f: lambda *p: f(model, *p))(f) for k, f in base.items()}
+    stack3 = lambda t: (np.stack([t] * 3) if t.dtype == jax.dtypes.float0
+                        else jnp.stack([t, -t, 2 * t]))
+    T3 = jax.tree.map(stack3, t0)
     out = {"particles": n, "neighbour_slots": int(model.pairs["j"].shape[0]),
-           "load_average_start": os.getloadavg(), "ops": {}}
+           "reference_tangents": args.reference, "load_average_start": os.getloadavg(),
+           "ops": {}}
     for name, op in ops.items():
         progs = {"forward": (jax.jit(lambda p: op(*p)), (p0,))}
         for rule in ("native", "pure"):
@@ -75,7 +100,7 @@ def main():
         print(name, json.dumps(out["ops"][name]), flush=True)
     out["load_average_end"] = os.getloadavg()
     from _common import write
-    print(write("tangents.json", out))
+    print(write("tangents_reference.json" if args.reference else "tangents.json", out))
 
 
 if __name__ == "__main__":

@@ -605,6 +605,67 @@ def test_native_viscosity_tangent_kernel_equals_jax(dim, name):
                     jax.jit(jax.grad(loss(b), argnums=(0, 1)))(*P)) < 1e-10
 
 
+def _reference_inputs(model, seed):
+    """(ref, dref): the reference data of `model` as a traced update makes them
+    (`traced_reference.kernel_data` of X and V: L and the pair weights) and their tangents for
+    a random (dX, dV), as a rollout carries them after an update."""
+    from jsph.physics import traced_reference
+    r = np.random.default_rng(seed)
+    X, V = jnp.asarray(model.X), jnp.asarray(model.volume)
+    dX = jnp.asarray(1e-5 * r.standard_normal(X.shape))
+    dV = jnp.asarray(0.05 * r.standard_normal(V.shape)) * V
+
+    def ref(X, V):
+        L, pairs, _ = traced_reference.kernel_data(X, V, model.nbr, model.nbr_mask, model.h)
+        return {"X": X, "volume": V, "L": L, "pairs": {k: pairs[k] for k in model.pairs}}
+    return jax.jvp(ref, (X, V), (dX, dV))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("name", ["F", "force", "hourglass_energy", "viscosity", "fused"])
+def test_native_tangents_in_the_reference_data_equal_jax(dim, name):
+    """After a traced reference update (jsph.physics.traced_reference) the reference data X, V,
+    L and the pair weights carry tangents. Per op, float64, irregular reference, tangents in the
+    run's inputs and in the reference data at once (the masses fixed): the native tangent (the
+    op's own part, the stored-weight parts, the hourglass sums' reference op) equals the pure-JAX
+    JVP to 1e-10, for one direction and three in a vmap, and reverse mode equals the pure one;
+    and the native tangent program has no pair gather (no pure-JAX fallback)."""
+    import dataclasses
+    a, b = _irregular_models(dim)
+    p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
+    t0[0] = t0[0] - a.X
+    t0[4] = t0[4] - jnp.eye(dim)
+    t0[2] = jnp.zeros_like(t0[2])                       # masses fixed, as in a run
+    r0, dr = _reference_inputs(a, 2)
+    # at fixed reference weights the op's own part alone; the reference tangent must matter
+    g = lambda M: (lambda x, v, P, F, ref: OPS[name](dataclasses.replace(M, **ref), x, v, p0[2],
+                                                     P, F))
+    P = (p0[0], p0[1], p0[3], p0[4], r0)
+    T = (t0[0], t0[1], t0[3], t0[4], dr)
+    ja = jax.jit(lambda: jax.jvp(g(a), P, T)[1])()
+    jb = jax.jit(lambda: jax.jvp(g(b), P, T)[1])()
+    T0 = T[:4] + (jax.tree.map(jnp.zeros_like, dr),)
+    j0 = jax.jit(lambda: jax.jvp(g(a), P, T0)[1])()
+    assert _max_rel(ja, j0) > 1e-3, name
+    assert _max_rel(ja, jb) < 1e-10, name
+    T3 = jax.tree.map(lambda t: np.stack([t] * 3) if t.dtype == jax.dtypes.float0 else
+                      jnp.stack([t, -0.5 * t, t * t]), T)
+    dirs = lambda M: jax.vmap(lambda *t: jax.jvp(g(M), P, t)[1])
+    va, vb = jax.jit(dirs(a))(*T3), jax.jit(dirs(b))(*T3)
+    for q in range(3):
+        assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 1e-10
+    assert "gather" not in str(jax.make_jaxpr(dirs(b))(*T3)), name
+    w = [jnp.asarray(np.random.default_rng(3).standard_normal(u.shape)) for u in jax.tree.leaves(ja)]
+    loss = lambda M: (lambda *p: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(g(M)(*p)))))
+    args = (0, 2, 4) if name in ("force",) else (0, 1, 4) if name in ("viscosity", "fused") \
+        else (0, 3, 4)
+    grads = [[u for u in jax.tree.leaves(jax.jit(jax.grad(loss(M), argnums=args,
+                                                          allow_int=True))(*P))
+              if u.dtype != jax.dtypes.float0] for M in (a, b)]
+    for u, z in zip(*grads):           # leaves the op does not read have zero gradients
+        assert float(jnp.max(jnp.abs(z - u))) <= 1e-10 * float(jnp.max(jnp.abs(u))), name
+
+
 def test_packed_viscosity_tangent_equals_jax():
     """float32 in 3-D: the viscosity tangent kernels take the packed rows where simd_path() names
     a packed variant (the pair weights recomputed from X, V, L: doubling the stored ones leaves
@@ -765,8 +826,8 @@ def test_a_call_that_breaks_the_table_is_refused():
     x = jnp.zeros((4, 3), jnp.float32)
     shapes = lambda x, *_: jax.ShapeDtypeStruct(x.shape, x.dtype)
     with pytest.raises(TypeError, match="'grad'.*attributes"):
-        native.ffi._native_call("grad", shapes, {"h": 1.0, "k": 2})
-    call = native.ffi._native_call("grad", shapes, {"h": 1.0})
+        native.ffi._native_call("grad", shapes, {"h": 1.0, "stored": 0, "k": 2})
+    call = native.ffi._native_call("grad", shapes, {"h": 1.0, "stored": 0})
     with pytest.raises(TypeError, match="'grad': 5 arrays"):
         call(x, jnp.zeros((1, 4), jnp.int32), x, x, x)
     with pytest.raises(TypeError, match="argument 'j'"):

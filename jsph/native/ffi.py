@@ -2,15 +2,21 @@
 `jax.custom_jvp` (`wrap`) or a primitive with linear tangent and transpose rules (`linear`);
 `kernel` picks it or the pure-JAX function by the model's option 'kernels'.
 
-Differentiation and batching keep working: each native op is a `jax.custom_jvp`. The ops that
-are linear in their differentiated inputs for the model's fixed reference data (F in x, the
-internal force in P, the energy-form hourglass sums in (x, F)) take as tangent the native loop
-applied to the tangents (`linear`), with the pure-JAX transpose for reverse mode; the others
-(viscosity and the fused F + viscosity op, Ganzenmüller's hourglass force, the Johnson–Cook
-update) take the JAX derivative of the pure-JAX function, at the pure-JAX speed, and the
-contact solve its implicit derivative (`contact.solve._jacobi_tangent`). Both give the pure-JAX derivatives to round-off
+Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
+is a sum of native parts (`wrap`), one per group of arguments in which the op is linear. F is
+linear in x and in the stored weights g, the internal force in P, in (c, gsum) and in V, the
+energy-form hourglass sums in (x, F) and in hg, the viscosity sums in dwdr: each such part is
+the native loop on the tangents (`linear`; the weights' parts on the stored weights, attribute
+`stored`), with the pure-JAX transpose for reverse mode. The viscosity sums in (x, v) and the
+hourglass sums in X are not linear: their parts are native tangent kernels, the derivative
+written out in C++. The reference data (X, V, L, the weights) have tangents only in a rollout
+that updates its reference (`jsph.physics.traced_reference`); elsewhere those parts are skipped
+(symbolic zeros). Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX
+derivative of the pure-JAX function, and the contact solve its implicit derivative
+(`contact.solve._jacobi_tangent`). All equal the pure-JAX derivatives to round-off
 (tests/test_native.py). `vmap` runs the batch members one after the other through the native
-loop (`vmap_method="sequential"`), tangent directions included.
+loop (`vmap_method="sequential"`), tangent directions included, except the tangent kernels
+that take the batch axes themselves (`Op.batched`).
 """
 from __future__ import annotations
 
@@ -79,9 +85,9 @@ def instantiate(t, p):
 
 
 # ---------------------------------------------------------------------------------------------
-# Native tangents of the linear pair sums. F = sum_j (x_j - x_i) (x) L_i gw_ij is linear in x,
-# the internal force in P, the energy-form hourglass sums in (x, F) together, for the fixed
-# reference data of the model (neighbours, weights, X, V, L). For those ops the JVP is the native
+# Native tangents of the linear pair sums. F = sum_j (x_j - x_i) (x) L_i gw_ij is linear in x
+# (and in g), the internal force in P, the energy-form hourglass sums in (x, F) together, each
+# for fixed values of its other arguments. For those ops the JVP is the native
 # op applied to the tangent, and the transpose (reverse mode) is the pure-JAX transpose of the
 # pure function (its vjp), the adjoint pair sum. A primitive carries that pair of
 # rules (jvp: linear; transpose: pure; vmap: one native call per batch member, e.g. per tangent
@@ -207,30 +213,56 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, **attrs):
     return f
 
 
+def _substituted(primals, group, dts):
+    """primals with the arguments at the positions `group` replaced by dts (in order)."""
+    it = iter(dts)
+    return [next(it) if i in group else p for i, p in enumerate(primals)]
+
+
+def stored_part(op: str, pure, out_shapes, group, n_pure: int | None = None, **attrs):
+    """A part of `wrap`'s tangent (`parts`): the native op run on the stored pair weights
+    (attribute stored=1, the portable loop) with the arguments at `group` replaced by their
+    tangents, for an op that is linear in those arguments jointly (the pair weights: F is linear
+    in g, the force in (c, gsum) and in V, the viscosity sums in dwdr), which is the derivative
+    in them where the op is multilinear in `group` and the other parts' arguments."""
+    lin = linear(op, pure, out_shapes, group, n_pure, **{**attrs, "stored": 1})
+    return tuple(group), lambda primals, dts: lin(*_substituted(primals, group, dts))
+
+
 def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, jvp=None,
-         **attrs):
+         weights=(), parts=(), **attrs):
     """The native op `jsph_<op>_<dtype>` as a function of arrays: its value comes from the C++
     loop, its derivatives from `jax.jvp(pure)` of the first `n_pure` arrays (all by default).
     Arrays past those are read by the native loop only: the reference geometry (X, V, L) from
-    which the packed loops recompute the stored pair weights that `pure` reads; they are fixed
-    data of the model, and their tangents are dropped, as the stored weights' are.
+    which the packed loops recompute the stored pair weights that `pure` reads; their tangents
+    are dropped, as they are the tangents of the stored weights, which `pure` and `parts` read.
     `out_shapes(*arrays)` gives the result ShapeDtypeStructs; `attrs` are static numbers passed to
     the C++ side only (e.g. h; ints as int64, other numbers as float64).
 
-    Native tangents: `linear_in` (positions among the first n_pure) names the arguments in which
-    the op is linear, jointly, for fixed values of the others. Where the others' tangents are
-    zero (the model's reference data, constant in a run) the tangent is the native op on the
-    tangents of those arguments (`linear`); otherwise it is `jax.jvp(pure)`. `jvp(primals,
+    Native tangents: the derivative is a sum of parts, each a pair (positions among the first
+    n_pure, fn(primals, tangents at those positions) -> output tangent), for an op that is
+    multilinear in the parts' argument groups (the partial derivative in one group is then the
+    op with that group's arguments replaced by their tangents). `linear_in` is the group of the
+    run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`);
+    `weights`, groups of stored pair weights (`stored_part`), and `parts`, any others, add the
+    derivative in the reference data, whose tangents are non-zero in a rollout that updates its
+    reference configuration (`jsph.physics.traced_reference`). Where
+    a non-zero tangent falls outside every part, the tangent is `jax.jvp(pure)`. `jvp(primals,
     tangents, out)`, where given, is tried first: it gets the tangents with symbolic zeros
     (`jax.custom_derivatives.SymbolicZero`) and the native outputs, and returns the output
-    tangents, or None for the pure rule."""
+    tangents, or None for the parts and then the pure rule."""
     reason = _load()            # registers the targets (a model may say 'native' without resolve)
     if reason:
         raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
                                 f"{reason}")
     call = _native_call(op, out_shapes, attrs)
-    lin_fn = None if linear_in is None else linear(op, pure, out_shapes, linear_in, n_pure,
-                                                   **attrs)
+    all_parts = [stored_part(op, pure, out_shapes, g, n_pure, **attrs) for g in weights]
+    all_parts += list(parts)
+    if linear_in is not None:
+        lin_fn = linear(op, pure, out_shapes, linear_in, n_pure, **attrs)
+        all_parts.insert(0, (tuple(linear_in),
+                             lambda primals, dts: lin_fn(*_substituted(primals, linear_in, dts))))
+    covered = {i for group, _ in all_parts for i in group}
 
     @jax.custom_jvp
     def f(*arrays):
@@ -243,14 +275,14 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
             got = jvp(primals, tangents, out)
             if got is not None:
                 return out, got
-        if lin_fn is not None and all(is_zero(t) for i, t in enumerate(tangents[:k])
-                                      if i not in linear_in):
-            if all(is_zero(tangents[i]) for i in linear_in):
-                out = call(*primals)
+        live = {i for i in range(k) if not is_zero(tangents[i])}
+        if all_parts and live <= covered:
+            out = call(*primals)
+            terms = [fn(primals, [instantiate(tangents[i], primals[i]) for i in group])
+                     for group, fn in all_parts if live & set(group)]
+            if not terms:
                 return out, jax.tree_util.tree_map(jnp.zeros_like, out)
-            lin_t = [instantiate(tangents[i], primals[i]) if i in linear_in else p
-                     for i, p in enumerate(primals)]
-            return call(*primals), lin_fn(*lin_t)
+            return out, jax.tree_util.tree_map(lambda *t: sum(t[1:], t[0]), *terms)
         return jax.jvp(pure, primals[:k], tuple(instantiate(t, p) for t, p in
                                                 zip(tangents[:k], primals[:k])))
     f.defjvp(_jvp, symbolic_zeros=True)
@@ -258,17 +290,17 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
 
 
 def kernel(model, op: str, pure, out_shapes, native_attrs: dict | None = None, linear_in=None,
-           jvp=None, **attrs):
+           jvp=None, weights=(), parts=(), **attrs):
     """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
     `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the op's first
     `OP_TABLE[op].n_pure` arrays (all where None; the rest are the native side's own, see
     `wrap`) plus `attrs` as keywords; the native side gets `attrs` and `native_attrs` as FFI
-    attributes. `linear_in` and `jvp` choose native tangents (see `wrap`)."""
+    attributes. `linear_in`, `weights`, `parts` and `jvp` choose native tangents (see `wrap`)."""
     n_pure = OP_TABLE[op].n_pure
     bound = functools.partial(pure, **attrs)
     if model.option("kernels", "jax") == "native":
-        return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp, **attrs,
-                    **(native_attrs or {}))
+        return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp,
+                    weights=weights, parts=parts, **attrs, **(native_attrs or {}))
     if n_pure is None:
         return bound
     return lambda *arrays: bound(*arrays[:n_pure])

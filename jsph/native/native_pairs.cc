@@ -27,6 +27,8 @@
 //   (float32 in 3-D on a CPU with AVX-512 or AVX2+FMA, chosen at run time: grad,
 //   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
 //   from packed 64-byte rows, see native_simd.h and native_packed.h)
+//   jsph_hourglass_energy_ref_jvp  the tangent of jsph_hourglass_energy in the reference data
+//                   (dX, dhg): a traced reference update (portable loop, reads stored hg)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
 //                   directions (dx, dv), several directions per call (viscosity_jvp_block;
 //                   float32 3-D: viscosity_jvp_block16 on packed rows, one pass per direction)
@@ -176,6 +178,51 @@ void hourglass_energy_block(const T* __restrict x, const T* __restrict F,
   for (int64_t i = i0; i < i1; ++i) {
     for (int a = 0; a < D; ++a) s[i * D + a] = acc[a][i - i0];
     for (int c = 0; c < D * D; ++c) Pi[i * D * D + c] = accP[c][i - i0];
+  }
+}
+
+// The tangent of hourglass_energy_block in the reference data (X, hg), for a traced reference
+// update: with delta = 1/2 (F_i + F_j) X_ij - x_ij and ddelta = 1/2 (F_i + F_j) dX_ij,
+//   ds_i  = sum_k dhg delta + hg ddelta,
+//   dPi_i = sum_k dhg delta (x) X_ij + hg (ddelta (x) X_ij + delta (x) dX_ij).
+template <typename T, int D>
+void hourglass_energy_ref_jvp_block(const T* __restrict x, const T* __restrict F,
+                                    const int32_t* __restrict j, const T* __restrict X,
+                                    const T* __restrict hg, const T* __restrict dX,
+                                    const T* __restrict dhg, T* __restrict ds, T* __restrict dPi,
+                                    int64_t n, int64_t K, int64_t i0, int64_t i1) {
+  T acc[D][kBlock] = {}, accP[D * D][kBlock] = {};
+  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* hk = hg + k * n;
+    const T* dhk = dhg + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      const T* Fi = F + i * D * D;
+      const T* Fj = F + jj * D * D;
+      T Xij[D], dXij[D];
+      for (int b = 0; b < D; ++b) {
+        Xij[b] = X[jj * D + b] - X[i * D + b];
+        dXij[b] = dX[jj * D + b] - dX[i * D + b];
+      }
+      for (int a = 0; a < D; ++a) {
+        T pred = 0, dpred = 0;
+        for (int b = 0; b < D; ++b) {
+          const T Fab = Fi[a * D + b] + Fj[a * D + b];
+          pred += Fab * Xij[b];
+          dpred += Fab * dXij[b];
+        }
+        const T delta = T(0.5) * pred - (x[jj * D + a] - x[i * D + a]);
+        const T w = dhk[i] * delta, hd = hk[i] * T(0.5) * dpred, hdelta = hk[i] * delta;
+        acc[a][l] += w + hd;
+        for (int b = 0; b < D; ++b) accP[a * D + b][l] += (w + hd) * Xij[b] + hdelta * dXij[b];
+      }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    for (int a = 0; a < D; ++a) ds[i * D + a] = acc[a][i - i0];
+    for (int c = 0; c < D * D; ++c) dPi[i * D * D + c] = accP[c][i - i0];
   }
 }
 
@@ -358,11 +405,14 @@ ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, in
 
 // The pair ops' arguments: the arrays of the pure-JAX function of jsph.physics.sph (which the portable
 // loops read), then the reference geometry the packed loops recompute the pair weights from
-// (X, V and L, with the attribute h).
+// (X, V and L, with the attribute h). With the attribute `stored` non-zero, grad, grad_viscosity,
+// force and viscosity run the portable loop, which reads the stored weights: their tangents in
+// the weights (a traced reference update, jsph.physics.traced_reference) are these ops applied
+// to the weights' tangents, which the packed loops, recomputing the weights, cannot read.
 template <ffi::DataType DT>
 ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
                     ffi::Buffer<DT> g, ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
-                    double h, ffi::ResultBuffer<DT> F) {
+                    double h, int64_t stored, ffi::ResultBuffer<DT> F) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -370,7 +420,8 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
   const T *px = x.typed_data(), *pg = g.typed_data();
   const int32_t* pj = j.typed_data();
   T* pF = F->typed_data();
-  if (auto e = packed_call<DT>(
+  if (!stored)
+    if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), nullptr, nullptr, i0, i1);
@@ -378,7 +429,7 @@ ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S3
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.template grad_block16<false>(p, pj, L.typed_data(), T(h), pF, nullptr, nullptr, n, K, i0, i1);
           }))
-    return *e;
+      return *e;
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1); });
   });
@@ -390,8 +441,9 @@ template <ffi::DataType DT>
 ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                              ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
                              ffi::Buffer<DT> dwdr, ffi::Buffer<DT> X, ffi::Buffer<DT> vol,
-                             ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> F,
-                             ffi::ResultBuffer<DT> A, ffi::ResultBuffer<DT> B) {
+                             ffi::Buffer<DT> L, double h, int64_t stored,
+                             ffi::ResultBuffer<DT> F, ffi::ResultBuffer<DT> A,
+                             ffi::ResultBuffer<DT> B) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -400,7 +452,8 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
           *pg = g.typed_data(), *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pF = F->typed_data(), *pA = A->typed_data(), *pB = B->typed_data();
-  if (auto e = packed_call<DT>(
+  if (!stored)
+    if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.pack_grad(p, px, X.typed_data(), vol.typed_data(), T(h), pv, pm, i0, i1);
@@ -408,7 +461,7 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.template grad_block16<true>(p, pj, L.typed_data(), T(h), pF, pA, pB, n, K, i0, i1);
           }))
-    return *e;
+      return *e;
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       grad_block<T, d.value>(px, pj, pg, pF, n, K, i0, i1);
@@ -421,7 +474,8 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
 template <ffi::DataType DT>
 ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
                      ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
-                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, ffi::ResultBuffer<DT> f) {
+                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, int64_t stored,
+                     ffi::ResultBuffer<DT> f) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
   int D;
@@ -430,7 +484,8 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
           *pv = vol.typed_data();
   const int32_t* pj = j.typed_data();
   T* pf = f->typed_data();
-  if (auto e = packed_call<DT>(
+  if (!stored)
+    if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
@@ -438,7 +493,7 @@ ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.force_block16(p, pj, T(h), pf, n, K, i0, i1);
           }))
-    return *e;
+      return *e;
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
   });
@@ -503,9 +558,29 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
 }
 
 template <ffi::DataType DT>
+ffi::Error HourglassEnergyRefJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                                     ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X,
+                                     ffi::Buffer<DT> hg, ffi::Buffer<DT> dX, ffi::Buffer<DT> dhg,
+                                     double h, ffi::ResultBuffer<DT> ds,
+                                     ffi::ResultBuffer<DT> dPi) {
+  using T = ffi::NativeType<DT>;
+  int64_t n, K;
+  int D;
+  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
+  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    by_dim(D, [&](auto d) {
+      hourglass_energy_ref_jvp_block<T, d.value>(
+          x.typed_data(), F.typed_data(), j.typed_data(), X.typed_data(), hg.typed_data(),
+          dX.typed_data(), dhg.typed_data(), ds->typed_data(), dPi->typed_data(), n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
 ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
                          ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
-                         ffi::Buffer<DT> X, double h, ffi::ResultBuffer<DT> A,
+                         ffi::Buffer<DT> X, double h, int64_t stored, ffi::ResultBuffer<DT> A,
                          ffi::ResultBuffer<DT> B) {
   using T = ffi::NativeType<DT>;
   int64_t n, K;
@@ -515,7 +590,8 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           *pw = dwdr.typed_data();
   const int32_t* pj = j.typed_data();
   T *pA = A->typed_data(), *pB = B->typed_data();
-  if (auto e = packed_call<DT>(
+  if (!stored)
+    if (auto e = packed_call<DT>(
           pool, n, D, true,
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.pack_viscosity(p, px, pv, pm, X.typed_data(), i0, i1);
@@ -523,7 +599,7 @@ ffi::Error ViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
           [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
             impl.viscosity_block16(p, pj, T(h), pA, pB, n, K, i0, i1);
           }))
-    return *e;
+      return *e;
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       viscosity_block<T, d.value>(px, pv, pm, pj, pw, T(h), pA, pB, n, K, i0, i1);
@@ -865,6 +941,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
+                                    .Attr<int64_t>("stored")                                  \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosity##SUFFIX, GradViscosityImpl<DT>,             \
                                 ffi::Ffi::Bind()                                              \
@@ -879,6 +956,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
+                                    .Attr<int64_t>("stored")                                  \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
@@ -893,6 +971,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
+                                    .Attr<int64_t>("stored")                                  \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglass##SUFFIX, HourglassImpl<DT>,                     \
                                 ffi::Ffi::Bind()                                              \
@@ -917,6 +996,20 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergyRefJvp##SUFFIX,                          \
+                                HourglassEnergyRefJvpImpl<DT>,                                \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                     \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
@@ -927,6 +1020,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
+                                    .Attr<int64_t>("stored")                                  \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosityJvp##SUFFIX, ViscosityJvpImpl<DT>,               \

@@ -33,14 +33,20 @@ class Op(NamedTuple):
 
 
 _H = (("h", "double"),)
+# `stored` (0 or 1): 1 runs the portable loop on the stored pair weights, never the packed one
+# that recomputes them; the tangent in the weights is the op on their tangents (`wrap`'s parts).
+_HS = _H + (("stored", "int64_t"),)
 OP_TABLE = {op.name: op for op in (
-    Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _H, ("F",)),
-    Op("grad_viscosity", ("x", "v", "m", "j:i32", "g", "dwdr", "X", "vol", "L"), 6, _H,
+    Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _HS, ("F",)),
+    Op("grad_viscosity", ("x", "v", "m", "j:i32", "g", "dwdr", "X", "vol", "L"), 6, _HS,
        ("F", "A", "B")),
-    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _H, ("f",)),
+    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _HS, ("f",)),
     Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
     Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
-    Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _H, ("A", "B")),
+    # The tangent of hourglass_energy in the reference data (X, hg), portable loop.
+    Op("hourglass_energy_ref_jvp", ("x", "F", "j:i32", "X", "hg", "dX", "dhg"), 7, _H,
+       ("ds", "dPi")),
+    Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _HS, ("A", "B")),
     # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.
     Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv", "X"), 7, _H, ("dA", "dB"),
        batched=True),

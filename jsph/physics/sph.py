@@ -188,7 +188,8 @@ def deformation_gradient(model: Model, x):
     """F (n, d, d) from current positions x (n, d)."""
     pr = model.pairs
     grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
-                         native_attrs={"h": model.h}, linear_in=(0,))
+                         native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
+                         weights=((2,),))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
 
@@ -197,7 +198,8 @@ def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
-                          native_attrs={"h": model.h}, linear_in=(0,))
+                          native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
+                          weights=((2, 3), (4,)))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
 
@@ -228,7 +230,8 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
     vol = model.volume.astype(x.dtype)
     sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
                          lambda x, *_: (_like(x), _tensor(x)),
-                         native_attrs={"h": model.h}, linear_in=(0, 1))
+                         native_attrs={"h": model.h}, linear_in=(0, 1),
+                         parts=(_hourglass_reference_part(model.h),))
     s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
 
@@ -279,18 +282,20 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
     pr = model.pairs
     sums = native.kernel(model, "viscosity", _viscosity_sums,
                          lambda x, *_: (_like(x), _like(x)), h=model.h,
-                         jvp=_viscosity_tangent(model, grad=False))
+                         native_attrs={"stored": 0}, weights=((4,),),
+                         parts=(_viscosity_tangent(model, grad=False),))
     A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
     return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
 
 
 def _viscosity_tangent(model: Model, grad: bool):
-    """The `jvp` hook (`native.wrap`) of the viscosity sums (and of F with them, `grad`): the
-    native tangent kernel (`jsph_viscosity_jvp`, `jsph_grad_viscosity_jvp`: the derivative of
-    the pure sums, written out in native_pairs.cc) on the tangents of x and v, every direction
-    of a vmap in one call, where the masses, the neighbour list and the reference weights are
-    fixed (zero tangents, as in every run); else None, the pure rule. It is linear in the
-    tangents (`native.linear`), so reverse mode transposes the pure tangent map."""
+    """The part of the tangent (`native.wrap`'s `parts`) of the viscosity sums (and of F with
+    them, `grad`) in (x, v): the native tangent kernel (`jsph_viscosity_jvp`,
+    `jsph_grad_viscosity_jvp`: the derivative of the pure sums, written out in native_pairs.cc),
+    every direction of a vmap in one call. The sums are linear in the stored weights (g, dwdr:
+    the op's `weights`) and in the masses, so the tangent is this part plus the op on the
+    weights' tangents; a mass tangent (no part of its own) takes the pure rule. It is linear in
+    the tangents (`native.linear`), so reverse mode transposes the pure tangent map."""
     h = model.h
     if grad:
         def pure(x, v, m, j, g, dwdr, dx, dv):
@@ -309,16 +314,28 @@ def _viscosity_tangent(model: Model, grad: bool):
     # which only the packed loops read (they recompute the pair weights from it)
     tangent = native.linear(op, pure, shapes, lin=(k, k + 1), n_pure=k + 2, h=h)
 
-    def jvp(primals, tangents, out):
-        if not all(native.is_zero(tangents[i]) for i in fixed):
-            return None
-        if native.is_zero(tangents[0]) and native.is_zero(tangents[1]):
-            return tuple(jnp.zeros_like(o) for o in out)
-        x, v = primals[0], primals[1]
-        dx, dv = native.instantiate(tangents[0], x), native.instantiate(tangents[1], v)
-        return tuple(tangent(x, v, *[primals[i] for i in fixed], dx, dv,
+    def part(primals, dts):
+        return tuple(tangent(*primals[:2], *[primals[i] for i in fixed], *dts,
                              *[primals[i] for i in geometry]))
-    return jvp
+    return (0, 1), part
+
+
+def _hourglass_reference_part(h: float):
+    """The part of the energy-form hourglass sums' tangent (`native.wrap`'s `parts`) in the
+    reference data (X, hg), non-zero in a rollout that updates its reference
+    (`jsph.physics.traced_reference`): the sums are not linear in X (delta and the outer factor
+    both hold X_ij), so this is its own native op, `jsph_hourglass_energy_ref_jvp`, the
+    derivative of `_hourglass_energy_sums` in (X, hg) written out (native_pairs.cc); linear in
+    (dX, dhg), with the pure tangent map as its transpose."""
+    def pure(x, F, j, X, hg, dX, dhg):
+        return jax.jvp(lambda X, hg: _hourglass_energy_sums(x, F, j, X, hg), (X, hg),
+                       (dX, dhg))[1]
+    tangent = native.linear("hourglass_energy_ref_jvp", pure,
+                            lambda x, *_: (_like(x), _tensor(x)), lin=(5, 6), h=h)
+
+    def part(primals, dts):
+        return tuple(tangent(*primals[:5], *dts))
+    return (3, 4), part
 
 
 def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
@@ -339,7 +356,8 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
 
     sums = native.kernel(model, "grad_viscosity", pure,
                          lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h,
-                         jvp=_viscosity_tangent(model, grad=True))
+                         native_attrs={"stored": 0}, weights=((4, 5),),
+                         parts=(_viscosity_tangent(model, grad=True),))
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))
