@@ -180,6 +180,27 @@ def _solve_problem(s, rng_seed=0):
             ims + s * dims, np.max(np.abs(vs)), np.zeros(ka))
 
 
+def _check_implicit(implicit, unrolled_tol):
+    """implicit(s) -> (vs, P) of the solve of `_solve_problem(s)`: its JVP at s = 0 equals
+    central differences of the converged solve (400 unrolled sweeps) to 1e-8 and the AD through
+    those sweeps to `unrolled_tol`, and so does its reverse-mode gradient of a scalar loss."""
+    def unrolled(s):
+        return solve._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
+    h = 1e-6
+    fd = [(p - m) / (2 * h) for p, m in zip(unrolled(h), unrolled(-h))]
+    ji = jax.jit(lambda s: jax.jvp(implicit, (s,), (1.0,))[1])(0.0)
+    ju = jax.jit(lambda s: jax.jvp(unrolled, (s,), (1.0,))[1])(0.0)
+    for i in range(2):
+        scale = float(jnp.max(jnp.abs(fd[i])))
+        assert scale > 0
+        assert float(jnp.max(jnp.abs(ji[i] - fd[i]))) < 1e-8 * scale
+        assert float(jnp.max(jnp.abs(ji[i] - ju[i]))) < unrolled_tol * scale
+    loss = lambda f: (lambda s: jnp.sum(f(s)[0] ** 2) + jnp.sum(jnp.sin(f(s)[1])))
+    gi = jax.jit(jax.grad(loss(implicit)))(0.0)
+    gu = jax.jit(jax.grad(loss(unrolled)))(0.0)
+    assert float(gi) == pytest.approx(float(gu), rel=unrolled_tol)
+
+
 @pytest.mark.parametrize("fixed,accel", [(False, False), (True, False), (False, True)])
 def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed, accel):
     """The contact solve's implicit derivative (contact.solve._jacobi_tangent: the linear system of
@@ -196,18 +217,32 @@ def test_implicit_solve_derivative_equals_unrolled_and_finite_differences(fixed,
         return solve._jacobi_implicit(*_solve_problem(s), tol=1e-15, iters=400, fixed=fixed,
                                       accel=accel)[:2]
 
-    def unrolled(s):
-        return solve._jacobi(*_solve_problem(s), tol=1e-15, iters=400, fixed=True)[:2]
-    h = 1e-6
-    fd = [(p - m) / (2 * h) for p, m in zip(unrolled(h), unrolled(-h))]
-    ji = jax.jit(lambda s: jax.jvp(implicit, (s,), (1.0,))[1])(0.0)
-    ju = jax.jit(lambda s: jax.jvp(unrolled, (s,), (1.0,))[1])(0.0)
-    for i in range(2):
-        scale = float(jnp.max(jnp.abs(fd[i])))
-        assert scale > 0
-        assert float(jnp.max(jnp.abs(ji[i] - fd[i]))) < 1e-8 * scale
-        assert float(jnp.max(jnp.abs(ji[i] - ju[i]))) < 1e-12 * scale
-    loss = lambda f: (lambda s: jnp.sum(f(s)[0] ** 2) + jnp.sum(jnp.sin(f(s)[1])))
-    gi = jax.jit(jax.grad(loss(implicit)))(0.0)
-    gu = jax.jit(jax.grad(loss(unrolled)))(0.0)
-    assert float(gi) == pytest.approx(float(gu), rel=1e-12)
+    _check_implicit(implicit, unrolled_tol=1e-12)
+
+
+@pytest.mark.parametrize("accel", [False, True])
+def test_native_implicit_solve_derivative_equals_unrolled_and_finite_differences(accel):
+    """The native model's rule: the implicit derivative's linear system solved by the native
+    solve jsph_jacobi (`_jacobi_tangent(native_sweeps=True)`, equality bounds on the active set)
+    equals central finite differences to 1e-8 and the AD of the 400 unrolled sweeps to 1e-10,
+    forward and reverse (the solve's transpose), plain and accelerated. float64."""
+    from jsph import native
+    if not native.available():
+        pytest.skip(native.why_unavailable())
+    tol, iters = 1e-15, 400
+    shapes = lambda vs, *rest: (jax.ShapeDtypeStruct(vs.shape, vs.dtype),
+                                jax.ShapeDtypeStruct((len(rest[0]),), vs.dtype),
+                                jax.ShapeDtypeStruct((), vs.dtype),
+                                jax.ShapeDtypeStruct((), jnp.int32))
+    pure = lambda *a: solve._jacobi(*a, tol=tol, iters=iters, fixed=False, accel=accel)
+    f = native.wrap("jacobi", pure, shapes, tol=tol, iters=iters, accel=accel,
+                    jvp=lambda p, t, out: solve._jacobi_tangent(
+                        p, t, out, iters=iters, tol=tol, accel=accel, native_sweeps=True))
+
+    def implicit(s):
+        args = _solve_problem(s)
+        return f(*[jnp.asarray(q) for q in args[:9]], jnp.asarray(args[9], jnp.int32),
+                 *[jnp.asarray(q) for q in args[10:]])[:2]
+
+    assert "while" not in str(jax.make_jaxpr(lambda s: jax.jvp(implicit, (s,), (1.0,)))(0.0))
+    _check_implicit(implicit, unrolled_tol=1e-10)

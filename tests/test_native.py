@@ -723,12 +723,16 @@ def test_impact_tangents_native_equal_jax():
     hourglass, viscosity; 30 steps, float64, from the state of step 120, as the disc meets the substrate):
     the tangents of the final positions and velocities with respect to log E and to a scaling of
     the velocities, pushed in one batched pass, are the same with the native kernels (native
-    tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX loops, to 1e-10."""
+    tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX loops, to 1e-10.
+    The contact solve's implicit derivative is an iterative solve on both sides (native sweeps
+    and pure-JAX sweeps, each stopped at contact.tolerance by its own criterion), so the
+    tolerance is set to round-off here: the rules are compared, not two stopping points."""
     import dataclasses
     from jsph.step import make_step, rollout
     sims = {k: jsph.build(jsph.load_scene("disc2d", [
         "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
-        "material.plastic=false", "adhesion.relaxation=0.5", f"numerics.kernels={k}"]))
+        "material.plastic=false", "adhesion.relaxation=0.5", "contact.tolerance=1e-14",
+        "contact.iterations=5000", f"numerics.kernels={k}"]))
         for k in ("jax", "native")}
     s0 = simulate(sims["native"], n_steps=120)[0]
     out = {}

@@ -83,6 +83,10 @@ def _pad(a, value=0):
     return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], value, a.dtype)])
 
 
+def _like(a):
+    return jax.ShapeDtypeStruct(a.shape, a.dtype)
+
+
 def _apply(vs, ims, dP, nrm, i, j):
     """vs + the impulses dP along the normals nrm (k, d) on the pair ends i (+) and j (-); the
     sentinel row n_s takes the empty slots."""
@@ -185,7 +189,7 @@ def _nesterov_betas(iters: int) -> np.ndarray:
     return np.asarray(out)
 
 
-def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False):
+def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False, native_sweeps=False):
     """Tangent of the converged solve of `_jacobi` (its implicit derivative), from its optimality
     conditions instead of its sweeps. At the fixed point each constraint k is in one of three
     states: P_k > 0 (pushing: u_k = ulo_k), P_k < 0 below the cap (pulling: u_k = uhi_k), capped
@@ -199,7 +203,15 @@ def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False):
     primal's relative residual `tol` or after `iters` sweeps. The split weights w, wt and vref
     only steer the iteration: they do not move the fixed point and have no tangent here. Returns
     the tangents of (vs, P, res, sweeps). The warm start P0 only steers the iteration too: no
-    tangent."""
+    tangent.
+
+    `native_sweeps` (the native model's rule): the system is solved by the native solve
+    `jsph_jacobi` itself. On E with ulo = uhi = the right-hand side, no cap and zero starting
+    velocities, its projected sweep is exactly the linear Jacobi sweep y + (rhs - A y)/w (the
+    projection never binds), so one serial native call replaces the while loop of gathers and
+    scatters, which was the largest single cost of a forward-mode derivative of an impact
+    (benchmarks/gradients.py). It stops at max|dy| wt / vref < tol with vref = max|rhs| min(wt/w)
+    over E, at least as strict as the pure loop's max|rhs - A y| < tol max|rhs|."""
     vs, a, b, nrm, ulo, uhi, cap, w, wt, ok, ims, vref, _ = primals
     dvs, _, _, dnrm, dulo, duhi, dcap, _, _, _, dims, _, _ = (
         native.instantiate(t, p) for t, p in zip(tangents, primals))
@@ -241,7 +253,23 @@ def _jacobi_tangent(primals, tangents, out, *, iters, tol, accel=False):
             return k + 1, jnp.where(eq, y + r / w, 0.0), x, jnp.max(jnp.abs(jnp.where(eq, r, 0.0)))
         z = jnp.zeros_like(rhs)
         return jax.lax.while_loop(go, sweep, (0, z, z, scale))[1]
-    dPe = jax.lax.custom_linear_solve(A, rhs, sweeps, symmetric=True)
+
+    def native_solve(A, rhs):
+        del A                                  # the native sweeps apply the same operator
+        on = eq.astype(jnp.int32)
+        ratio = jnp.min(jnp.where(eq, wt / w, jnp.inf))
+        vref = jnp.maximum(jnp.max(jnp.abs(rhs)) * jnp.where(jnp.isfinite(ratio), ratio, 1.0),
+                           jnp.finfo(rhs.dtype).tiny)
+        t = jnp.where(eq, rhs, 0.0)
+        shapes = lambda v, *_: (_like(v), _like(rhs), jax.ShapeDtypeStruct((), rhs.dtype),
+                                jax.ShapeDtypeStruct((), jnp.int32))
+        call = native.ffi._native_call("jacobi", shapes, {"tol": tol, "iters": iters,
+                                                          "accel": int(accel)})
+        y = call(zero_v, a, b, nrm, t, t, jnp.full_like(t, jnp.inf), w, wt, on, ims,
+                 vref.astype(rhs.dtype), jnp.zeros_like(t))[1]
+        return jnp.where(eq, y, 0.0)
+    dPe = jax.lax.custom_linear_solve(A, rhs, native_solve if native_sweeps else sweeps,
+                                      symmetric=True)
     dP = dP0 + dPe
     _, dvs_out = jax.jvp(lambda vs, nrm, ims, P: _apply(vs, ims, P, nrm, a, b),
                          (vs, nrm, ims, P), (dvs, dnrm, dims, dP))

@@ -208,7 +208,7 @@ def contact_stage(model: Model, params, state: State, v_half, m):
     solve = native.kernel(model, "jacobi", pure, shapes,
                           tol=float(model.option("contact.tolerance")), iters=iters, accel=accel,
                           jvp=lambda p, t, out: _jacobi_tangent(
-                              p, t, out, iters=iters, accel=accel,
+                              p, t, out, iters=iters, accel=accel, native_sweeps=True,
                               tol=float(model.option("contact.tolerance"))))
     i32 = lambda t: t.astype(jnp.int32)
     key = _pair_key(a, b, ok, ns)
