@@ -226,6 +226,22 @@ void hourglass_energy_ref_jvp_block(const T* __restrict x, const T* __restrict F
   }
 }
 
+// The pair quantities both portable viscosity loops read: x_ij = x_i - x_j, v_ij = v_i - v_j,
+// r^2 = |x_ij|^2, v_ij.x_ij, and whether the pair acts (approaching, distinct positions).
+template <typename T, int D>
+inline bool viscosity_pair(const T* __restrict x, const T* __restrict v, int64_t i, int64_t jj,
+                           T* xij, T* vij, T& r2, T& vr) {
+  r2 = 0;
+  vr = 0;
+  for (int a = 0; a < D; ++a) {
+    xij[a] = x[i * D + a] - x[jj * D + a];
+    vij[a] = v[i * D + a] - v[jj * D + a];
+    r2 += xij[a] * xij[a];
+    vr += vij[a] * xij[a];
+  }
+  return (vr < 0) && (r2 > 0);
+}
+
 template <typename T, int D>
 void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __restrict m,
                      const int32_t* __restrict j, const T* __restrict dwdr, T h,
@@ -239,13 +255,8 @@ void viscosity_block(const T* __restrict x, const T* __restrict v, const T* __re
     const T* wk = dwdr + k * n;
     for (int64_t i = i0; i < i1; ++i) {
       const int64_t jj = jk[i], l = i - i0;
-      T xij[D], r2 = 0, vr = 0;
-      for (int a = 0; a < D; ++a) {
-        xij[a] = x[i * D + a] - x[jj * D + a];
-        r2 += xij[a] * xij[a];
-        vr += (v[i * D + a] - v[jj * D + a]) * xij[a];
-      }
-      const bool on = (vr < 0) && (r2 > 0);
+      T xij[D], vij[D], r2, vr;
+      const bool on = viscosity_pair<T, D>(x, v, i, jj, xij, vij, r2, vr);
       const T mu = h * vr / (r2 + eps2);
       const T w = on ? m[jj] * wk[i] / std::sqrt(on ? r2 : T(1)) : T(0);
       for (int a = 0; a < D; ++a) {
@@ -289,14 +300,8 @@ void viscosity_jvp_block(const T* __restrict x, const T* __restrict v, const T* 
     const T* gk = kGrad ? g + k * n * D : nullptr;
     for (int64_t i = i0; i < i1; ++i) {
       const int64_t jj = jk[i], l = i - i0;
-      T xij[D], vij[D], r2 = 0, vr = 0;
-      for (int a = 0; a < D; ++a) {
-        xij[a] = x[i * D + a] - x[jj * D + a];
-        vij[a] = v[i * D + a] - v[jj * D + a];
-        r2 += xij[a] * xij[a];
-        vr += vij[a] * xij[a];
-      }
-      const bool on = (vr < 0) && (r2 > 0);
+      T xij[D], vij[D], r2, vr;
+      const bool on = viscosity_pair<T, D>(x, v, i, jj, xij, vij, r2, vr);
       const T P = r2 + eps2, mu = h * vr / P;
       const T s = T(1) / std::sqrt(on ? r2 : T(1));
       const T c = on ? m[jj] * wk[i] : T(0);
