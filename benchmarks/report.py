@@ -462,6 +462,26 @@ def gradients_plastic() -> str:
     return _gradients("gradients_plastic.json")
 
 
+def gradients_plastic_quick() -> str:
+    return _gradients("gradients_plastic_quick.json")
+
+
+def tangents_reference() -> str:
+    d = load("tangents_reference.json")
+    names = {"F": "F", "force": "internal force", "hourglass_energy": "hourglass (energy form)",
+             "F_and_viscosity": "F + viscosity (fused)"}
+    out = ["| op | forward [ms] | 1 direction native [ms] | pure-JAX [ms] | 3 directions native [ms] | pure-JAX [ms] |",
+           "|---|---|---|---|---|---|"]
+    for k, r in d["ops"].items():
+        m = r["median_seconds"]
+        out.append(f"| {names.get(k, k)} | {1e3 * m['forward']:.2f} | {1e3 * m['jvp1_native']:.2f} | "
+                   f"{1e3 * m['jvp1_pure']:.2f} | {1e3 * m['jvp3_native']:.2f} | {1e3 * m['jvp3_pure']:.2f} |")
+    out += ["", f"Tangents in the run's inputs and in the reference data (X, V, L, pair weights), as "
+            f"after a traced reference update; {d['particles']:,} particles, {d['neighbour_slots']} "
+            f"neighbour slots, float32; medians of interleaved rounds; {cpu(d['machine'])}."]
+    return "\n".join(out)
+
+
 def _gradients(name: str) -> str:
     d = load(name)
     fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
@@ -731,6 +751,8 @@ TABLES = {
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
     "gradients": (gradients, ["gradients.json"]),
     "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
+    "gradients_plastic_quick": (gradients_plastic_quick, ["gradients_plastic_quick.json"]),
+    "tangents_reference": (tangents_reference, ["tangents_reference.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
