@@ -482,6 +482,20 @@ def tangents_reference() -> str:
     return "\n".join(out)
 
 
+def calibrate_iteration() -> str:
+    d = load("calibrate_iteration.json")
+    fw, it = d["forward_sweep"]["seconds"], d["iteration"]["seconds"]
+    out = ["| program | seconds | per step [s] | × forward sweep | goal |", "|---|---|---|---|---|",
+           f"| forward sweep (loss only) | {fw:.1f} | {fw / d['steps']:.2f} | 1 | |",
+           f"| calibration iteration (loss and d loss / d {', '.join(d['fit'])}) | {it:.1f} | "
+           f"{it / d['steps']:.2f} | {it / fw:.1f}× | ≤ {d['goal']:g}× |",
+           "", f"{len(d['velocities'])} velocities ({d['velocities'][0]:g}–{d['velocities'][-1]:g} m/s) "
+           f"in one vmapped batch, {d['particles']:,} particles, the first {d['steps']} steps; "
+           f"`{d['command']}`; {cpu(d['machine'])}, shared: load average "
+           f"{d['load_average_start'][0]:.0f} at the start, {d['load_average_end'][0]:.0f} at the end."]
+    return "\n".join(out)
+
+
 def _gradients(name: str) -> str:
     d = load(name)
     fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
@@ -753,6 +767,7 @@ TABLES = {
     "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "gradients_plastic_quick": (gradients_plastic_quick, ["gradients_plastic_quick.json"]),
     "tangents_reference": (tangents_reference, ["tangents_reference.json"]),
+    "calibrate_iteration": (calibrate_iteration, ["calibrate_iteration.json"]),
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),

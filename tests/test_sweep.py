@@ -156,6 +156,25 @@ def test_member_cond_branches_only_for_the_members_that_need_it():
     np.testing.assert_array_equal(y[0], x[0] * 2.0 + jnp.asarray([1.0, 2.0]))
 
 
+def test_member_cond_has_the_forward_derivative_of_its_branches():
+    """member_cond in forward mode, as the calibration's jacfwd takes it through the batched
+    traced reference updates (`gradients.outcomes_batch`): with the members' vmap inside the
+    jvp, with a vmap over tangent directions around it, and by jacfwd, the tangents equal the
+    analytic derivative of each member's branch (d sin(2x) = 2 cos(2x), d x^3 = 3 x^2)."""
+    import jax
+    import jax.numpy as jnp
+    from jsph.core.batching import member_cond
+    x = jnp.asarray([0.3, -1.2, 0.8, 2.0])
+    f = lambda x: member_cond(x > 0.5, lambda x: jnp.sin(2.0 * x), lambda x: x ** 3, x)
+    want = np.where(np.asarray(x) > 0.5, 2.0 * np.cos(2.0 * np.asarray(x)), 3.0 * np.asarray(x) ** 2)
+    inner = jax.jit(lambda t: jax.jvp(jax.vmap(f), (x,), (t,))[1])(jnp.ones(4))
+    dirs = jax.jit(jax.vmap(lambda t: jax.jvp(jax.vmap(f), (x,), (t,))[1]))(
+        jnp.stack([jnp.ones(4), 2.0 * jnp.ones(4)]))
+    jac = jax.jit(jax.jacfwd(lambda s: jax.vmap(f)(x * s)))(1.0)
+    for got in (inner, dirs[0], 0.5 * dirs[1], jac / x):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5)
+
+
 def test_vmapped_contact_step_rebuilds_candidates_only_in_a_branch(monkeypatch):
     """The contact candidate rebuild (an argsort of the surface particles) of a vmapped step
     stays inside a branch taken only when a member needs a rebuild: the vmapped step sorts

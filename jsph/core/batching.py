@@ -37,9 +37,13 @@ def member_cond(pred, fn, keep, operand):
     """`lax.cond(pred, fn, keep, operand)`, which under `vmap` evaluates `fn` only for the
     members whose `pred` holds, and not at all when none does.
 
-    `fn` and `keep` map the operand to outputs of one structure. The operand carries no tangents:
-    the batching rule is not differentiated, so `stop_gradient` what goes in (the branch's inputs
-    and outputs must be integer or non-differentiable data, as the contact candidate list is)."""
+    `fn` and `keep` map the operand to outputs of one structure. Forward mode works where the
+    jvp is taken outside the members' vmap: it then differentiates the cond and the map that
+    the batching rule emits (the calibration's jacfwd through the batched reference updates,
+    `runs.gradients.outcomes_batch`; tests/test_sweep.py). A jvp inside the members' vmap
+    (vmap of jvp of member_cond) goes through `custom_vmap`'s own JVP rule, which mis-batches
+    this rule's outputs (measured: wrong shapes), and reverse mode has no transpose: there,
+    `stop_gradient` what goes in, as the contact candidate rebuild does."""
     fn_x, fn_c = _explicit(fn, operand)
     keep_x, keep_c = _explicit(keep, operand)
 

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core.batching import member_cond
 from ..core.errors import ERR_DISTORTION, ERR_NEIGHBOR_OVERFLOW, ERR_REFERENCE
 from ..physics import terms, traced_reference
 from ..diagnostics import impactor_velocity, make_observe
@@ -134,10 +135,10 @@ def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,
 def outcomes_batch(sim, P, n_steps: int | None = None, n_end=None) -> dict:
     """`outcomes` of a batch of members (Params `P` with a leading member axis, step counts
     `n_end` (B,) or None), as `jax.vmap(outcomes)` gives them. On a scene that updates its
-    reference configuration the members step together and a step's updates run only when some
-    member needs one (a `lax.cond` on the batch, outside the members' `vmap`): under a `vmap` of
-    `outcomes` the per-member cond would become a select and rebuild every member's reference
-    at every step."""
+    reference configuration the members step together and a step's updates run only for the
+    members that need one (`core.batching.member_cond`): under a `vmap` of `outcomes` the
+    per-member cond would become a select and rebuild every member's reference at every step.
+    Forward-mode differentiable (calibrate's jacfwd), not reverse."""
     n = n_steps or sim.n_steps
     if not rereferences(sim):
         if n_end is None:
@@ -155,8 +156,11 @@ def outcomes_batch(sim, P, n_steps: int | None = None, n_end=None) -> dict:
         return jax.lax.cond(s.step < ne, lambda s: make_step(model(s))(p, s), lambda s: s, s)
 
     def member_update(s, due):
-        return jax.lax.cond(due, lambda s: traced_reference.update(model(s), s, sizes),
-                            lambda s: s, s)
+        # member_cond: under the members' vmap only the members that are due update (a lax.cond
+        # there would be a select, updating every member whenever one is due). It has a forward
+        # derivative (calibrate's jacfwd), no transpose: this batch is not reverse-differentiated.
+        return member_cond(due, lambda s: traced_reference.update(model(s), s, sizes),
+                           lambda s: s, s)
 
     ne = jnp.full(jax.tree_util.tree_leaves(P)[0].shape[:1], n, jnp.int32) if n_end is None \
         else n_end
@@ -164,8 +168,7 @@ def outcomes_batch(sim, P, n_steps: int | None = None, n_end=None) -> dict:
     def body(S, _):
         S = jax.vmap(member_step)(P, S, ne)
         due = (S.error & int(ERR_DISTORTION)) != 0
-        S = jax.lax.cond(jnp.any(due), lambda S: jax.vmap(member_update)(S, due),
-                         lambda S: S, S)
+        S = jax.vmap(member_update)(S, due)
         return S, jax.vmap(lambda p, s: make_observe(model(s))(p, s))(P, S)
 
     final, series = jax.lax.scan(body, jax.vmap(init)(P), None, length=n)
