@@ -48,13 +48,14 @@ def timed(fn, *args, repeats=3):
 @contextlib.contextmanager
 def pure_tangents(on: bool):
     """With on: every native pair op takes its tangent from the pure-JAX function (no native
-    tangents), by dropping wrap's linear_in / jvp arguments while the programs are traced; the
-    contact solve keeps its implicit derivative (its `jvp`), which defines the derivative. The
-    patch is on jsph.native.ffi.wrap, the name `native.kernel` calls."""
+    tangents), by dropping wrap's native tangent parts (linear_in, parts, jvp) while
+    the programs are traced; the contact solve keeps its implicit derivative (its `jvp`), which
+    defines the derivative. The patch is on jsph.native.ffi.wrap, the name `native.kernel`
+    calls."""
     from jsph.native import ffi
     orig = ffi.wrap
 
-    def pure_wrap(op, *a, linear_in=None, jvp=None, **k):
+    def pure_wrap(op, *a, linear_in=None, jvp=None, parts=(), **k):
         return orig(op, *a, jvp=jvp if op == "jacobi" else None, **k)
     if on:
         ffi.wrap = pure_wrap

@@ -666,6 +666,50 @@ def test_native_tangents_in_the_reference_data_equal_jax(dim, name):
         assert float(jnp.max(jnp.abs(z - u))) <= 1e-10 * float(jnp.max(jnp.abs(u))), name
 
 
+@pytest.mark.parametrize("name", ["force", "hourglass_energy", "viscosity", "fused"])
+def test_batched_reference_tangents_for_members_and_directions(name):
+    """The reference-data tangent kernels take every batch member and direction in one call
+    (jsph_force_weights_jvp, jsph_hourglass_energy_ref_jvp, jsph_viscosity_weights_jvp,
+    jsph_grad_viscosity_weights_jvp: `Op.batched`). 3-D, float64, irregular reference: three
+    sweep members, each with its own fields, reference and tangents, two directions each (a vmap
+    over members of a vmap over directions: the kernels' member groups), equal to the pure-JAX
+    JVP of each member and direction to 1e-10."""
+    import dataclasses
+    a, b = _irregular_models(3)
+    refs = [_reference_inputs(a, 2 + q) for q in range(3)]
+    fields = [_op_inputs(a, 5 + q) for q in range(3)]
+    tangents = [_op_inputs(a, 9 + q) for q in range(6)]
+    m = fields[0][2]
+
+    def g(M):
+        return lambda x, v, P, F, ref: OPS[name](dataclasses.replace(M, **ref), x, v, m, P, F)
+
+    def member(q):
+        f = fields[q]
+        return (f[0], f[1], f[3], f[4], refs[q][0])
+
+    def direction(q, r):
+        t = tangents[2 * q + r]
+        s = 1.0 if r == 0 else -0.7
+        return (t[0] - a.X, t[1], t[3], t[4] - jnp.eye(3),
+                jax.tree.map(lambda u: u if u.dtype == jax.dtypes.float0 else s * u,
+                             refs[q][1]))
+    stack = lambda trees: jax.tree.map(lambda *u: u[0] if u[0].dtype == jax.dtypes.float0
+                                       else jnp.stack(u), *trees)
+    Pm = stack([member(q) for q in range(3)])
+    Tm = stack([stack([direction(q, r) for r in range(2)]) for q in range(3)])
+    # float0 leaves (the integer neighbour lists) keep no batch axis
+    axes = lambda t: jax.tree.map(lambda u: None if u.dtype == jax.dtypes.float0 else 0, t)
+    mem = jax.jit(jax.vmap(lambda p, t: jax.vmap(lambda d: jax.jvp(g(b), p, d)[1],
+                                                 in_axes=(axes(t),))(t),
+                           in_axes=(axes(Pm), axes(Tm))))
+    got = mem(Pm, Tm)
+    for q in range(3):
+        for r in range(2):
+            want = jax.jit(lambda p, t: jax.jvp(g(a), p, t)[1])(member(q), direction(q, r))
+            assert _max_rel(want, jax.tree.map(lambda u: u[q, r], got)) < 1e-10, (name, q, r)
+
+
 def test_packed_viscosity_tangent_equals_jax():
     """float32 in 3-D: the viscosity tangent kernels take the packed rows where simd_path() names
     a packed variant (the pair weights recomputed from X, V, L: doubling the stored ones leaves

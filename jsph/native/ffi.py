@@ -4,15 +4,17 @@
 
 Differentiation and batching keep working: each native op is a `jax.custom_jvp` whose tangent
 is a sum of native parts (`wrap`), one per group of arguments in which the op is linear. F is
-linear in x and in the stored weights g, the internal force in P, in (c, gsum) and in V, the
-energy-form hourglass sums in (x, F) and in hg, the viscosity sums in dwdr: each such part is
-the native loop on the tangents (`linear`; the weights' parts on the stored weights, attribute
-`stored`), with the pure-JAX transpose for reverse mode. The viscosity sums in (x, v) and the
-hourglass sums in X are not linear: their parts are native tangent kernels, the derivative
-written out in C++. The reference data (X, V, L, the weights) have tangents only in a rollout
-that updates its reference (`jsph.physics.traced_reference`); elsewhere those parts are skipped
-(symbolic zeros). Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX
-derivative of the pure-JAX function, and the contact solve its implicit derivative
+linear in x and in the stored weights g, the internal force in P and (bilinearly) in (c, gsum)
+and V, the energy-form hourglass sums in (x, F) and in hg, the viscosity sums in dwdr (and g
+where fused with F): each such part is a native loop on the tangents (`linear`: the op itself
+on the run's inputs, the weights' own tangent ops on the weights' tangents, which the packed
+loops, recomputing the weights, cannot read), with the pure-JAX transpose for reverse mode.
+The viscosity sums in (x, v) and the hourglass sums in X are not linear: their parts are
+native tangent kernels, the derivative written out in C++. The reference data (X, V, L, the
+weights) have tangents only in a rollout that updates its reference
+(`jsph.physics.traced_reference`); elsewhere those parts are skipped (symbolic zeros).
+Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX derivative of the
+pure-JAX function, and the contact solve its implicit derivative
 (`contact.solve._jacobi_tangent`). All equal the pure-JAX derivatives to round-off
 (tests/test_native.py). `vmap` runs the batch members one after the other through the native
 loop (`vmap_method="sequential"`), tangent directions included, except the tangent kernels
@@ -219,18 +221,8 @@ def _substituted(primals, group, dts):
     return [next(it) if i in group else p for i, p in enumerate(primals)]
 
 
-def stored_part(op: str, pure, out_shapes, group, n_pure: int | None = None, **attrs):
-    """A part of `wrap`'s tangent (`parts`): the native op run on the stored pair weights
-    (attribute stored=1, the portable loop) with the arguments at `group` replaced by their
-    tangents, for an op that is linear in those arguments jointly (the pair weights: F is linear
-    in g, the force in (c, gsum) and in V, the viscosity sums in dwdr), which is the derivative
-    in them where the op is multilinear in `group` and the other parts' arguments."""
-    lin = linear(op, pure, out_shapes, group, n_pure, **{**attrs, "stored": 1})
-    return tuple(group), lambda primals, dts: lin(*_substituted(primals, group, dts))
-
-
 def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, jvp=None,
-         weights=(), parts=(), **attrs):
+         parts=(), **attrs):
     """The native op `jsph_<op>_<dtype>` as a function of arrays: its value comes from the C++
     loop, its derivatives from `jax.jvp(pure)` of the first `n_pure` arrays (all by default).
     Arrays past those are read by the native loop only: the reference geometry (X, V, L) from
@@ -244,9 +236,10 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     multilinear in the parts' argument groups (the partial derivative in one group is then the
     op with that group's arguments replaced by their tangents). `linear_in` is the group of the
     run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`);
-    `weights`, groups of stored pair weights (`stored_part`), and `parts`, any others, add the
-    derivative in the reference data, whose tangents are non-zero in a rollout that updates its
-    reference configuration (`jsph.physics.traced_reference`). Where
+    `parts`, the others (`jsph.physics.sph`: tangent kernels of their own, several directions
+    per call), add the derivative in (x, v) for the viscosity sums and in the reference data,
+    whose tangents are non-zero in a rollout that updates its reference configuration
+    (`jsph.physics.traced_reference`). Where
     a non-zero tangent falls outside every part, the tangent is `jax.jvp(pure)`. `jvp(primals,
     tangents, out)`, where given, is tried first: it gets the tangents with symbolic zeros
     (`jax.custom_derivatives.SymbolicZero`) and the native outputs, and returns the output
@@ -256,8 +249,7 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
         raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
                                 f"{reason}")
     call = _native_call(op, out_shapes, attrs)
-    all_parts = [stored_part(op, pure, out_shapes, g, n_pure, **attrs) for g in weights]
-    all_parts += list(parts)
+    all_parts = list(parts)
     if linear_in is not None:
         lin_fn = linear(op, pure, out_shapes, linear_in, n_pure, **attrs)
         all_parts.insert(0, (tuple(linear_in),
@@ -290,17 +282,17 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
 
 
 def kernel(model, op: str, pure, out_shapes, native_attrs: dict | None = None, linear_in=None,
-           jvp=None, weights=(), parts=(), **attrs):
+           jvp=None, parts=(), **attrs):
     """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
     `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the op's first
     `OP_TABLE[op].n_pure` arrays (all where None; the rest are the native side's own, see
     `wrap`) plus `attrs` as keywords; the native side gets `attrs` and `native_attrs` as FFI
-    attributes. `linear_in`, `weights`, `parts` and `jvp` choose native tangents (see `wrap`)."""
+    attributes. `linear_in`, `parts` and `jvp` choose native tangents (see `wrap`)."""
     n_pure = OP_TABLE[op].n_pure
     bound = functools.partial(pure, **attrs)
     if model.option("kernels", "jax") == "native":
         return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp,
-                    weights=weights, parts=parts, **attrs, **(native_attrs or {}))
+                    parts=parts, **attrs, **(native_attrs or {}))
     if n_pure is None:
         return bound
     return lambda *arrays: bound(*arrays[:n_pure])

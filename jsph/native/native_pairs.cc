@@ -29,6 +29,11 @@
 //   from packed 64-byte rows, see native_simd.h and native_packed.h)
 //   jsph_hourglass_energy_ref_jvp  the tangent of jsph_hourglass_energy in the reference data
 //                   (dX, dhg): a traced reference update (portable loop, reads stored hg)
+//   jsph_grad_weights_jvp, jsph_viscosity_weights_jvp, jsph_grad_viscosity_weights_jvp,
+//   jsph_force_weights_jvp  the tangents of F, the viscosity sums (and F with them) and the force
+//                   in their pair weights (and V) after a traced reference update (portable)
+//   (the tangent ops take every direction and sweep member of a vmap in one call: TangentBatch;
+//   the directions of one primal share one pass over the pairs, kDir at a time)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
 //                   directions (dx, dv), several directions per call (viscosity_jvp_block;
 //                   float32 3-D: viscosity_jvp_block16 on packed rows, one pass per direction)
@@ -38,6 +43,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <initializer_list>
 #include <optional>
 #include <tuple>
 #include <vector>
@@ -181,49 +187,66 @@ void hourglass_energy_block(const T* __restrict x, const T* __restrict F,
   }
 }
 
+// Tangent directions per pass of the batched tangent loops (their accumulators' leading size).
+constexpr int kDir = 4;
+
 // The tangent of hourglass_energy_block in the reference data (X, hg), for a traced reference
 // update: with delta = 1/2 (F_i + F_j) X_ij - x_ij and ddelta = 1/2 (F_i + F_j) dX_ij,
 //   ds_i  = sum_k dhg delta + hg ddelta,
 //   dPi_i = sum_k dhg delta (x) X_ij + hg (ddelta (x) X_ij + delta (x) dX_ij).
+// nt <= kDir directions (dX, dhg, ds, dPi one pointer each) in one pass: the pair's own numbers
+// (F_i + F_j, X_ij, delta) are formed once for all of them.
 template <typename T, int D>
 void hourglass_energy_ref_jvp_block(const T* __restrict x, const T* __restrict F,
                                     const int32_t* __restrict j, const T* __restrict X,
-                                    const T* __restrict hg, const T* __restrict dX,
-                                    const T* __restrict dhg, T* __restrict ds, T* __restrict dPi,
+                                    const T* __restrict hg, const T* const* dX,
+                                    const T* const* dhg, T* const* ds, T* const* dPi, int nt,
                                     int64_t n, int64_t K, int64_t i0, int64_t i1) {
-  T acc[D][kBlock] = {}, accP[D * D][kBlock] = {};
-  const int64_t Kb = block_slots(j, n, K, i0, i1);
+  T acc[kDir][D][kBlock] = {}, accP[kDir][D * D][kBlock] = {};
+  // per slot, the block's pairs: X_ij, F_i + F_j, delta
+  T Xs[D][kBlock], Fs[D * D][kBlock], dl[D][kBlock];
+  const int64_t Kb = block_slots(j, n, K, i0, i1), nb = i1 - i0;
   for (int64_t k = 0; k < Kb; ++k) {
     const int32_t* jk = j + k * n;
-    const T* hk = hg + k * n;
-    const T* dhk = dhg + k * n;
+    const T* hk = hg + k * n + i0;
     for (int64_t i = i0; i < i1; ++i) {
       const int64_t jj = jk[i], l = i - i0;
       const T* Fi = F + i * D * D;
       const T* Fj = F + jj * D * D;
-      T Xij[D], dXij[D];
-      for (int b = 0; b < D; ++b) {
-        Xij[b] = X[jj * D + b] - X[i * D + b];
-        dXij[b] = dX[jj * D + b] - dX[i * D + b];
-      }
+      for (int b = 0; b < D; ++b) Xs[b][l] = X[jj * D + b] - X[i * D + b];
       for (int a = 0; a < D; ++a) {
-        T pred = 0, dpred = 0;
+        T pred = 0;
         for (int b = 0; b < D; ++b) {
-          const T Fab = Fi[a * D + b] + Fj[a * D + b];
-          pred += Fab * Xij[b];
-          dpred += Fab * dXij[b];
+          Fs[a * D + b][l] = Fi[a * D + b] + Fj[a * D + b];
+          pred += Fs[a * D + b][l] * Xs[b][l];
         }
-        const T delta = T(0.5) * pred - (x[jj * D + a] - x[i * D + a]);
-        const T w = dhk[i] * delta, hd = hk[i] * T(0.5) * dpred, hdelta = hk[i] * delta;
-        acc[a][l] += w + hd;
-        for (int b = 0; b < D; ++b) accP[a * D + b][l] += (w + hd) * Xij[b] + hdelta * dXij[b];
+        dl[a][l] = T(0.5) * pred - (x[jj * D + a] - x[i * D + a]);
+      }
+    }
+    // the directions, each one pass over the block
+    for (int t = 0; t < nt; ++t) {
+      const T* dh = dhg[t] + k * n + i0;
+      const T* dXt = dX[t];
+      for (int64_t l = 0; l < nb; ++l) {
+        const int64_t i = i0 + l, jj = jk[i];
+        T dXij[D];
+        for (int b = 0; b < D; ++b) dXij[b] = dXt[jj * D + b] - dXt[i * D + b];
+        for (int a = 0; a < D; ++a) {
+          T dpred = 0;
+          for (int b = 0; b < D; ++b) dpred += Fs[a * D + b][l] * dXij[b];
+          const T w = dh[l] * dl[a][l] + hk[l] * T(0.5) * dpred, hdelta = hk[l] * dl[a][l];
+          acc[t][a][l] += w;
+          for (int b = 0; b < D; ++b)
+            accP[t][a * D + b][l] += w * Xs[b][l] + hdelta * dXij[b];
+        }
       }
     }
   }
-  for (int64_t i = i0; i < i1; ++i) {
-    for (int a = 0; a < D; ++a) ds[i * D + a] = acc[a][i - i0];
-    for (int c = 0; c < D * D; ++c) dPi[i * D * D + c] = accP[c][i - i0];
-  }
+  for (int t = 0; t < nt; ++t)
+    for (int64_t i = i0; i < i1; ++i) {
+      for (int a = 0; a < D; ++a) ds[t][i * D + a] = acc[t][a][i - i0];
+      for (int c = 0; c < D * D; ++c) dPi[t][i * D * D + c] = accP[t][c][i - i0];
+    }
 }
 
 // The pair quantities both portable viscosity loops read: x_ij = x_i - x_j, v_ij = v_i - v_j,
@@ -289,7 +312,6 @@ void viscosity_jvp_block(const T* __restrict x, const T* __restrict v, const T* 
                          const T* __restrict dwdr, const T* const* dx, const T* const* dv,
                          T h, T* const* dF, T* const* dA, T* const* dB, int nt, int64_t n,
                          int64_t K, int64_t i0, int64_t i1) {
-  constexpr int kDir = 4;                    // directions per pass (the accumulators' size)
   T accA[kDir][D][kBlock] = {}, accB[kDir][D][kBlock] = {};
   T accF[kGrad ? kDir : 1][kGrad ? D * D : 1][kBlock] = {};
   const T eps2 = T(0.01) * h * h;
@@ -337,6 +359,144 @@ void viscosity_jvp_block(const T* __restrict x, const T* __restrict v, const T* 
       if constexpr (kGrad)
         for (int ab = 0; ab < D * D; ++ab) dF[t][i * D * D + ab] = accF[t][ab][i - i0];
     }
+}
+
+// The tangent of the viscosity sums (and with kGrad of F) in the stored pair weights (dwdr, and
+// g), in which they are linear: the sums of viscosity_block (and grad_block) on the weights'
+// tangents, per pair
+//   dA += [on] m_j ddwdr mu x_ij / r,  dB += the same with mu^2,  dF += (x_j - x_i) (x) dg.
+// nt <= kDir directions in one pass over the pairs: the pair's viscosity quantities (the
+// switch, mu, m_j / r) are formed once for all of them, and F's and the viscosity's sums share
+// the pass (the primal's portable path runs two loops).
+template <typename T, int D, bool kGrad>
+void viscosity_weights_jvp_block(const T* __restrict x, const T* __restrict v,
+                                 const T* __restrict m, const int32_t* __restrict j,
+                                 const T* const* dg, const T* const* dw, T h, T* const* dF,
+                                 T* const* dA, T* const* dB, int nt, int64_t n, int64_t K,
+                                 int64_t i0, int64_t i1) {
+  T accA[kDir][D][kBlock] = {}, accB[kDir][D][kBlock] = {};
+  T accF[kGrad ? kDir : 1][kGrad ? D * D : 1][kBlock] = {};
+  // per slot, the block's pairs: x_ij, and [on] m_j mu / r, [on] m_j mu^2 / r
+  T xs[D][kBlock], s1[kBlock], s2[kBlock];
+  const T eps2 = T(0.01) * h * h;
+  const int64_t Kb = block_slots(j, n, K, i0, i1), nb = i1 - i0;
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    for (int64_t i = i0; i < i1; ++i) {
+      const int64_t jj = jk[i], l = i - i0;
+      T xij[D], vij[D], r2, vr;
+      const bool on = viscosity_pair<T, D>(x, v, i, jj, xij, vij, r2, vr);
+      const T mu = h * vr / (r2 + eps2);
+      const T c = on ? m[jj] / std::sqrt(r2) : T(0);
+      for (int a = 0; a < D; ++a) xs[a][l] = xij[a];
+      s1[l] = c * mu;
+      s2[l] = c * mu * mu;
+    }
+    // the directions, each a contiguous pass over the block (vectorised over particles)
+    for (int t = 0; t < nt; ++t) {
+      const T* wk = dw[t] + k * n + i0;
+      for (int a = 0; a < D; ++a)
+        for (int64_t l = 0; l < nb; ++l) {
+          accA[t][a][l] += wk[l] * s1[l] * xs[a][l];
+          accB[t][a][l] += wk[l] * s2[l] * xs[a][l];
+        }
+      if constexpr (kGrad) {
+        const T* gk = dg[t] + (k * n + i0) * D;
+        for (int a = 0; a < D; ++a)
+          for (int b = 0; b < D; ++b)
+            for (int64_t l = 0; l < nb; ++l) accF[t][a * D + b][l] -= xs[a][l] * gk[l * D + b];
+      }
+    }
+  }
+  for (int t = 0; t < nt; ++t)
+    for (int64_t i = i0; i < i1; ++i) {
+      for (int a = 0; a < D; ++a) {
+        dA[t][i * D + a] = accA[t][a][i - i0];
+        dB[t][i * D + a] = accB[t][a][i - i0];
+      }
+      if constexpr (kGrad)
+        for (int ab = 0; ab < D * D; ++ab) dF[t][i * D * D + ab] = accF[t][ab][i - i0];
+    }
+}
+
+// The tangent of F in its stored pair weights g, in which it is linear: grad_block on the
+// weights' tangents, nt <= kDir directions in one pass (x_j - x_i formed once for them all).
+template <typename T, int D>
+void grad_weights_jvp_block(const T* __restrict x, const int32_t* __restrict j,
+                            const T* const* dg, T* const* dF, int nt, int64_t n, int64_t K,
+                            int64_t i0, int64_t i1) {
+  T acc[kDir][D * D][kBlock] = {};
+  T xs[D][kBlock];                      // per slot, the block's x_j - x_i
+  const int64_t Kb = block_slots(j, n, K, i0, i1), nb = i1 - i0;
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    for (int64_t l = 0; l < nb; ++l) {
+      const int64_t i = i0 + l, jj = jk[i];
+      for (int a = 0; a < D; ++a) xs[a][l] = x[jj * D + a] - x[i * D + a];
+    }
+    for (int t = 0; t < nt; ++t) {
+      const T* gk = dg[t] + (k * n + i0) * D;
+      for (int a = 0; a < D; ++a)
+        for (int b = 0; b < D; ++b)
+          for (int64_t l = 0; l < nb; ++l) acc[t][a * D + b][l] += xs[a][l] * gk[l * D + b];
+    }
+  }
+  for (int t = 0; t < nt; ++t)
+    for (int64_t i = i0; i < i1; ++i)
+      for (int ab = 0; ab < D * D; ++ab) dF[t][i * D * D + ab] = acc[t][ab][i - i0];
+}
+
+// The tangent of the internal force in its pair weights and volumes (c, gsum, V), in which
+// f_i = V_i [P_i gsum_i + sum_k P_j c_ki] is bilinear:
+//   df_i = dV_i [P_i gsum_i + sum_k P_j c_ki] + V_i [P_i dgsum_i + sum_k P_j dc_ki].
+// nt <= kDir directions in one pass; P_j is read once per pair for the primal sum and them all.
+template <typename T, int D>
+void force_weights_jvp_block(const T* __restrict P, const int32_t* __restrict j,
+                             const T* __restrict c, const T* __restrict gsum,
+                             const T* __restrict vol, const T* const* dc, const T* const* dgsum,
+                             const T* const* dvol, T* const* df, int nt, int64_t n, int64_t K,
+                             int64_t i0, int64_t i1) {
+  T acc0[D][kBlock] = {}, acc[kDir][D][kBlock] = {};
+  T Ps[D * D][kBlock];                  // per slot, the block's neighbours' P_j
+  const int64_t Kb = block_slots(j, n, K, i0, i1), nb = i1 - i0;
+  for (int64_t k = 0; k < Kb; ++k) {
+    const int32_t* jk = j + k * n;
+    const T* ck = c + (k * n + i0) * D;
+    for (int64_t l = 0; l < nb; ++l) {
+      const T* Pj = P + int64_t(jk[i0 + l]) * D * D;
+      for (int ab = 0; ab < D * D; ++ab) Ps[ab][l] = Pj[ab];
+      for (int a = 0; a < D; ++a) {
+        T s = 0;
+        for (int b = 0; b < D; ++b) s += Ps[a * D + b][l] * ck[l * D + b];
+        acc0[a][l] += s;
+      }
+    }
+    for (int t = 0; t < nt; ++t) {
+      const T* dck = dc[t] + (k * n + i0) * D;
+      for (int64_t l = 0; l < nb; ++l)
+        for (int a = 0; a < D; ++a) {
+          T s = 0;
+          for (int b = 0; b < D; ++b) s += Ps[a * D + b][l] * dck[l * D + b];
+          acc[t][a][l] += s;
+        }
+    }
+  }
+  for (int64_t i = i0; i < i1; ++i) {
+    const T* Pi = P + i * D * D;
+    const int64_t l = i - i0;
+    T f0[D];
+    for (int a = 0; a < D; ++a) {
+      T own = 0;
+      for (int b = 0; b < D; ++b) own += Pi[a * D + b] * gsum[i * D + b];
+      f0[a] = own + acc0[a][l];
+    }
+    for (int t = 0; t < nt; ++t)
+      for (int a = 0; a < D; ++a) {
+        T own = 0;
+        for (int b = 0; b < D; ++b) own += Pi[a * D + b] * dgsum[t][i * D + b];
+        df[t][i * D + a] = dvol[t][i] * f0[a] + vol[i] * (own + acc[t][a][l]);
+      }
+  }
 }
 }  // namespace
 
@@ -411,9 +571,8 @@ ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, in
 // The pair ops' arguments: the arrays of the pure-JAX function of jsph.physics.sph (which the portable
 // loops read), then the reference geometry the packed loops recompute the pair weights from
 // (X, V and L, with the attribute h). With the attribute `stored` non-zero, grad, grad_viscosity,
-// force and viscosity run the portable loop, which reads the stored weights: their tangents in
-// the weights (a traced reference update, jsph.physics.traced_reference) are these ops applied
-// to the weights' tangents, which the packed loops, recomputing the weights, cannot read.
+// force and viscosity run the portable loop, which reads the stored weights (the tangents in the
+// weights of a traced reference update have batched ops of their own: *_weights_jvp).
 template <ffi::DataType DT>
 ffi::Error GradImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
                     ffi::Buffer<DT> g, ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
@@ -557,26 +716,6 @@ ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buf
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) {
       hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
-    });
-  });
-  return ffi::Error::Success();
-}
-
-template <ffi::DataType DT>
-ffi::Error HourglassEnergyRefJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
-                                     ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X,
-                                     ffi::Buffer<DT> hg, ffi::Buffer<DT> dX, ffi::Buffer<DT> dhg,
-                                     double h, ffi::ResultBuffer<DT> ds,
-                                     ffi::ResultBuffer<DT> dPi) {
-  using T = ffi::NativeType<DT>;
-  int64_t n, K;
-  int D;
-  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    by_dim(D, [&](auto d) {
-      hourglass_energy_ref_jvp_block<T, d.value>(
-          x.typed_data(), F.typed_data(), j.typed_data(), X.typed_data(), hg.typed_data(),
-          dX.typed_data(), dhg.typed_data(), ds->typed_data(), dPi->typed_data(), n, K, i0, i1);
     });
   });
   return ffi::Error::Success();
@@ -729,7 +868,6 @@ ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Bu
       }
     if (packed) return ffi::Error::Success();
   }
-  constexpr int kDir = 4;
   const int64_t chunks = (nd + kDir - 1) / kDir, nb = (n + kBlock - 1) / kBlock;
   const int64_t tasks = groups * chunks * nb;
   parallel_blocks(pool, tasks * kBlock, [&](int64_t t0, int64_t) {
@@ -777,6 +915,247 @@ ffi::Error GradViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Bu
                                 ffi::ResultBuffer<DT> dB) {
   return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, X, &vol, &L, h, &dF,
                                       dA, dB);
+}
+
+// The batch layout of a batched tangent op's call (vmap_method "expand_dims", see TangentBatch):
+// the batch axes from the first output (base rank `out_base`) and the strides of each argument
+// (its dimensions and base rank). The directions are the last batch axis where every argument
+// marked `shared` (the primal data the pass reads once for all directions) has stride 0 along
+// it; otherwise every batch index is its own group of one direction.
+struct TangentArg {
+  ffi::AnyBuffer::Dimensions dims;
+  int base;
+  int64_t* st;
+  bool shared;
+};
+ffi::Error tangent_layout(ffi::AnyBuffer::Dimensions od, int out_base,
+                          std::initializer_list<TangentArg> args, TangentBatch& tb, int64_t& nd,
+                          int64_t& groups) {
+  tb.L = int(od.size()) - out_base;
+  if (tb.L < 0 || tb.L > TangentBatch::kMaxAxes)
+    return ffi::Error::InvalidArgument("jsph: bad ranks of a tangent op");
+  for (int a = 0; a < tb.L; ++a) tb.shape[a] = od[a], tb.size *= od[a];
+  bool shared = tb.L > 0;
+  for (const auto& arg : args) {
+    if (auto e = tb.strides(arg.dims, arg.base, arg.st); e.failure()) return e;
+    if (arg.shared && tb.L > 0 && arg.st[tb.L - 1] != 0) shared = false;
+  }
+  nd = shared ? tb.shape[tb.L - 1] : 1;
+  groups = tb.size / nd;
+  return ffi::Error::Success();
+}
+
+// One parallel loop over every (group, chunk of up to kDir directions, block of particles) of a
+// batched tangent op: body(first, nt, i0, i1), `first` the flat batch index of the chunk's first
+// direction and nt its number of directions.
+template <class Body>
+void direction_chunks(ffi::ThreadPool& pool, int64_t groups, int64_t nd, int64_t n,
+                      Body&& body) {
+  const int64_t chunks = (nd + kDir - 1) / kDir, nb = (n + kBlock - 1) / kBlock;
+  parallel_blocks(pool, groups * chunks * nb * kBlock, [&](int64_t t0, int64_t) {
+    const int64_t task = t0 / kBlock, b = task % nb, c = (task / nb) % chunks,
+                  grp = task / (nb * chunks);
+    const int64_t first = grp * nd + c * kDir;
+    body(first, int(std::min<int64_t>(kDir, nd - c * kDir)), b * kBlock,
+         std::min(n, (b + 1) * kBlock));
+  });
+}
+
+// Shapes of a pair op's particle arrays: n and D from the last two axes of x (n, D), K from j.
+ffi::Error tangent_dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int L,
+                        int64_t& n, int64_t& K, int& D) {
+  if (int(xd.size()) != L + 2 || int(jd.size()) != L + 2)
+    return ffi::Error::InvalidArgument("jsph: bad ranks of a tangent op");
+  n = xd[L];
+  D = int(xd[L + 1]);
+  K = jd[L];
+  if (jd[L + 1] != n) return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
+  if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
+  return ffi::Error::Success();
+}
+
+// The reference tangent of the energy-form hourglass sums (hourglass_energy_ref_jvp_block):
+// the directions in (dX, dhg) of one (x, F, X, hg) in one pass.
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyRefJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                                     ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X,
+                                     ffi::Buffer<DT> hg, ffi::Buffer<DT> dX, ffi::Buffer<DT> dhg,
+                                     double h, ffi::ResultBuffer<DT> ds,
+                                     ffi::ResultBuffer<DT> dPi) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sF[kA], sj[kA], sX[kA], sh[kA], sdX[kA], sdh[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(ds->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {F.dimensions(), 3, sF, true},
+                               {j.dimensions(), 2, sj, true}, {X.dimensions(), 2, sX, true},
+                               {hg.dimensions(), 2, sh, true}, {dX.dimensions(), 2, sdX, false},
+                               {dhg.dimensions(), 2, sdh, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
+    const T* pdX[kDir];
+    const T* pdh[kDir];
+    T *pds[kDir], *pdP[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pdX[t] = dX.typed_data() + tb.offset(first + t, sdX);
+      pdh[t] = dhg.typed_data() + tb.offset(first + t, sdh);
+      pds[t] = ds->typed_data() + (first + t) * n * D;
+      pdP[t] = dPi->typed_data() + (first + t) * n * D * D;
+    }
+    by_dim(D, [&](auto d) {
+      hourglass_energy_ref_jvp_block<T, d.value>(
+          x.typed_data() + tb.offset(first, sx), F.typed_data() + tb.offset(first, sF),
+          j.typed_data() + tb.offset(first, sj), X.typed_data() + tb.offset(first, sX),
+          hg.typed_data() + tb.offset(first, sh), pdX, pdh, pds, pdP, nt, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+// viscosity_weights_jvp (kGrad false): x, v, m, j, dwdr -> dA, dB; grad_viscosity_weights_jvp
+// (kGrad true): x, v, m, j, g, dwdr -> dF, dA, dB, with the weights' tangents in place of the
+// weights (viscosity_weights_jvp_block): the directions of one (x, v, m) in one pass.
+template <ffi::DataType DT, bool kGrad>
+ffi::Error viscosity_weights_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>& v,
+                                  ffi::Buffer<DT>& m, ffi::Buffer<ffi::S32>& j,
+                                  ffi::Buffer<DT>* g, ffi::Buffer<DT>& dwdr, double h,
+                                  ffi::ResultBuffer<DT>* dF, ffi::ResultBuffer<DT>& dA,
+                                  ffi::ResultBuffer<DT>& dB) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  auto e = g ? tangent_layout(dA->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {v.dimensions(), 2, sv, true},
+                               {m.dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                               {g->dimensions(), 3, sg, false}, {dwdr.dimensions(), 2, sw, false}},
+                              tb, nd, groups)
+             : tangent_layout(dA->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {v.dimensions(), 2, sv, true},
+                               {m.dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                               {dwdr.dimensions(), 2, sw, false}},
+                              tb, nd, groups);
+  if (e.failure()) return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
+    const T* pg[kDir] = {};
+    const T* pw[kDir];
+    T *pdF[kDir] = {}, *pdA[kDir], *pdB[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pw[t] = dwdr.typed_data() + tb.offset(first + t, sw);
+      pdA[t] = dA->typed_data() + (first + t) * n * D;
+      pdB[t] = dB->typed_data() + (first + t) * n * D;
+      if (g) {
+        pg[t] = g->typed_data() + tb.offset(first + t, sg);
+        pdF[t] = (*dF)->typed_data() + (first + t) * n * D * D;
+      }
+    }
+    by_dim(D, [&](auto d) {
+      viscosity_weights_jvp_block<T, d.value, kGrad>(
+          x.typed_data() + tb.offset(first, sx), v.typed_data() + tb.offset(first, sv),
+          m.typed_data() + tb.offset(first, sm), j.typed_data() + tb.offset(first, sj), pg, pw,
+          T(h), pdF, pdA, pdB, nt, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ViscosityWeightsJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                                   ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j,
+                                   ffi::Buffer<DT> dwdr, double h, ffi::ResultBuffer<DT> dA,
+                                   ffi::ResultBuffer<DT> dB) {
+  return viscosity_weights_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, h, nullptr, dA, dB);
+}
+
+template <ffi::DataType DT>
+ffi::Error GradViscosityWeightsJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x,
+                                       ffi::Buffer<DT> v, ffi::Buffer<DT> m,
+                                       ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
+                                       ffi::Buffer<DT> dwdr, double h, ffi::ResultBuffer<DT> dF,
+                                       ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
+  return viscosity_weights_call<DT, true>(pool, x, v, m, j, &g, dwdr, h, &dF, dA, dB);
+}
+
+// F's tangent in its weights (grad_weights_jvp_block): the directions of one x in one pass.
+template <ffi::DataType DT>
+ffi::Error GradWeightsJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
+                              ffi::Buffer<DT> g, double h, ffi::ResultBuffer<DT> dF) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sj[kA], sg[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(dF->dimensions(), 3,
+                              {{x.dimensions(), 2, sx, true}, {j.dimensions(), 2, sj, true},
+                               {g.dimensions(), 3, sg, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
+    const T* pg[kDir];
+    T* pdF[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pg[t] = g.typed_data() + tb.offset(first + t, sg);
+      pdF[t] = dF->typed_data() + (first + t) * n * D * D;
+    }
+    by_dim(D, [&](auto d) {
+      grad_weights_jvp_block<T, d.value>(x.typed_data() + tb.offset(first, sx),
+                                         j.typed_data() + tb.offset(first, sj), pg, pdF, nt, n,
+                                         K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+// The internal force's tangent in (c, gsum, V) (force_weights_jvp_block): the directions of one
+// (P, c, gsum, V) in one pass.
+template <ffi::DataType DT>
+ffi::Error ForceWeightsJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
+                               ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
+                               ffi::Buffer<DT> dc, ffi::Buffer<DT> dgsum, ffi::Buffer<DT> dvol,
+                               ffi::ResultBuffer<DT> df) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sP[kA], sj[kA], sc[kA], ss[kA], sV[kA], sdc[kA], sds[kA], sdV[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(df->dimensions(), 2,
+                              {{P.dimensions(), 3, sP, true}, {j.dimensions(), 2, sj, true},
+                               {c.dimensions(), 3, sc, true}, {gsum.dimensions(), 2, ss, true},
+                               {vol.dimensions(), 1, sV, true}, {dc.dimensions(), 3, sdc, false},
+                               {dgsum.dimensions(), 2, sds, false},
+                               {dvol.dimensions(), 1, sdV, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(gsum.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure())
+    return e;
+  direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
+    const T* pdc[kDir];
+    const T* pds[kDir];
+    const T* pdV[kDir];
+    T* pdf[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pdc[t] = dc.typed_data() + tb.offset(first + t, sdc);
+      pds[t] = dgsum.typed_data() + tb.offset(first + t, sds);
+      pdV[t] = dvol.typed_data() + tb.offset(first + t, sdV);
+      pdf[t] = df->typed_data() + (first + t) * n * D;
+    }
+    by_dim(D, [&](auto d) {
+      force_weights_jvp_block<T, d.value>(
+          P.typed_data() + tb.offset(first, sP), j.typed_data() + tb.offset(first, sj),
+          c.typed_data() + tb.offset(first, sc), gsum.typed_data() + tb.offset(first, ss),
+          vol.typed_data() + tb.offset(first, sV), pdc, pds, pdV, pdf, nt, n, K, i0, i1);
+    });
+  });
+  return ffi::Error::Success();
 }
 
 // The contact solve of jsph.physics.contact.solve (see `_jacobi` there for the formulas): Jacobi sweeps, every
@@ -1027,6 +1406,51 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Attr<double>("h")                                        \
                                     .Attr<int64_t>("stored")                                  \
                                     .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradWeightsJvp##SUFFIX, GradWeightsJvpImpl<DT>,           \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosityWeightsJvp##SUFFIX, ViscosityWeightsJvpImpl<DT>, \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosityWeightsJvp##SUFFIX,                          \
+                                GradViscosityWeightsJvpImpl<DT>,                              \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForceWeightsJvp##SUFFIX, ForceWeightsJvpImpl<DT>,         \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosityJvp##SUFFIX, ViscosityJvpImpl<DT>,               \
                                 ffi::Ffi::Bind()                                              \

@@ -34,7 +34,8 @@ class Op(NamedTuple):
 
 _H = (("h", "double"),)
 # `stored` (0 or 1): 1 runs the portable loop on the stored pair weights, never the packed one
-# that recomputes them; the tangent in the weights is the op on their tangents (`wrap`'s parts).
+# that recomputes them (the tangents in the weights have batched ops of their own, below; the
+# attribute is the per-direction baseline of benchmarks/tangents.py --weights).
 _HS = _H + (("stored", "int64_t"),)
 OP_TABLE = {op.name: op for op in (
     Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _HS, ("F",)),
@@ -43,9 +44,19 @@ OP_TABLE = {op.name: op for op in (
     Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _HS, ("f",)),
     Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
     Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
-    # The tangent of hourglass_energy in the reference data (X, hg), portable loop.
+    # The tangent of hourglass_energy in the reference data (X, hg), portable loop, several
+    # directions per call.
     Op("hourglass_energy_ref_jvp", ("x", "F", "j:i32", "X", "hg", "dX", "dhg"), 7, _H,
-       ("ds", "dPi")),
+       ("ds", "dPi"), batched=True),
+    # The tangents of F, the viscosity sums (and F with them) and the internal force in their
+    # pair weights (and volumes), portable loops on the weights' tangents, several per call.
+    Op("grad_weights_jvp", ("x", "j:i32", "g"), 3, _H, ("dF",), batched=True),
+    Op("viscosity_weights_jvp", ("x", "v", "m", "j:i32", "dwdr"), 5, _H, ("dA", "dB"),
+       batched=True),
+    Op("grad_viscosity_weights_jvp", ("x", "v", "m", "j:i32", "g", "dwdr"), 6, _H,
+       ("dF", "dA", "dB"), batched=True),
+    Op("force_weights_jvp", ("P", "j:i32", "c", "gsum", "vol", "dc", "dgsum", "dvol"), 8, (),
+       ("df",), batched=True),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _HS, ("A", "B")),
     # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.
     Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv", "X"), 7, _H, ("dA", "dB"),

@@ -189,7 +189,7 @@ def deformation_gradient(model: Model, x):
     pr = model.pairs
     grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
                          native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                         weights=((2,),))
+                         parts=(_grad_weights_part(model.h),))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
 
@@ -199,7 +199,7 @@ def internal_force(model: Model, P):
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
                           native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                          weights=((2, 3), (4,)))
+                          parts=(_force_weights_part(),))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
 
@@ -282,8 +282,9 @@ def viscosity_force(model: Model, x, v, mass, rho, c0, alpha, beta):
     pr = model.pairs
     sums = native.kernel(model, "viscosity", _viscosity_sums,
                          lambda x, *_: (_like(x), _like(x)), h=model.h,
-                         native_attrs={"stored": 0}, weights=((4,),),
-                         parts=(_viscosity_tangent(model, grad=False),))
+                         native_attrs={"stored": 0},
+                         parts=(_viscosity_tangent(model, grad=False),
+                                _viscosity_weights_part(model, grad=False)))
     A, B = sums(x, v, mass.astype(x.dtype), pr["j"], pr["dwdr"], model.X.astype(x.dtype))
     return _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta)
 
@@ -318,6 +319,59 @@ def _viscosity_tangent(model: Model, grad: bool):
         return tuple(tangent(*primals[:2], *[primals[i] for i in fixed], *dts,
                              *[primals[i] for i in geometry]))
     return (0, 1), part
+
+
+def _grad_weights_part(h: float):
+    """The part of F's tangent in its stored pair weights g, non-zero after a traced reference
+    update (`jsph.physics.traced_reference`): F is linear in g, so the part is F's sum on the
+    weights' tangents, run by `jsph_grad_weights_jvp` (every direction of a vmap in one call;
+    the packed primal loop recomputes the weights and cannot read tangents)."""
+    tangent = native.linear("grad_weights_jvp", _grad_sum, lambda x, *_: _tensor(x), lin=(2,),
+                            h=h)
+    return (2,), lambda primals, dts: tangent(primals[0], primals[1], *dts)
+
+
+def _viscosity_weights_part(model: Model, grad: bool):
+    """The part of the viscosity sums' tangent (and of F with them, `grad`) in the stored pair
+    weights (dwdr, and g), non-zero after a traced reference update
+    (`jsph.physics.traced_reference`): the sums are linear in them, so the part is the sums on
+    the weights' tangents, run by `jsph_viscosity_weights_jvp` / `jsph_grad_viscosity_weights_jvp`
+    (native_pairs.cc), which form each pair's viscosity quantities once for every direction of a
+    vmap in one call; the packed primal loops recompute the weights and cannot read tangents.
+    Linear in the tangents; reverse mode transposes the pure sums."""
+    h = model.h
+    if grad:
+        def pure(x, v, m, j, g, dwdr):
+            return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
+        shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
+        op, group = "grad_viscosity_weights_jvp", (4, 5)
+    else:
+        def pure(x, v, m, j, dwdr):
+            return _viscosity_sums(x, v, m, j, dwdr, h=h)
+        shapes = lambda x, *_: (_like(x), _like(x))
+        op, group = "viscosity_weights_jvp", (4,)
+    tangent = native.linear(op, pure, shapes, lin=group, h=h)
+
+    def part(primals, dts):
+        return tuple(tangent(*primals[:4], *dts))
+    return group, part
+
+
+def _force_weights_part():
+    """The part of the internal force's tangent in its pair weights and volumes (c, gsum, V),
+    non-zero after a traced reference update: f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is
+    bilinear in (c, gsum) and V, so the part is its own native op, `jsph_force_weights_jvp`
+    (native_pairs.cc: P_j read once per pair for every direction of a vmap in one call); linear
+    in the tangents, with the pure tangent map as its transpose."""
+    def pure(P, j, c, gsum, vol, dc, dgsum, dvol):
+        return jax.jvp(lambda c, gsum, vol: _force_sum(P, j, c, gsum, vol), (c, gsum, vol),
+                       (dc, dgsum, dvol))[1]
+    tangent = native.linear("force_weights_jvp", pure, lambda P, j, c, gsum, *_: _like(gsum),
+                            lin=(5, 6, 7))
+
+    def part(primals, dts):
+        return tangent(*primals[:5], *dts)
+    return (2, 3, 4), part
 
 
 def _hourglass_reference_part(h: float):
@@ -356,8 +410,9 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
 
     sums = native.kernel(model, "grad_viscosity", pure,
                          lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h,
-                         native_attrs={"stored": 0}, weights=((4, 5),),
-                         parts=(_viscosity_tangent(model, grad=True),))
+                         native_attrs={"stored": 0},
+                         parts=(_viscosity_tangent(model, grad=True),
+                                _viscosity_weights_part(model, grad=True)))
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))
