@@ -45,7 +45,6 @@
 #include <cstdint>
 #include <initializer_list>
 #include <optional>
-#include <tuple>
 #include <vector>
 
 #include "native_common.h"
@@ -785,138 +784,6 @@ struct TangentBatch {
   }
 };
 
-// viscosity_jvp (kGrad false): x, v, m, j, dwdr, dx, dv -> dA, dB;
-// grad_viscosity_jvp (kGrad true): the same with g after j, -> dF, dA, dB.
-template <ffi::DataType DT, bool kGrad>
-ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>& v,
-                              ffi::Buffer<DT>& m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>* g,
-                              ffi::Buffer<DT>& dwdr, ffi::Buffer<DT>& dx, ffi::Buffer<DT>& dv,
-                              ffi::Buffer<DT>& X, ffi::Buffer<DT>* vol, ffi::Buffer<DT>* L,
-                              double h, ffi::ResultBuffer<DT>* dF, ffi::ResultBuffer<DT>& dA,
-                              ffi::ResultBuffer<DT>& dB) {
-  using T = ffi::NativeType<DT>;
-  auto od = dA->dimensions();
-  TangentBatch tb;
-  tb.L = int(od.size()) - 2;
-  if (tb.L < 0 || tb.L > TangentBatch::kMaxAxes)
-    return ffi::Error::InvalidArgument("jsph: bad ranks of a tangent op");
-  for (int a = 0; a < tb.L; ++a) tb.shape[a] = od[a], tb.size *= od[a];
-  const int64_t n = od[tb.L];
-  const int D = int(od[tb.L + 1]);
-  auto jd = j.dimensions();
-  if (int(jd.size()) != tb.L + 2 || jd[tb.L + 1] != n)
-    return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
-  if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
-  const int64_t K = jd[tb.L];
-  constexpr int kA = TangentBatch::kMaxAxes;
-  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], sdx[kA], sdv[kA], sX[kA], sV[kA],
-      sL[kA];
-  for (auto [buf, base, st] : {std::tuple{x.dimensions(), 2, sx}, {v.dimensions(), 2, sv},
-                               {m.dimensions(), 1, sm}, {jd, 2, sj}, {dwdr.dimensions(), 2, sw},
-                               {dx.dimensions(), 2, sdx}, {dv.dimensions(), 2, sdv},
-                               {X.dimensions(), 2, sX}})
-    if (auto e = tb.strides(buf, base, st); e.failure()) return e;
-  if (g)
-    for (auto [buf, base, st] : {std::tuple{g->dimensions(), 3, sg}, {vol->dimensions(), 1, sV},
-                                 {L->dimensions(), 3, sL}})
-      if (auto e = tb.strides(buf, base, st); e.failure()) return e;
-  // Directions: the last batch axis, when no primal argument is batched along it.
-  const int last = tb.L - 1;
-  const bool shared = tb.L > 0 && sx[last] == 0 && sv[last] == 0 && sm[last] == 0 &&
-                      sj[last] == 0 && sw[last] == 0 && sX[last] == 0 &&
-                      (!g || (sg[last] == 0 && sV[last] == 0 && sL[last] == 0));
-  const int64_t nd = shared ? tb.shape[last] : 1, groups = tb.size / nd;
-  // float32 in 3-D with a packed variant: each direction its own packed pass (the rows hold one
-  // direction's dx, dv beside x, v, m, X), F's tangent the packed F loop on dx.
-  if constexpr (DT == ffi::F32) {
-    bool packed = false;
-    for (int64_t grp = 0; grp < groups; ++grp)
-      for (int64_t t = 0; t < nd; ++t) {
-        const int64_t b = grp * nd + t;
-        const T *px = x.typed_data() + tb.offset(b, sx), *pv = v.typed_data() + tb.offset(b, sv),
-                *pm = m.typed_data() + tb.offset(b, sm), *pX = X.typed_data() + tb.offset(b, sX),
-                *pdx = dx.typed_data() + tb.offset(b, sdx),
-                *pdv = dv.typed_data() + tb.offset(b, sdv);
-        const int32_t* pj = j.typed_data() + tb.offset(b, sj);
-        T *pdA = dA->typed_data() + b * n * D, *pdB = dB->typed_data() + b * n * D;
-        auto e = packed_call<DT>(
-            pool, n, D, true,
-            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-              impl.pack_viscosity_jvp(p, px, pv, pm, pX, pdx, pdv, i0, i1);
-            },
-            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-              impl.viscosity_jvp_block16(p, pj, T(h), pdA, pdB, n, K, i0, i1);
-            });
-        if (!e) break;                     // no packed variant here: the portable loop below
-        if (e->failure()) return *e;
-        packed = true;
-        if constexpr (kGrad) {
-          const T *pV = vol->typed_data() + tb.offset(b, sV),
-                  *pL = L->typed_data() + tb.offset(b, sL);
-          T* pdF = (*dF)->typed_data() + b * n * D * D;
-          auto f = packed_call<DT>(
-              pool, n, D, true,
-              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-                impl.pack_grad(p, pdx, pX, pV, T(h), nullptr, nullptr, i0, i1);
-              },
-              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-                impl.template grad_block16<false>(p, pj, pL, T(h), pdF, nullptr, nullptr, n, K,
-                                                  i0, i1);
-              });
-          if (f && f->failure()) return *f;
-        }
-      }
-    if (packed) return ffi::Error::Success();
-  }
-  const int64_t chunks = (nd + kDir - 1) / kDir, nb = (n + kBlock - 1) / kBlock;
-  const int64_t tasks = groups * chunks * nb;
-  parallel_blocks(pool, tasks * kBlock, [&](int64_t t0, int64_t) {
-    const int64_t task = t0 / kBlock, b = task % nb, c = (task / nb) % chunks,
-                  grp = task / (nb * chunks);
-    const int64_t first = grp * nd + c * kDir;              // flat batch index of direction 0
-    const int nt = int(std::min<int64_t>(kDir, nd - c * kDir));
-    const T* pdx[kDir];
-    const T* pdv[kDir];
-    T *pdF[kDir] = {}, *pdA[kDir], *pdB[kDir];
-    for (int t = 0; t < nt; ++t) {
-      pdx[t] = dx.typed_data() + tb.offset(first + t, sdx);
-      pdv[t] = dv.typed_data() + tb.offset(first + t, sdv);
-      pdA[t] = dA->typed_data() + (first + t) * n * D;
-      pdB[t] = dB->typed_data() + (first + t) * n * D;
-      if (dF) pdF[t] = (*dF)->typed_data() + (first + t) * n * D * D;
-    }
-    const T* pg = g ? g->typed_data() + tb.offset(first, sg) : nullptr;
-    by_dim(D, [&](auto d) {
-      viscosity_jvp_block<T, d.value, kGrad>(
-          x.typed_data() + tb.offset(first, sx), v.typed_data() + tb.offset(first, sv),
-          m.typed_data() + tb.offset(first, sm), j.typed_data() + tb.offset(first, sj), pg,
-          dwdr.typed_data() + tb.offset(first, sw), pdx, pdv, T(h), pdF, pdA, pdB, nt, n, K,
-          b * kBlock, std::min(n, (b + 1) * kBlock));
-    });
-  });
-  return ffi::Error::Success();
-}
-
-template <ffi::DataType DT>
-ffi::Error ViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
-                            ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
-                            ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, ffi::Buffer<DT> X,
-                            double h, ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
-  return viscosity_jvp_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, dx, dv, X, nullptr,
-                                       nullptr, h, nullptr, dA, dB);
-}
-
-template <ffi::DataType DT>
-ffi::Error GradViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
-                                ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
-                                ffi::Buffer<DT> dwdr, ffi::Buffer<DT> dx, ffi::Buffer<DT> dv,
-                                ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
-                                double h, ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
-                                ffi::ResultBuffer<DT> dB) {
-  return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, X, &vol, &L, h, &dF,
-                                      dA, dB);
-}
-
 // The batch layout of a batched tangent op's call (vmap_method "expand_dims", see TangentBatch):
 // the batch axes from the first output (base rank `out_base`) and the strides of each argument
 // (its dimensions and base rank). The directions are the last batch axis where every argument
@@ -972,6 +839,123 @@ ffi::Error tangent_dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimension
   if (jd[L + 1] != n) return ffi::Error::InvalidArgument("jsph: j must be (K, n)");
   if (D != 2 && D != 3) return ffi::Error::InvalidArgument("jsph: dimension must be 2 or 3");
   return ffi::Error::Success();
+}
+
+// viscosity_jvp (kGrad false): x, v, m, j, dwdr, dx, dv -> dA, dB;
+// grad_viscosity_jvp (kGrad true): the same with g after j, -> dF, dA, dB.
+template <ffi::DataType DT, bool kGrad>
+ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>& v,
+                              ffi::Buffer<DT>& m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>* g,
+                              ffi::Buffer<DT>& dwdr, ffi::Buffer<DT>& dx, ffi::Buffer<DT>& dv,
+                              ffi::Buffer<DT>& X, ffi::Buffer<DT>* vol, ffi::Buffer<DT>* L,
+                              double h, ffi::ResultBuffer<DT>* dF, ffi::ResultBuffer<DT>& dA,
+                              ffi::ResultBuffer<DT>& dB) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sg[kA], sw[kA], sdx[kA], sdv[kA], sX[kA], sV[kA],
+      sL[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  // Directions: the last batch axis, when no primal argument is batched along it.
+  auto e = g ? tangent_layout(dA->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {v.dimensions(), 2, sv, true},
+                               {m.dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                               {dwdr.dimensions(), 2, sw, true}, {X.dimensions(), 2, sX, true},
+                               {g->dimensions(), 3, sg, true}, {vol->dimensions(), 1, sV, true},
+                               {L->dimensions(), 3, sL, true}, {dx.dimensions(), 2, sdx, false},
+                               {dv.dimensions(), 2, sdv, false}},
+                              tb, nd, groups)
+             : tangent_layout(dA->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {v.dimensions(), 2, sv, true},
+                               {m.dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                               {dwdr.dimensions(), 2, sw, true}, {X.dimensions(), 2, sX, true},
+                               {dx.dimensions(), 2, sdx, false}, {dv.dimensions(), 2, sdv, false}},
+                              tb, nd, groups);
+  if (e.failure()) return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  // float32 in 3-D with a packed variant: each direction its own packed pass (the rows hold one
+  // direction's dx, dv beside x, v, m, X), F's tangent the packed F loop on dx.
+  if constexpr (DT == ffi::F32) {
+    bool packed = false;
+    for (int64_t grp = 0; grp < groups; ++grp)
+      for (int64_t t = 0; t < nd; ++t) {
+        const int64_t b = grp * nd + t;
+        const T *px = x.typed_data() + tb.offset(b, sx), *pv = v.typed_data() + tb.offset(b, sv),
+                *pm = m.typed_data() + tb.offset(b, sm), *pX = X.typed_data() + tb.offset(b, sX),
+                *pdx = dx.typed_data() + tb.offset(b, sdx),
+                *pdv = dv.typed_data() + tb.offset(b, sdv);
+        const int32_t* pj = j.typed_data() + tb.offset(b, sj);
+        T *pdA = dA->typed_data() + b * n * D, *pdB = dB->typed_data() + b * n * D;
+        auto e = packed_call<DT>(
+            pool, n, D, true,
+            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+              impl.pack_viscosity_jvp(p, px, pv, pm, pX, pdx, pdv, i0, i1);
+            },
+            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+              impl.viscosity_jvp_block16(p, pj, T(h), pdA, pdB, n, K, i0, i1);
+            });
+        if (!e) break;                     // no packed variant here: the portable loop below
+        if (e->failure()) return *e;
+        packed = true;
+        if constexpr (kGrad) {
+          const T *pV = vol->typed_data() + tb.offset(b, sV),
+                  *pL = L->typed_data() + tb.offset(b, sL);
+          T* pdF = (*dF)->typed_data() + b * n * D * D;
+          auto f = packed_call<DT>(
+              pool, n, D, true,
+              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+                impl.pack_grad(p, pdx, pX, pV, T(h), nullptr, nullptr, i0, i1);
+              },
+              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
+                impl.template grad_block16<false>(p, pj, pL, T(h), pdF, nullptr, nullptr, n, K,
+                                                  i0, i1);
+              });
+          if (f && f->failure()) return *f;
+        }
+      }
+    if (packed) return ffi::Error::Success();
+  }
+  direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
+    const T* pdx[kDir];
+    const T* pdv[kDir];
+    T *pdF[kDir] = {}, *pdA[kDir], *pdB[kDir];
+    for (int t = 0; t < nt; ++t) {
+      pdx[t] = dx.typed_data() + tb.offset(first + t, sdx);
+      pdv[t] = dv.typed_data() + tb.offset(first + t, sdv);
+      pdA[t] = dA->typed_data() + (first + t) * n * D;
+      pdB[t] = dB->typed_data() + (first + t) * n * D;
+      if (dF) pdF[t] = (*dF)->typed_data() + (first + t) * n * D * D;
+    }
+    const T* pg = g ? g->typed_data() + tb.offset(first, sg) : nullptr;
+    by_dim(D, [&](auto d) {
+      viscosity_jvp_block<T, d.value, kGrad>(
+          x.typed_data() + tb.offset(first, sx), v.typed_data() + tb.offset(first, sv),
+          m.typed_data() + tb.offset(first, sm), j.typed_data() + tb.offset(first, sj), pg,
+          dwdr.typed_data() + tb.offset(first, sw), pdx, pdv, T(h), pdF, pdA, pdB, nt, n, K,
+          i0, i1);
+    });
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error ViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                            ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> dwdr,
+                            ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, ffi::Buffer<DT> X,
+                            double h, ffi::ResultBuffer<DT> dA, ffi::ResultBuffer<DT> dB) {
+  return viscosity_jvp_call<DT, false>(pool, x, v, m, j, nullptr, dwdr, dx, dv, X, nullptr,
+                                       nullptr, h, nullptr, dA, dB);
+}
+
+template <ffi::DataType DT>
+ffi::Error GradViscosityJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                                ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> g,
+                                ffi::Buffer<DT> dwdr, ffi::Buffer<DT> dx, ffi::Buffer<DT> dv,
+                                ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                                double h, ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
+                                ffi::ResultBuffer<DT> dB) {
+  return viscosity_jvp_call<DT, true>(pool, x, v, m, j, &g, dwdr, dx, dv, X, &vol, &L, h, &dF,
+                                      dA, dB);
 }
 
 // The reference tangent of the energy-form hourglass sums (hourglass_energy_ref_jvp_block):
