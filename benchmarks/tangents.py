@@ -122,11 +122,14 @@ def weights_ab(args):
     (jsph_grad_weights_jvp, jsph_grad_viscosity_weights_jvp, jsph_force_weights_jvp: every
     direction in one pass)
     against the op itself run on the weights' tangents once per direction (attribute stored=1),
-    interleaved rounds, median; and the hourglass sums' reference kernel for one and three."""
+    interleaved rounds, median; and the hourglass sums' two reference kernels, in the stored
+    weight hg (jsph_hourglass_energy_ref_jvp, portable) and in the geometry (X, V) on the packed
+    rows (jsph_hourglass_energy_geo_jvp, where the CPU runs them), for one and three."""
     import numpy as np
     import jax
     import jax.numpy as jnp
     from jsph.core import geometry
+    from jsph import native
     from jsph.native import ffi
     from jsph.physics import sph
     from jsph.physics.model import build_model
@@ -152,7 +155,7 @@ def weights_ab(args):
     f_old_c = ffi.linear("force", sph._force_sum, f_shape, (2, 3), 5, h=h, stored=1)
     f_old_v = ffi.linear("force", sph._force_sum, f_shape, (4,), 5, h=h, stored=1)
     f_new = sph._force_weights_part()[1]
-    ref = sph._hourglass_reference_part(h)[1]
+    h_stored, h_geo = sph._hourglass_reference_ops(h)
     g_old = ffi.linear("grad", sph._grad_sum, lambda x, *_: sph._tensor(x), (2,), 3, h=h,
                        stored=1)
     g_new = sph._grad_weights_part(h)[1]
@@ -167,11 +170,15 @@ def weights_ab(args):
         "force/per_direction": lambda c, s, V_: (f_old_c(P, j, c, s, V, X, L)
                                                  + f_old_v(P, j, pr["c"], pr["gsum"], V_, X, L)),
         "force/batched": lambda c, s, V_: f_new(fp, [c, s, V_]),
-        "hourglass_energy_reference/batched": lambda a, b: ref(hp, [a, b]),
+        "hourglass_energy_reference/stored": lambda a, b, c: h_stored(*hp, a, b),
+        "hourglass_energy_reference/geometry": lambda a, b, c: h_geo(x, F, j, X, V, a, c),
     }
     targs = {"F": (pr["g"],), "F_and_viscosity": (pr["g"], pr["dwdr"]),
-             "force": (pr["c"], pr["gsum"], V), "hourglass_energy_reference": (dX, pr["hg"])}
+             "force": (pr["c"], pr["gsum"], V),
+             "hourglass_energy_reference": (dX, pr["hg"], f32(0.01 * V))}
     progs = {}
+    if not native.packed_applies(jnp.float32, d):
+        del fns["hourglass_energy_reference/geometry"]
     for name, fn in fns.items():
         a = targs[name.split("/")[0]]
         progs[name + "/1"] = (jax.jit(fn), a)

@@ -27,11 +27,11 @@ CMakeLists.txt builds them at install time. The names below are the package's fa
 from .ffi import instantiate, is_zero, kernel, linear, wrap  # noqa: F401
 from .library import (BUILD_INFO, BUILD_MODES, CHOICES, FLAGS, HEADERS, SOURCES,  # noqa: F401
                       NativeUnavailable, available, build, installed, library_path,
-                      reference_data, resolve, simd_path, simd_supported, source_hash,
-                      why_unavailable)
+                      packed_applies, reference_data, resolve, simd_path, simd_supported,
+                      source_hash, why_unavailable)
 from .ops import NATIVE_EOS, OP_TABLE, OPS, SIMD_PATHS, Op  # noqa: F401
 
 __all__ = ["instantiate", "is_zero", "kernel", "linear", "wrap", "BUILD_INFO", "BUILD_MODES",
            "CHOICES", "FLAGS", "HEADERS", "SOURCES", "NativeUnavailable", "available", "build",
-           "installed", "library_path", "reference_data", "resolve", "simd_path", "simd_supported",
+           "installed", "library_path", "packed_applies", "reference_data", "resolve", "simd_path", "simd_supported",
            "source_hash", "why_unavailable", "NATIVE_EOS", "OP_TABLE", "OPS", "SIMD_PATHS", "Op"]

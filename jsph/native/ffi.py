@@ -136,23 +136,29 @@ def _linear_jvp(primals, tangents, *, spec):
 def _linear_transpose(cts, *args, spec):
     k = len(spec.lin)
     res = args[k:]
-    assert all(ad.is_undefined_primal(a) for a in args[:k])
+    # A linear argument that is not being transposed (a known value: e.g. v's tangent of the
+    # viscosity sums when only x is differentiated) only adds a constant to the output; it gets
+    # no cotangent.
+    undefined = [ad.is_undefined_primal(a) for a in args[:k]]
     assert not any(ad.is_undefined_primal(a) for a in res)
-    lin_avals = [jax.ShapeDtypeStruct(a.aval.shape, a.aval.dtype) for a in args[:k]]
-    out_avals = _linear_abstract(*[a.aval for a in args[:k]], *[jax.typeof(r) for r in res],
-                                 spec=spec)
+    lin_avals = [a.aval if u else jax.typeof(a) for a, u in zip(args[:k], undefined)]
+    out_avals = _linear_abstract(*lin_avals, *[jax.typeof(r) for r in res], spec=spec)
     cts = [jnp.zeros(a.shape, a.dtype) if type(c) is ad.Zero else c
            for c, a in zip(cts, out_avals)]
 
-    def f(*lin):
+    def f(*lin_u):
+        it = iter(lin_u)
+        lin = [next(it) if u else jnp.zeros(a.shape, a.dtype)
+               for a, u in zip(lin_avals, undefined)]
         full = spec.merge(lin, res)
         return tuple(jax.tree_util.tree_leaves(spec.pure(*full[:spec.n_pure])))
     # The transpose of a linear map is its vjp at any point; vjp rather than linear_transpose
     # because the pure loops gather linear and fixed columns in one concatenated row (the
     # hourglass sums' [x, F, X]), which linear_transpose rejects as not structurally linear.
-    _, pullback = jax.vjp(f, *[jnp.zeros(a.shape, a.dtype) for a in lin_avals])
-    lin_cts = pullback(tuple(cts))
-    return [*lin_cts, *([None] * len(res))]
+    _, pullback = jax.vjp(f, *[jnp.zeros(a.shape, a.dtype)
+                               for a, u in zip(lin_avals, undefined) if u])
+    it = iter(pullback(tuple(cts)))
+    return [next(it) if u else None for u in undefined] + [None] * len(res)
 
 
 def _linear_batch(args, dims, *, spec):
@@ -231,8 +237,9 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     `out_shapes(*arrays)` gives the result ShapeDtypeStructs; `attrs` are static numbers passed to
     the C++ side only (e.g. h; ints as int64, other numbers as float64).
 
-    Native tangents: the derivative is a sum of parts, each a pair (positions among the first
-    n_pure, fn(primals, tangents at those positions) -> output tangent), for an op that is
+    Native tangents: the derivative is a sum of parts, each a pair (positions, fn(primals,
+    tangents at those positions) -> output tangent) or a triple whose third entry, True, hands
+    fn the tangents as they come, symbolic zeros included (`is_zero`), for an op that is
     multilinear in the parts' argument groups (the partial derivative in one group is then the
     op with that group's arguments replaced by their tangents). `linear_in` is the group of the
     run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`);
@@ -249,12 +256,13 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
         raise NativeUnavailable(f"the model asks for the native loops, which are unavailable: "
                                 f"{reason}")
     call = _native_call(op, out_shapes, attrs)
-    all_parts = list(parts)
+    all_parts = [tuple(p) if len(p) == 3 else (*p, False) for p in parts]
     if linear_in is not None:
         lin_fn = linear(op, pure, out_shapes, linear_in, n_pure, **attrs)
         all_parts.insert(0, (tuple(linear_in),
-                             lambda primals, dts: lin_fn(*_substituted(primals, linear_in, dts))))
-    covered = {i for group, _ in all_parts for i in group}
+                             lambda primals, dts: lin_fn(*_substituted(primals, linear_in, dts)),
+                             False))
+    covered = {i for group, _, _ in all_parts for i in group}
 
     @jax.custom_jvp
     def f(*arrays):
@@ -270,8 +278,9 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
         live = {i for i in range(k) if not is_zero(tangents[i])}
         if all_parts and live <= covered:
             out = call(*primals)
-            terms = [fn(primals, [instantiate(tangents[i], primals[i]) for i in group])
-                     for group, fn in all_parts if live & set(group)]
+            terms = [fn(primals, [tangents[i] if raw else instantiate(tangents[i], primals[i])
+                                  for i in group])
+                     for group, fn, raw in all_parts if live & set(group)]
             if not terms:
                 return out, jax.tree_util.tree_map(jnp.zeros_like, out)
             return out, jax.tree_util.tree_map(lambda *t: sum(t[1:], t[0]), *terms)

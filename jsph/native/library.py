@@ -237,6 +237,13 @@ def simd_path() -> str:
     return SIMD_PATHS[lib.jsph_simd_isa()]
 
 
+def packed_applies(dtype, dim: int) -> bool:
+    """Whether the native pair loops of arrays of `dtype` in `dim` dimensions run the packed
+    rows in this process (float32, 3-D, simd_path() not "portable"): the loops that recompute
+    the pair weights from the reference geometry (native_packed.h)."""
+    return np.dtype(dtype) == np.float32 and dim == 3 and simd_path() != "portable"
+
+
 def available() -> bool:
     return _load() == ""
 

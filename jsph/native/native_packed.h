@@ -212,6 +212,98 @@ struct Loops {
     }
   }
 
+  // The tangent of hourglass_energy_block16's sums in the reference geometry (X, V), for a
+  // traced reference update: the derivative of what that loop computes, whose weight
+  // hg = V_i V_j W(R) / R^2 is recomputed from X and V, so its tangent is formed here from theirs,
+  //   dhg = (dV_i V_j + V_i dV_j) W / R^2 + V_i V_j (X_ij . dX_ij / R^2) (dW/dR / R - 2 W / R^2),
+  // and no stored weight tangent is read. With delta = 1/2 (F_i + F_j) X_ij - x_ij and
+  // ddelta = 1/2 (F_i + F_j) dX_ij (as the portable hourglass_energy_ref_jvp_block):
+  //   ds_i = sum_j dhg delta + hg ddelta,
+  //   dPi_i = sum_j (dhg delta + hg ddelta) (x) X_ij + hg delta (x) dX_ij.
+  // Rows p: pack_hourglass's (x, F, X, V); rows q: pack_geo4's, NT <= 4 directions of (dX, dV)
+  // in one 16-float row, so each pair's primal numbers are formed once for all NT.
+  static void pack_geo4(const Packed& q, const float* const* dX, const float* const* dV,
+                                 int nt, float h, int64_t i0, int64_t i1) {
+    const float inv_vref = 1.f / volume_unit(h);
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[16] = {};
+      for (int t = 0; t < nt; ++t) {
+        for (int a = 0; a < 3; ++a) r[4 * t + a] = dX[t][i * 3 + a];
+        r[4 * t + 3] = dV[t][i] * inv_vref;
+      }
+      pack_row(q, i, r, 16);
+    }
+  }
+
+  template <int NT>
+  static void hourglass_energy_geo_jvp_block16(const Packed& p, const Packed& q,
+                                               const int32_t* __restrict j, float h,
+                                               float* const* ds, float* const* dPi, int64_t n,
+                                               int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float acc[NT][3][kBlock] = {}, accP[NT][9][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), half = set1(0.5f), two = set1(2.f), vr = set1(vref), one = set1(1.f);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], dr[W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        neighbour_cols(q.rows, jk + i, m, dr);
+        V Xij[3], R2 = zr;
+        for (int b = 0; b < 3; ++b) {
+          Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
+          R2 = fmadd(Xij[b], Xij[b], R2);
+        }
+        const Mask ok = real_pairs(R2, m);
+        const V R2s = safe_r2(ok, R2);
+        V dw, dw_r, w;
+        spline16(S, R2s, dw, dw_r, &w);
+        const V inv_R2 = maskz_div(ok, one, R2s);           // 0 off the real pairs
+        const V wR = mul(w, inv_R2);                         // W / R^2
+        const V Vi = col(p, 15, i), vv = mul(Vi, r[15]);
+        const V hw = mul(mul(vv, wR), vr);                   // hg
+        const V slope = fnmadd(two, wR, dw_r);               // dW/dR / R - 2 W / R^2
+        V Fs[9], dl[3];
+        for (int a = 0; a < 3; ++a) {
+          V pred = zr;
+          for (int b = 0; b < 3; ++b) {
+            Fs[3 * a + b] = add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]);
+            pred = fmadd(Fs[3 * a + b], Xij[b], pred);
+          }
+          dl[a] = fmsub(half, pred, sub(r[a], col(p, a, i)));
+        }
+        for (int t = 0; t < NT; ++t) {
+          V dXij[3], XdX = zr;
+          for (int b = 0; b < 3; ++b) {
+            dXij[b] = sub(dr[4 * t + b], col(q, 4 * t + b, i));
+            XdX = fmadd(Xij[b], dXij[b], XdX);
+          }
+          const V dvv = fmadd(col(q, 4 * t + 3, i), r[15], mul(Vi, dr[4 * t + 3]));
+          const V dhw = mul(vr, fmadd(dvv, wR, mul(mul(vv, mul(XdX, inv_R2)), slope)));
+          for (int a = 0; a < 3; ++a) {
+            V dpred = zr;
+            for (int b = 0; b < 3; ++b) dpred = fmadd(Fs[3 * a + b], dXij[b], dpred);
+            const V wt = fmadd(dhw, dl[a], mul(hw, mul(half, dpred)));
+            const V hd = mul(hw, dl[a]);
+            store(acc[t][a] + l, add(load(acc[t][a] + l), wt));
+            for (int b = 0; b < 3; ++b) {
+              float* o = accP[t][a * 3 + b] + l;
+              store(o, fmadd(hd, dXij[b], fmadd(wt, Xij[b], load(o))));
+            }
+          }
+        }
+      }
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        for (int a = 0; a < 3; ++a) ds[t][i * 3 + a] = acc[t][a][i - i0];
+        for (int c = 0; c < 9; ++c) dPi[t][i * 9 + c] = accP[t][c][i - i0];
+      }
+  }
+
   // Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
   // c_ij = L_j gw_ij and g_ij = L_i gw_ij the force is a sum of pair terms,
   //   f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij] = sum_j V_i V_j dW/dR / R (P_i L_i + P_j L_j) X_ij,

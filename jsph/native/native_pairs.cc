@@ -29,6 +29,8 @@
 //   from packed 64-byte rows, see native_simd.h and native_packed.h)
 //   jsph_hourglass_energy_ref_jvp  the tangent of jsph_hourglass_energy in the reference data
 //                   (dX, dhg): a traced reference update (portable loop, reads stored hg)
+//   jsph_hourglass_energy_geo_jvp  the same tangent in (dX, dV) on the packed loops, whose
+//                   weights are recomputed from X and V: their tangents formed, not read
 //   jsph_grad_weights_jvp, jsph_viscosity_weights_jvp, jsph_grad_viscosity_weights_jvp,
 //   jsph_force_weights_jvp  the tangents of F, the viscosity sums (and F with them) and the force
 //                   in their pair weights (and V) after a traced reference update (portable)
@@ -45,6 +47,7 @@
 #include <cstdint>
 #include <initializer_list>
 #include <optional>
+#include <string>
 #include <vector>
 
 #include "native_common.h"
@@ -525,26 +528,13 @@ namespace {
 
 namespace simd = jsph::simd;
 
-// The packed loop where it applies (float32 in 3-D on a CPU with a packed variant, see
-// simd::isa()): pack(impl, p, i0, i1) in parallel blocks, then body(impl, p, i0, i1) over the
-// blocks, with impl the variant's simd::<isa>::Loops, and the call's status; nothing where it
-// does not apply (the caller then runs the portable loop). pack and body take
-// `auto impl, const auto& p`, so their bodies are compiled for float32 only.
-template <ffi::DataType DT, class Pack, class Body>
-std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, bool with_cols,
-                                      Pack&& pack, Body&& body) {
+// run(impl) with impl the packed variant of this CPU (simd::<isa>::Loops), or nullopt where none
+// runs (float64, 2-D, a CPU without AVX2): the caller then runs the portable loop. run takes
+// `auto impl`, so its body is compiled for float32 only.
+template <ffi::DataType DT, class Run>
+std::optional<ffi::Error> packed_variant(int D, Run&& run) {
   if constexpr (DT == ffi::F32) {
 #if JSPH_SIMD_X86
-    auto run = [&](auto impl) -> std::optional<ffi::Error> {
-      simd::Packed p;
-      if (!simd::packed(n, with_cols, p))
-        return ffi::Error(ffi::ErrorCode::kResourceExhausted,
-                          "jsph: no memory for the packed rows");
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(impl, p, i0, i1); });
-      simd::zero_tail(p, n);
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(impl, p, i0, i1); });
-      return ffi::Error::Success();
-    };
     if (D == 3) switch (simd::isa()) {
         case simd::Isa::kAvx512: return run(simd::avx512::Loops{});
         case simd::Isa::kAvx2: return run(simd::avx2::Loops{});
@@ -553,6 +543,26 @@ std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, b
 #endif
   }
   return std::nullopt;
+}
+
+ffi::Error no_packed_memory() {
+  return ffi::Error(ffi::ErrorCode::kResourceExhausted, "jsph: no memory for the packed rows");
+}
+
+// The packed loop where it applies (packed_variant): pack(impl, p, i0, i1) in parallel blocks,
+// then body(impl, p, i0, i1) over the blocks, and the call's status; nothing where it does not
+// apply (the caller then runs the portable loop). pack and body take `auto impl, const auto& p`.
+template <ffi::DataType DT, class Pack, class Body>
+std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, bool with_cols,
+                                      Pack&& pack, Body&& body) {
+  return packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p;
+    if (!simd::packed(n, with_cols, p)) return no_packed_memory();
+    parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack(impl, p, i0, i1); });
+    simd::zero_tail(p, n);
+    parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { body(impl, p, i0, i1); });
+    return ffi::Error::Success();
+  });
 }
 
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
@@ -1000,6 +1010,93 @@ ffi::Error HourglassEnergyRefJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ff
   return ffi::Error::Success();
 }
 
+// The error of a packed-only op called where the packed loops do not run (jsph.physics.sph
+// calls it only where native.packed_applies() holds and takes the stored-weight op elsewhere).
+ffi::Error not_packed(const char* op) {
+  return ffi::Error::InvalidArgument(
+      std::string("jsph: ") + op + " runs on the packed loops only (float32, 3-D, AVX2 or "
+      "AVX-512); elsewhere the stored pair weights' tangent ops apply");
+}
+
+// f(std::integral_constant<int, nt>) for a direction count 1 <= nt <= kDir.
+template <class F>
+void by_count(int nt, F&& f) {
+  switch (nt) {
+    case 1: f(std::integral_constant<int, 1>{}); break;
+    case 2: f(std::integral_constant<int, 2>{}); break;
+    case 3: f(std::integral_constant<int, 3>{}); break;
+    default: f(std::integral_constant<int, 4>{}); break;
+  }
+}
+
+// The reference tangent of the packed energy-form hourglass sums in (X, V)
+// (hourglass_energy_geo_jvp_block16): the weights' tangents formed from dX, dV in the loop, not
+// read. Packed loops only (float32, 3-D, a packed variant): jsph.physics.sph calls it only where
+// native.packed_applies() holds and takes the portable hourglass_energy_ref_jvp elsewhere.
+// Per member group the primal rows are packed once, then every chunk of up to kDir directions
+// packs its (dX, dV) rows and runs one pass.
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                                     ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X,
+                                     ffi::Buffer<DT> vol, ffi::Buffer<DT> dX,
+                                     ffi::Buffer<DT> dvol, double h, ffi::ResultBuffer<DT> ds,
+                                     ffi::ResultBuffer<DT> dPi) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sF[kA], sj[kA], sX[kA], sV[kA], sdX[kA], sdV[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(ds->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {F.dimensions(), 3, sF, true},
+                               {j.dimensions(), 2, sj, true}, {X.dimensions(), 2, sX, true},
+                               {vol.dimensions(), 1, sV, true}, {dX.dimensions(), 2, sdX, false},
+                               {dvol.dimensions(), 1, sdV, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p, q;
+    if (!simd::packed(n, true, p, 0) || !simd::packed(n, true, q, 1)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *px = x.typed_data() + tb.offset(b0, sx), *pF = F.typed_data() + tb.offset(b0, sF),
+              *pX = X.typed_data() + tb.offset(b0, sX),
+              *pV = vol.typed_data() + tb.offset(b0, sV);
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        impl.pack_hourglass(p, px, pF, pX, pV, T(h), i0, i1);
+      });
+      simd::zero_tail(p, n);
+      for (int64_t c = 0; c < nd; c += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c));
+        const T* pdX[kDir] = {};
+        const T* pdV[kDir] = {};
+        T *pds[kDir] = {}, *pdP[kDir] = {};
+        for (int t = 0; t < nt; ++t) {
+          pdX[t] = dX.typed_data() + tb.offset(b0 + c + t, sdX);
+          pdV[t] = dvol.typed_data() + tb.offset(b0 + c + t, sdV);
+          pds[t] = ds->typed_data() + (b0 + c + t) * n * 3;
+          pdP[t] = dPi->typed_data() + (b0 + c + t) * n * 9;
+        }
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          impl.pack_geo4(q, pdX, pdV, nt, T(h), i0, i1);
+        });
+        simd::zero_tail(q, n);
+        // the direction count as a template argument: each pass reads only its own columns
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template hourglass_energy_geo_jvp_block16<decltype(count)::value>(
+                p, q, pj, T(h), pds, pdP, n, K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  return done ? *done : not_packed("hourglass_energy_geo_jvp");
+}
+
 // viscosity_weights_jvp (kGrad false): x, v, m, j, dwdr -> dA, dB; grad_viscosity_weights_jvp
 // (kGrad true): x, v, m, j, g, dwdr -> dF, dA, dB, with the weights' tangents in place of the
 // weights (viscosity_weights_jvp_block): the directions of one (x, v, m) in one pass.
@@ -1366,6 +1463,20 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergyRefJvp##SUFFIX,                          \
                                 HourglassEnergyRefJvpImpl<DT>,                                \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergyGeoJvp##SUFFIX,                          \
+                                HourglassEnergyGeoJvpImpl<DT>,                                \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \

@@ -48,6 +48,10 @@ OP_TABLE = {op.name: op for op in (
     # directions per call.
     Op("hourglass_energy_ref_jvp", ("x", "F", "j:i32", "X", "hg", "dX", "dhg"), 7, _H,
        ("ds", "dPi"), batched=True),
+    # The same tangent on the packed loops, in (X, V): their weights are recomputed from X and V,
+    # so the weights' tangents are formed in the loop from (dX, dV) (packed loops only).
+    Op("hourglass_energy_geo_jvp", ("x", "F", "j:i32", "X", "vol", "dX", "dvol"), 7, _H,
+       ("ds", "dPi"), batched=True),
     # The tangents of F, the viscosity sums (and F with them) and the internal force in their
     # pair weights (and volumes), portable loops on the weights' tangents, several per call.
     Op("grad_weights_jvp", ("x", "j:i32", "g"), 3, _H, ("dF",), batched=True),

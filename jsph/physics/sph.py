@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from .. import native
+from ..core import kernel
 from .model import Model
 from .reference import pair_arrays  # noqa: F401 (sph.pair_arrays: the layout the loops read)
 
@@ -374,22 +375,66 @@ def _force_weights_part():
     return (2, 3, 4), part
 
 
-def _hourglass_reference_part(h: float):
-    """The part of the energy-form hourglass sums' tangent (`native.wrap`'s `parts`) in the
-    reference data (X, hg), non-zero in a rollout that updates its reference
-    (`jsph.physics.traced_reference`): the sums are not linear in X (delta and the outer factor
-    both hold X_ij), so this is its own native op, `jsph_hourglass_energy_ref_jvp`, the
-    derivative of `_hourglass_energy_sums` in (X, hg) written out (native_pairs.cc); linear in
-    (dX, dhg), with the pure tangent map as its transpose."""
-    def pure(x, F, j, X, hg, dX, dhg):
+def _hourglass_weights(X, vol, j, h: float):
+    """hg_ij = V_i V_j W(R) / R^2 (K, n) of the reference (X, vol) for the slot-major list j, as
+    `traced_reference.kernel_data` forms it (empty slots, j = i, zero)."""
+    Xij = X[j] - X[None]
+    R2 = jnp.sum(Xij * Xij, axis=-1)
+    ok = R2 > 0
+    R2s = jnp.where(ok, R2, 1.0)
+    return jnp.where(ok, vol[None] * vol[j] * kernel.w(jnp.sqrt(R2s), h, X.shape[-1]) / R2s, 0.0)
+
+
+def _geometry_live(x, dts) -> bool:
+    """Whether the hourglass sums' reference part takes its kernel in the geometry (X, V):
+    where the packed loops run (`native.packed_applies`), which recompute hg from it, and some
+    of its tangents `dts` (symbolic zeros included) are non-zero. A rollout's weights are always
+    those of its (X, V) (`traced_reference.kernel_data`), so their tangent is the geometry's,
+    and the stored weights' (K, n) tangent need not be read; where only the stored weights have
+    a tangent, the stored-weight kernel takes it."""
+    return native.packed_applies(x.dtype, x.shape[-1]) and not all(native.is_zero(t) for t in dts)
+
+
+def _hourglass_reference_ops(h: float):
+    """(stored, geo): the two reference tangents of the energy-form hourglass sums as linear
+    native ops, stored(x, F, j, X, hg, dX, dhg) (`jsph_hourglass_energy_ref_jvp`) and
+    geo(x, F, j, X, vol, dX, dvol) (`jsph_hourglass_energy_geo_jvp`, packed loops only), each
+    with the pure tangent map as its transpose."""
+    def pure_stored(x, F, j, X, hg, dX, dhg):
         return jax.jvp(lambda X, hg: _hourglass_energy_sums(x, F, j, X, hg), (X, hg),
                        (dX, dhg))[1]
-    tangent = native.linear("hourglass_energy_ref_jvp", pure,
-                            lambda x, *_: (_like(x), _tensor(x)), lin=(5, 6), h=h)
+
+    def pure_geo(x, F, j, X, vol, dX, dvol):
+        sums = lambda X, vol: _hourglass_energy_sums(x, F, j, X, _hourglass_weights(X, vol, j, h))
+        return jax.jvp(sums, (X, vol), (dX, dvol))[1]
+    shapes = lambda x, *_: (_like(x), _tensor(x))
+    return (native.linear("hourglass_energy_ref_jvp", pure_stored, shapes, lin=(5, 6), h=h),
+            native.linear("hourglass_energy_geo_jvp", pure_geo, shapes, lin=(5, 6), h=h))
+
+
+def _hourglass_reference_part(h: float):
+    """The part of the energy-form hourglass sums' tangent (`native.wrap`'s `parts`) in the
+    reference data, non-zero in a rollout that updates its reference
+    (`jsph.physics.traced_reference`). The sums are not linear in X (delta and the outer factor
+    both hold X_ij), so the part is a tangent kernel of its own, linear in the tangents, with
+    the pure tangent map as its transpose:
+    - where `_geometry_live`, `jsph_hourglass_energy_geo_jvp`: the packed loop's derivative in
+      (X, V), which recomputes hg from them, hg's tangent formed from (dX, dV) in the loop;
+    - elsewhere (float64, 2-D, a CPU without AVX2, or only hg itself with a tangent),
+      `jsph_hourglass_energy_ref_jvp`: the derivative of `_hourglass_energy_sums` in (X, hg),
+      which the portable loops read.
+    Both equal the pure-JAX JVP (tests/test_native.py)."""
+    stored, geo = _hourglass_reference_ops(h)
 
     def part(primals, dts):
-        return tuple(tangent(*primals[:5], *dts))
-    return (3, 4), part
+        x, F, j, X, hg, vol = primals
+        dX, dhg, dvol = dts
+        if _geometry_live(x, (dX, dvol)):
+            return tuple(geo(x, F, j, X, vol, native.instantiate(dX, X),
+                             native.instantiate(dvol, vol)))
+        return tuple(stored(x, F, j, X, hg, native.instantiate(dX, X),
+                            native.instantiate(dhg, hg)))
+    return (3, 4, 5), part, True
 
 
 def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
