@@ -16,9 +16,9 @@ weights) have tangents only in a rollout that updates its reference
 Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX derivative of the
 pure-JAX function, and the contact solve its implicit derivative
 (`contact.solve._jacobi_tangent`). All equal the pure-JAX derivatives to round-off
-(tests/test_native.py). `vmap` runs the batch members one after the other through the native
-loop (`vmap_method="sequential"`), tangent directions included, except the tangent kernels
-that take the batch axes themselves (`Op.batched`).
+(tests/test_native_tangents.py). `vmap` runs the batch members one after the other through
+the native loop (`vmap_method="sequential"`), tangent directions included, except the tangent
+kernels that take the batch axes themselves (`Op.batched`).
 """
 from __future__ import annotations
 

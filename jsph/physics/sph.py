@@ -423,7 +423,7 @@ def _hourglass_reference_part(h: float):
     - elsewhere (float64, 2-D, a CPU without AVX2, or only hg itself with a tangent),
       `jsph_hourglass_energy_ref_jvp`: the derivative of `_hourglass_energy_sums` in (X, hg),
       which the portable loops read.
-    Both equal the pure-JAX JVP (tests/test_native.py)."""
+    Both equal the pure-JAX JVP (tests/test_native_tangents.py)."""
     stored, geo = _hourglass_reference_ops(h)
 
     def part(primals, dts):
