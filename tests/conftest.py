@@ -1,7 +1,26 @@
-"""Test configuration: float64 available (tests choose their dtype explicitly); CPU only."""
+"""Test configuration: float64 available (tests choose their dtype explicitly); CPU only; one
+persistent XLA compilation cache for the whole session.
+
+The suite is bound by XLA compile time: on a 2-core CPU, three quarters of a short impact test is
+compiling, and the first `jsph run` of a process compiles its programs and about a hundred small
+op-by-op kernels anew. The session's cache (JAX_COMPILATION_CACHE_DIR, a fresh temporary
+directory made by the first process that imports this file and inherited by the pytest-xdist
+workers, the scripts of `run_script`, the CLI's subprocesses and the notebooks' kernels) lets a
+program that one process compiled load in another. A cached executable is the compiled program
+itself (jax keys it on the program, the compile options and the jax version), so no test sees
+other numbers; a user's own JAX_COMPILATION_CACHE_DIR is kept."""
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="jsph-test-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)     # the process that made it
 
 import jax  # noqa: E402
 

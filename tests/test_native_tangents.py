@@ -77,8 +77,10 @@ OPS = {
 
 
 def _max_rel(u, z):
-    return max(float(jnp.max(jnp.abs(b - a)) / jnp.max(jnp.abs(a)))
-               for a, b in zip(jax.tree.leaves(u), jax.tree.leaves(z)))
+    """Largest |z - u| / max|u| over the leaves, on the host (op by op on the device every
+    comparison would compile its own small program)."""
+    return max(float(np.max(np.abs(b - a)) / np.max(np.abs(a)))
+               for a, b in zip(map(np.asarray, jax.tree.leaves(u)), map(np.asarray, jax.tree.leaves(z))))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -95,21 +97,21 @@ def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
     t0[0] = t0[0] - a.X                       # tangents of the size of the fields' variations
     t0[4] = t0[4] - jnp.eye(dim)
     fa, fb = (lambda *p: OPS[name](a, *p)), (lambda *p: OPS[name](b, *p))
-    ja = jax.jit(lambda p, t: jax.jvp(fa, p, t)[1])(p0, t0)
-    jb = jax.jit(lambda p, t: jax.jvp(fb, p, t)[1])(p0, t0)
-    assert all(float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(ja))
+    ja = jax.device_get(jax.jit(lambda p, t: jax.jvp(fa, p, t)[1])(p0, t0))
+    jb = jax.device_get(jax.jit(lambda p, t: jax.jvp(fb, p, t)[1])(p0, t0))
+    assert all(float(np.max(np.abs(u))) > 0 for u in jax.tree.leaves(ja))
     assert _max_rel(ja, jb) < 1e-10, name
     T = [jnp.stack([t, -0.5 * t, t * t]) for t in t0]       # three different directions
-    va = jax.jit(jax.vmap(lambda t: jax.jvp(fa, p0, t)[1]))(T)
-    vb = jax.jit(jax.vmap(lambda t: jax.jvp(fb, p0, t)[1]))(T)
+    va = jax.device_get(jax.jit(jax.vmap(lambda t: jax.jvp(fa, p0, t)[1]))(T))
+    vb = jax.device_get(jax.jit(jax.vmap(lambda t: jax.jvp(fb, p0, t)[1]))(T))
     for r in range(3):
         assert _max_rel(jax.tree.map(lambda u: u[r], va), jax.tree.map(lambda u: u[r], vb)) < 1e-10
     w = [jnp.asarray(np.random.default_rng(3).standard_normal(u.shape)) for u in jax.tree.leaves(ja)]
     loss = lambda f: (lambda *p: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(f(*p)))))
-    used = [i for i, g in enumerate(jax.grad(loss(fa), argnums=(0, 1, 2, 3, 4))(*p0))
-            if float(jnp.max(jnp.abs(g))) > 0]
-    ga = jax.jit(jax.grad(loss(fa), argnums=tuple(used)))(*p0)
-    gb = jax.jit(jax.grad(loss(fb), argnums=tuple(used)))(*p0)
+    used = [i for i, g in enumerate(jax.jit(jax.grad(loss(fa), argnums=(0, 1, 2, 3, 4)))(*p0))
+            if float(np.max(np.abs(g))) > 0]
+    ga = jax.device_get(jax.jit(jax.grad(loss(fa), argnums=tuple(used)))(*p0))
+    gb = jax.device_get(jax.jit(jax.grad(loss(fb), argnums=tuple(used)))(*p0))
     assert _max_rel(ga, gb) < 1e-10, name
 
 
@@ -127,13 +129,13 @@ def test_native_viscosity_tangent_kernel_equals_jax(dim, name):
     t0[0] = t0[0] - a.X
     g = lambda M: (lambda x, v: OPS[name](M, x, v, *p0[2:]))
     P, Tn = tuple(p0[:2]), tuple(t0[:2])
-    ja = jax.jit(lambda: jax.jvp(g(a), P, Tn)[1])()
-    jb = jax.jit(lambda: jax.jvp(g(b), P, Tn)[1])()
-    assert all(float(jnp.max(jnp.abs(u))) > 0 for u in jax.tree.leaves(ja))
+    ja = jax.device_get(jax.jit(lambda: jax.jvp(g(a), P, Tn)[1])())
+    jb = jax.device_get(jax.jit(lambda: jax.jvp(g(b), P, Tn)[1])())
+    assert all(float(np.max(np.abs(u))) > 0 for u in jax.tree.leaves(ja))
     assert _max_rel(ja, jb) < 1e-10
     T = tuple(jnp.stack([t, -0.5 * t, t * t, 2.0 * t, jnp.roll(t, 1, axis=0)]) for t in Tn)
     dirs = lambda M: jax.vmap(lambda *t: jax.jvp(g(M), P, t)[1])
-    va, vb = jax.jit(dirs(a))(*T), jax.jit(dirs(b))(*T)
+    va, vb = jax.device_get((jax.jit(dirs(a))(*T), jax.jit(dirs(b))(*T)))
     for r in range(5):
         assert _max_rel(jax.tree.map(lambda u: u[r], va), jax.tree.map(lambda u: u[r], vb)) < 1e-10
     text = str(jax.make_jaxpr(dirs(b))(*T))
@@ -142,7 +144,7 @@ def test_native_viscosity_tangent_kernel_equals_jax(dim, name):
     Pm = tuple(jnp.stack([p, p + 1e-6 * jnp.cos(p), p * 1.01]) for p in P)
     Tm = tuple(jnp.stack([t[:2], t[1:3], t[2:4]]) for t in T)
     mem = lambda M: jax.vmap(lambda p, t: jax.vmap(lambda *d: jax.jvp(g(M), p, d)[1])(*t))
-    ma, mb = jax.jit(mem(a))(Pm, Tm), jax.jit(mem(b))(Pm, Tm)
+    ma, mb = jax.device_get((jax.jit(mem(a))(Pm, Tm), jax.jit(mem(b))(Pm, Tm)))
     for q in range(3):
         for r in range(2):
             assert _max_rel(jax.tree.map(lambda u: u[q, r], ma),
@@ -166,7 +168,7 @@ def _reference_inputs(model, seed):
     def ref(X, V):
         L, pairs, _ = traced_reference.kernel_data(X, V, model.nbr, model.nbr_mask, model.h)
         return {"X": X, "volume": V, "L": L, "pairs": {k: pairs[k] for k in model.pairs}}
-    return jax.jvp(ref, (X, V), (dX, dV))
+    return jax.jit(lambda *a: jax.jvp(ref, a[:2], a[2:]))(X, V, dX, dV)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -190,16 +192,16 @@ def test_native_tangents_in_the_reference_data_equal_jax(dim, name):
                                                      P, F))
     P = (p0[0], p0[1], p0[3], p0[4], r0)
     T = (t0[0], t0[1], t0[3], t0[4], dr)
-    ja = jax.jit(lambda: jax.jvp(g(a), P, T)[1])()
-    jb = jax.jit(lambda: jax.jvp(g(b), P, T)[1])()
+    ja = jax.device_get(jax.jit(lambda: jax.jvp(g(a), P, T)[1])())
+    jb = jax.device_get(jax.jit(lambda: jax.jvp(g(b), P, T)[1])())
     T0 = T[:4] + (jax.tree.map(jnp.zeros_like, dr),)
-    j0 = jax.jit(lambda: jax.jvp(g(a), P, T0)[1])()
+    j0 = jax.device_get(jax.jit(lambda: jax.jvp(g(a), P, T0)[1])())
     assert _max_rel(ja, j0) > 1e-3, name
     assert _max_rel(ja, jb) < 1e-10, name
     T3 = jax.tree.map(lambda t: np.stack([t] * 3) if t.dtype == jax.dtypes.float0 else
                       jnp.stack([t, -0.5 * t, t * t]), T)
     dirs = lambda M: jax.vmap(lambda *t: jax.jvp(g(M), P, t)[1])
-    va, vb = jax.jit(dirs(a))(*T3), jax.jit(dirs(b))(*T3)
+    va, vb = jax.device_get((jax.jit(dirs(a))(*T3), jax.jit(dirs(b))(*T3)))
     for q in range(3):
         assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 1e-10
     assert "gather" not in str(jax.make_jaxpr(dirs(b))(*T3)), name
@@ -207,11 +209,11 @@ def test_native_tangents_in_the_reference_data_equal_jax(dim, name):
     loss = lambda M: (lambda *p: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(g(M)(*p)))))
     args = (0, 2, 4) if name in ("force",) else (0, 1, 4) if name in ("viscosity", "fused") \
         else (0, 3, 4)
-    grads = [[u for u in jax.tree.leaves(jax.jit(jax.grad(loss(M), argnums=args,
-                                                          allow_int=True))(*P))
+    grads = [[np.asarray(u) for u in jax.tree.leaves(jax.jit(jax.grad(loss(M), argnums=args,
+                                                                      allow_int=True))(*P))
               if u.dtype != jax.dtypes.float0] for M in (a, b)]
     for u, z in zip(*grads):           # leaves the op does not read have zero gradients
-        assert float(jnp.max(jnp.abs(z - u))) <= 1e-10 * float(jnp.max(jnp.abs(u))), name
+        assert float(np.max(np.abs(z - u))) <= 1e-10 * float(np.max(np.abs(u))), name
 
 
 @pytest.mark.parametrize("name", ["force", "hourglass_energy", "viscosity", "fused"])
@@ -251,10 +253,10 @@ def test_batched_reference_tangents_for_members_and_directions(name):
     mem = jax.jit(jax.vmap(lambda p, t: jax.vmap(lambda d: jax.jvp(g(b), p, d)[1],
                                                  in_axes=(axes(t),))(t),
                            in_axes=(axes(Pm), axes(Tm))))
-    got = mem(Pm, Tm)
+    got = jax.device_get(mem(Pm, Tm))
     for q in range(3):
         for r in range(2):
-            want = jax.jit(lambda p, t: jax.jvp(g(a), p, t)[1])(member(q), direction(q, r))
+            want = jax.device_get(jax.jit(lambda p, t: jax.jvp(g(a), p, t)[1])(member(q), direction(q, r)))
             assert _max_rel(want, jax.tree.map(lambda u: u[q, r], got)) < 1e-10, (name, q, r)
 
 
@@ -278,7 +280,7 @@ def test_packed_viscosity_tangent_equals_jax():
     packed = native.simd_path() != "portable"
     for name, f in ops.items():
         one = lambda M: jax.jit(lambda x, v, t, u: jax.jvp(lambda x, v: f(M, x, v), (x, v), (t, u))[1])
-        ja, jb = one(a)(x, v, dx, dv), one(b)(x, v, dx, dv)
+        ja, jb = jax.device_get((one(a)(x, v, dx, dv), one(b)(x, v, dx, dv)))
         assert _max_rel(ja, jb) < 2e-5, name
         jb2 = one(dataclasses.replace(b, pairs=pr))(x, v, dx, dv)
         ja2 = one(dataclasses.replace(a, pairs=pr))(x, v, dx, dv)
@@ -290,7 +292,7 @@ def test_packed_viscosity_tangent_equals_jax():
              jnp.stack([dv, 0.5 * dv, jnp.roll(dv, 2, axis=0)]))
         three = lambda M: jax.jit(jax.vmap(
             lambda t, u: jax.jvp(lambda x, v: f(M, x, v), (x, v), (t, u))[1]))
-        va, vb = three(a)(*T), three(b)(*T)
+        va, vb = jax.device_get((three(a)(*T), three(b)(*T)))
         for q in range(3):
             assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 2e-5
 
@@ -322,7 +324,7 @@ def test_packed_hourglass_reference_tangent_equals_jax():
     P = (p0[0], p0[1], p0[3], p0[4], r0)
     T = (t0[0], t0[1], t0[3], t0[4], dr)
     one = lambda M, T: jax.jit(lambda: jax.jvp(g(M), P, T)[1])()
-    ja, jb = one(a, T), one(b, T)
+    ja, jb = jax.device_get((one(a, T), one(b, T)))
     T0 = T[:4] + (jax.tree.map(jnp.zeros_like, dr),)
     assert _max_rel(ja, one(a, T0)) > 1e-2, name          # the reference tangent matters
     assert _max_rel(ja, jb) < 2e-5, name
@@ -338,7 +340,7 @@ def test_packed_hourglass_reference_tangent_equals_jax():
                       T, scaled, T2)
     axes = jax.tree.map(lambda u: None if u.dtype == jax.dtypes.float0 else 0, T3)
     dirs = lambda M: jax.jit(jax.vmap(lambda t: jax.jvp(g(M), P, t)[1], in_axes=(axes,)))(T3)
-    va, vb = dirs(a), dirs(b)
+    va, vb = jax.device_get((dirs(a), dirs(b)))
     for q in range(3):
         assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 2e-5
 
@@ -350,9 +352,9 @@ def test_packed_hourglass_reference_tangent_equals_jax():
     loss = lambda M: (lambda x, v, P, F, X, V: sum(
         jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(g(M)(x, v, P, F, ref_of(X, V))))))
     args = P[:4] + (r0["X"], r0["volume"])
-    ga, gb = (jax.jit(jax.grad(loss(M), argnums=(0, 1, 2, 3, 4, 5)))(*args) for M in (a, b))
+    ga, gb = jax.device_get(tuple(jax.jit(jax.grad(loss(M), argnums=(0, 1, 2, 3, 4, 5)))(*args) for M in (a, b)))
     for u, z in zip(ga, gb):
-        assert float(jnp.max(jnp.abs(z - u))) <= 2e-5 * float(jnp.max(jnp.abs(u))), name
+        assert float(np.max(np.abs(z - u))) <= 2e-5 * float(np.max(np.abs(u))), name
     # the stored weights alone: X, V and L without a tangent (symbolic zeros)
     pairs_only = lambda M: jax.jit(lambda d: jax.jvp(
         lambda pr: g(M)(*P[:4], dict(r0, pairs=pr)), (r0["pairs"],), (d,))[1])(dr["pairs"])
@@ -400,8 +402,8 @@ def test_impact_tangents_native_equal_jax():
             s = rollout(step, p, dataclasses.replace(s0, v=s0.v * (1 + z[1])), 30)[0]
             return s.x, s.v
         z0 = jnp.zeros(2, jnp.float64)
-        out[k] = jax.jit(jax.vmap(lambda t: jax.jvp(final, (z0,), (t,))[1]))(jnp.eye(2))
+        out[k] = jax.device_get(jax.jit(jax.vmap(lambda t: jax.jvp(final, (z0,), (t,))[1]))(jnp.eye(2)))
     for r in range(2):
         for u, z in zip(out["jax"], out["native"]):
-            assert float(jnp.max(jnp.abs(u[r]))) > 1e-12, r      # round-off alone is ~1e-31
-            assert float(jnp.max(jnp.abs(z[r] - u[r])) / jnp.max(jnp.abs(u[r]))) < 1e-10, r
+            assert float(np.max(np.abs(u[r]))) > 1e-12, r      # round-off alone is ~1e-31
+            assert float(np.max(np.abs(z[r] - u[r])) / np.max(np.abs(u[r]))) < 1e-10, r

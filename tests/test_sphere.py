@@ -209,15 +209,15 @@ def test_stop_when_separated_keeps_the_outcome():
 def test_compiled_chunk_is_shared_across_params_and_keyed_on_the_model():
     """A second run of one scene at another velocity reuses the first run's compiled chunk and
     initial state (same Model structure and argument shapes) and gives what a fresh compile
-    gives; a static option that changes the step (the hourglass form) compiles both anew. The
-    shared initial state is the scene's own sim.init."""
+    gives; a static option that changes the step (the hourglass form) compiles all three (chunk,
+    initial state, first observation) anew. The shared initial state is the scene's own sim.init."""
     kinds = lambda: sorted(k[0] for k in driver._COMPILED)
     driver._COMPILED.clear()
     sets = ("run.t_end=2e-8", "run.chunk=50")
     coarse_run("impact.velocity=100", *sets)
-    assert kinds() == ["advance", "init"]
+    assert kinds() == ["advance", "init", "observe"]
     shared = coarse_run("impact.velocity=500", *sets)
-    assert kinds() == ["advance", "init"]
+    assert kinds() == ["advance", "init", "observe"]
     sim = jsph.build(jsph.load_scene("sphere", COARSE + ["impact.velocity=300", *sets]))
     for a, b in zip(jax.tree_util.tree_leaves(driver.compiled_init(sim, sim.params)),
                     jax.tree_util.tree_leaves(jax.jit(sim.init)(sim.params))):
@@ -227,4 +227,4 @@ def test_compiled_chunk_is_shared_across_params_and_keyed_on_the_model():
     for k in ("rebound_velocity", "max_plastic_strain", "max_temperature"):
         assert shared.summary[k] == fresh.summary[k], k
     coarse_run("impact.velocity=500", *sets, 'numerics.hourglass_form="ganzenmuller"')
-    assert kinds() == ["advance", "advance", "init", "init"]
+    assert kinds() == ["advance", "advance", "init", "init", "observe", "observe"]

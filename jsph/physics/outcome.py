@@ -42,6 +42,7 @@ active contact impulses:
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -109,6 +110,10 @@ def sticking_margin(model: Model, params, state: State):
     R = 0.5 * M * jnp.maximum(u[-1], 0.0) ** 2
     eps = 1e-6 * 0.5 * M * params["impact.velocity"] ** 2
     return jnp.log(B + eps) - jnp.log(R + eps), B, R
+
+
+# One program for the summary's margin: op by op its few dozen reductions each compile alone.
+_sticking_margin_compiled = jax.jit(sticking_margin)
 
 
 def observe(model: Model, params, state: State) -> dict:
@@ -225,7 +230,7 @@ def summarize(sim, params, state: State, series: dict) -> dict:
     v0 = float(params["impact.velocity"]) if "impact.velocity" in params else 0.0
     margin = {}
     if "contact" in state.terms:
-        mg, B, R = sticking_margin(model, params, state)
+        mg, B, R = _sticking_margin_compiled(model, params, state)
         margin = {"sticking_margin": float(mg), "bond_reserve": float(B), "rebound_energy": float(R)}
     return {**margin, "rebound_vector": vc.tolist(), "rebound_vector_relative": rel.tolist(),
             "rebound_velocity_relative": float(rel[-1]),

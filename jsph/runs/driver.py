@@ -75,9 +75,10 @@ def make_advance(sim: Simulation, chunk: int, every: int = 1):
 # chunk is a function of the Model's static fields (in its pytree structure) and of the shapes of
 # its arguments only, so runs of one scene at other Params values (a Table 3 column run case by
 # case) and reference updates that keep the neighbour capacity share one executable instead of
-# compiling again (6-8 s on the paper's sphere). A few entries: each holds an executable.
+# compiling again (6-8 s on the paper's sphere). A few entries (a run's chunk, initial state and
+# first observation, for four model structures): each holds an executable.
 _COMPILED: dict = {}
-_COMPILED_MAX = 8
+_COMPILED_MAX = 12
 
 
 def _cached(key, args, make):
@@ -110,6 +111,17 @@ def compiled_init(sim: Simulation, params) -> State:
         return jax.jit(sim.init)(params)
     return _cached(("init", sim.init_model), (sim.model, params), lambda: sim.init_model)(
         sim.model, params)
+
+
+def _observe(model, params, state):
+    return make_observe(model)(params, state)
+
+
+def compiled_observe(sim: Simulation, params, state):
+    """The per-record observation (`make_observe`) as one compiled program, cached as
+    `compiled_advance` is: op by op, its ~100 small reductions would each compile on their own
+    (about 10 s of every run's start on a 2-core CPU)."""
+    return _cached(("observe",), (sim.model, params, state), lambda: _observe)
 
 
 def simulate(sim: Simulation, params=None, n_steps: int | None = None, checkpoint=False):
@@ -194,7 +206,7 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
     compiled = compiled_advance(sim, chunk, every, params, state, n_end)
     compile_seconds = time.perf_counter() - t0
-    obs0 = jax.device_get(make_observe(sim.model)(params, state))
+    obs0 = jax.device_get(compiled_observe(sim, params, state)(sim.model, params, state))
     obs0["step"] = np.asarray(state.step)
     records = [jax.tree_util.tree_map(lambda a: np.asarray(a)[None], obs0)]
     if on_chunk is not None:

@@ -121,8 +121,14 @@ def member_params(sim, flat, member: dict):
 
 
 def stack(trees: list):
-    """Stack a list of equal pytrees along a new leading (batch) axis."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    """Stack a list of equal pytrees along a new leading (batch) axis. Concrete leaves are stacked
+    on the host (op by op, every leaf shape would compile its own stacking program); traced ones
+    (a loss under `jax.grad`) with jnp."""
+    def one(*a):
+        if any(isinstance(u, jax.core.Tracer) for u in a):
+            return jnp.stack(a)
+        return jnp.asarray(np.stack([np.asarray(u) for u in a]))
+    return jax.tree_util.tree_map(one, *trees)
 
 
 def _rereference_members(sims: list, P_host, S, which) -> tuple[list, object]:
