@@ -205,8 +205,9 @@ def run(sim: Simulation, params=None, *, progress=None, chunk: int | None = None
     state = compiled_init(sim, params) if state is None else state
     n_end = jnp.asarray(sim.n_steps, jnp.int32)
     compiled = compiled_advance(sim, chunk, every, params, state, n_end)
+    observe = compiled_observe(sim, params, state)
     compile_seconds = time.perf_counter() - t0
-    obs0 = jax.device_get(compiled_observe(sim, params, state)(sim.model, params, state))
+    obs0 = jax.device_get(observe(sim.model, params, state))
     obs0["step"] = np.asarray(state.step)
     records = [jax.tree_util.tree_map(lambda a: np.asarray(a)[None], obs0)]
     if on_chunk is not None:
