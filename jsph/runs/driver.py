@@ -120,7 +120,7 @@ def _observe(model, params, state):
 def compiled_observe(sim: Simulation, params, state):
     """The per-record observation (`make_observe`) as one compiled program, cached as
     `compiled_advance` is: op by op, its ~100 small reductions would each compile on their own
-    (about 10 s of every run's start on a 2-core CPU)."""
+    (seconds at the start of every run on a 2-core CPU)."""
     return _cached(("observe",), (sim.model, params, state), lambda: _observe)
 
 
