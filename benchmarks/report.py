@@ -454,6 +454,24 @@ def pair_loops() -> str:
     return "\n".join(out)
 
 
+def slot_unroll() -> str:
+    d = load("slot_unroll.json")
+    us = [str(u) for u in d["unrolls"]]
+    out = ["| particles | unrolling | compile, step [s] | compile, its forward-mode derivative [s] | "
+           "run [ms/step] | same bits |", "|---|---|---|---|---|---|"]
+    for r in d["results"]:
+        for u in us:
+            out.append(f"| {r['particles']:,} | {u} | {r['compile_seconds'][u]:.2f} | "
+                       f"{r['jvp_compile_seconds'][u]:.2f} | {r['ms_per_step_best'][u]:.1f} | "
+                       f"{'yes' if r['identical_positions'] else 'no'} |")
+    r0 = d["results"][0]
+    out += ["", f"Pure-JAX elastic step of the sphere-on-block set, float32, a {r0['steps_per_round']}-step "
+            f"program; run time the best of {r0['rounds']} rounds that time the variants one after "
+            f"the other; {cpu(d['machine'])}, load average {d['load_average_before'][0]:.1f} at the "
+            f"start."]
+    return "\n".join(out)
+
+
 def gradients() -> str:
     return _gradients("gradients.json")
 
@@ -763,6 +781,7 @@ TABLES = {
     "vs_lammps": (vs_lammps, ["vs_lammps_recompute.json", "vs_lammps_avx2.json"]),
     "scaling": (scaling, ["scaling.json"]),
     "pair_loops": (pair_loops, ["pair_loops_recompute.json"]),
+    "slot_unroll": (slot_unroll, ["slot_unroll.json"]),
     "gradients": (gradients, ["gradients.json"]),
     "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "gradients_plastic_quick": (gradients_plastic_quick, ["gradients_plastic_quick.json"]),

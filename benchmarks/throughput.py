@@ -6,6 +6,7 @@ stability limit of the scheme.
     python benchmarks/throughput.py --kernels jax ...      # the pure-JAX pair loops (default auto)
     python benchmarks/throughput.py --terms                # per-term profile, both implementations
     python benchmarks/throughput.py --rereference          # one reference update, numpy vs native
+    python benchmarks/throughput.py --unroll               # pure-JAX slot loops: unroll 4, 2, 1
 
 Johnson-Cook + contact case (`--impact`, issue 7 item 3): the full sphere scene (Johnson-Cook,
 contact, adhesion, absorbing sides) at 500 m/s, paper resolution; a compiled rollout brings it to
@@ -311,6 +312,71 @@ def stability(h_factors, quick):
     return out
 
 
+UNROLLS = (4, 2, 1)
+
+
+def bench_unroll(spacings, steps, rounds):
+    """The pure-JAX elastic step (numerics.kernels=jax) compiled with each slot-loop unrolling
+    of UNROLLS ($JSPH_SLOT_UNROLL, jsph.physics.sph.slot_unroll): compile seconds (the better of
+    two) of the `steps`-step program and of its forward-mode derivative in the velocities, the best
+    seconds per step over `rounds` rounds that time the variants one after the other, with a check
+    that every variant gives the same final positions to the bit."""
+    from jsph.physics import sph
+    rows, load0 = [], os.getloadavg()
+    for sp in spacings:
+        sim = jsph.build(jsph.load_scene("sphere", OFF + [f"discretization.spacing={sp!r}",
+                                                          'numerics.precision="float32"',
+                                                          "numerics.kernels=jax"]))
+        s0 = sim.init(sim.params)
+
+        progs, compile_s, jvp_compile_s = {}, {}, {}
+        old = os.environ.get(sph.UNROLL_ENV)
+        try:
+            for u in UNROLLS * 2:           # each compiled twice, the faster kept (first-call costs)
+                os.environ[sph.UNROLL_ENV] = str(u)
+                jax.clear_caches()          # the setting is read when tracing: trace anew
+
+                def many(model, p, s):
+                    step = make_step(model)
+                    return jax.lax.fori_loop(0, steps, lambda i, s: step(p, s), s)
+                t = time.perf_counter()
+                progs[u] = jax.jit(many).lower(sim.model, sim.params, s0).compile()
+                compile_s[u] = min(compile_s.get(u, math.inf), time.perf_counter() - t)
+
+                def tangent(model, p, s, dv):   # forward mode in the velocities: the tests' kind
+                    return jax.jvp(lambda v: many(model, p, s.replace(v=v)).x, (s.v,), (dv,))
+                t = time.perf_counter()
+                jax.jit(tangent).lower(sim.model, sim.params, s0, s0.v).compile()
+                jvp_compile_s[u] = min(jvp_compile_s.get(u, math.inf), time.perf_counter() - t)
+        finally:
+            if old is None:
+                os.environ.pop(sph.UNROLL_ENV, None)
+            else:
+                os.environ[sph.UNROLL_ENV] = old
+        best, x0, identical = {u: math.inf for u in UNROLLS}, None, True
+        for _ in range(rounds):
+            for u, c in progs.items():
+                t = time.perf_counter()
+                out = jax.block_until_ready(c(sim.model, sim.params, s0))
+                best[u] = min(best[u], (time.perf_counter() - t) / steps)
+                x = np.asarray(out.x)
+                x0 = x if x0 is None else x0
+                identical = identical and bool(np.array_equal(x, x0))
+        rows.append({"spacing": sp, "particles": sim.model.n, "steps_per_round": steps,
+                     "rounds": rounds, "identical_positions": identical,
+                     "compile_seconds": {str(u): compile_s[u] for u in UNROLLS},
+                     "jvp_compile_seconds": {str(u): jvp_compile_s[u] for u in UNROLLS},
+                     "ms_per_step_best": {str(u): best[u] * 1e3 for u in UNROLLS}})
+        print(f"{sim.model.n:6d} particles: compile " +
+              ", ".join(f"unroll {u} {compile_s[u]:.2f} s" for u in UNROLLS) + "; jvp compile " +
+              ", ".join(f"{jvp_compile_s[u]:.2f} s" for u in UNROLLS) + "; per step " +
+              ", ".join(f"{best[u] * 1e3:.1f} ms" for u in UNROLLS) +
+              f"; identical {identical}", flush=True)
+    return {"benchmark": "pure-JAX slot loops: elastic step against $JSPH_SLOT_UNROLL",
+            "unrolls": list(UNROLLS), "results": rows, "load_average_before": load0,
+            "load_average_after": os.getloadavg()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer sizes and repeats (smoke test)")
@@ -330,7 +396,13 @@ def main(argv=None):
                     help="numerics.kernels of every case (SPH pair loops)")
     ap.add_argument("--rereference", action="store_true",
                     help="only the reference update, numpy against native -> rereference.json")
+    ap.add_argument("--unroll", action="store_true",
+                    help="only the pure-JAX step against the slot-loop unrolling -> slot_unroll.json")
     a = ap.parse_args(argv)
+    if a.unroll:
+        r = bench_unroll([5e-6, 2.5e-6], 20, 2 if a.quick else 9)
+        print(f"wrote {_common.write('slot_unroll.json', r)}")
+        return
     if a.rereference:
         r = bench_rereference(max(a.repeats, 4))
         print({k: [round(t, 3) for t in v] for k, v in r["seconds"].items()})

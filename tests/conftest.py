@@ -8,13 +8,19 @@ directory made by the first process that imports this file and inherited by the 
 workers, the scripts of `run_script`, the CLI's subprocesses and the notebooks' kernels) lets a
 program that one process compiled load in another. A cached executable is the compiled program
 itself (jax keys it on the program, the compile options and the jax version), so no test sees
-other numbers; a user's own JAX_COMPILATION_CACHE_DIR is kept."""
+other numbers; a user's own JAX_COMPILATION_CACHE_DIR is kept.
+
+The pure-JAX slot loops run without unrolling here (JSPH_SLOT_UNROLL=1, inherited the same way;
+a user's own setting is kept): their programs, and the derivatives that the native ops take from
+them, compile faster, and the results are the same to the bit
+(test_sph.py::test_slot_loop_unroll_changes_no_bit checks it against the default)."""
 import atexit
 import os
 import shutil
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("JSPH_SLOT_UNROLL", "1")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="jsph-test-xla-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache

@@ -267,6 +267,42 @@ def test_pair_loops_match_direct_formulas(dim):
                                    atol=1e-10 * float(jnp.max(jnp.abs(r))))
 
 
+def test_slot_loop_unroll_changes_no_bit(monkeypatch):
+    """The pure-JAX pair sums and their forward-mode derivative give the same bits whatever the
+    slot-loop unrolling ($JSPH_SLOT_UNROLL: 1, the test suite's; 4, the default; 5, which does not
+    divide K): unrolling changes the compiled code, not the order of the additions. A value out of
+    range is refused with the variable's name and the allowed range."""
+    ps, model = _block(3, terms=("sph", "hourglass", "viscosity"), size=(6e-3, 5e-3, 4e-3))
+    K = model.capacity
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(ps.x + 3e-5 * rng.normal(size=ps.x.shape))
+    v = jnp.asarray(rng.normal(size=ps.x.shape))
+    dx = jnp.asarray(1e-5 * rng.normal(size=ps.x.shape))
+    mass = 2700.0 * model.volume
+
+    def sums(x):
+        F = sph.deformation_gradient(model, x)
+        P, _ = elastic.svk_stress(F, 40e9, 27e9)
+        return (F, sph.internal_force(model, P), sph.hourglass_force(model, x, F, 70e9, 0.1),
+                sph.hourglass_energy_split(model, x, F, 70e9, 1.0),
+                sph.viscosity_force(model, x, v, mass, 2700.0, 5900.0, 0.5, 1.0))
+    unrolls = (1, 4, 5)
+    assert any(K % u for u in unrolls), K
+    out = {}
+    for u in unrolls:
+        monkeypatch.setenv(sph.UNROLL_ENV, str(u))
+        assert sph.slot_unroll() == u
+        jax.clear_caches()                       # read when tracing: trace anew
+        out[u] = jax.device_get(jax.jit(lambda x, dx: jax.jvp(sums, (x,), (dx,)))(x, dx))
+    for u in unrolls[1:]:
+        for a, b in zip(jax.tree.leaves(out[unrolls[0]]), jax.tree.leaves(out[u])):
+            assert np.array_equal(a, b), u
+    for bad in ("0", "17", "four"):
+        monkeypatch.setenv(sph.UNROLL_ENV, bad)
+        with pytest.raises(ValueError, match=r"JSPH_SLOT_UNROLL.*from 1 to 16"):
+            sph.slot_unroll()
+
+
 def test_stress_power_identity_of_the_force_operator():
     """sum_i u_i . f_i(Q) = -sum_i V_i Q_i : G_i(u) for any stress field Q and velocity field u
     (f = sph.internal_force, G = sph.deformation_gradient applied to u), float64 on a block with

@@ -37,6 +37,8 @@ Shapes: n particles, K neighbour slots, d = dim. Every function is pure and jit/
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 
@@ -47,6 +49,30 @@ from .reference import pair_arrays  # noqa: F401 (sph.pair_arrays: the layout th
 
 
 UNROLL = 4      # slots per loop iteration: amortises the loop overhead, keeps code size small
+UNROLL_ENV = "JSPH_SLOT_UNROLL"
+UNROLL_RANGE = (1, 16)
+
+
+def slot_unroll() -> int:
+    """Slots per iteration of the slot loops: $JSPH_SLOT_UNROLL if set, else UNROLL. Read when a
+    program is traced. Unrolling changes the compiled code, not the order of the additions (the
+    accumulator takes slot k after slot k-1 either way), so the results are bit-identical
+    (tests/test_sph.py::test_slot_loop_unroll_changes_no_bit). Unrolling runs the pure-JAX step
+    faster and compiles it more slowly (`benchmarks/throughput.py --unroll`,
+    docs/benchmarks.md); the test suite, whose problems are small and whose time goes into
+    compiling, runs with 1 (tests/conftest.py)."""
+    raw = os.environ.get(UNROLL_ENV)
+    if raw is None or raw == "":
+        return UNROLL
+    lo, hi = UNROLL_RANGE
+    try:
+        u = int(raw)
+    except ValueError:
+        u = None
+    if u is None or not lo <= u <= hi:
+        raise ValueError(f"${UNROLL_ENV} = {raw!r}: allowed an integer from {lo} to {hi} "
+                         f"(slots per iteration of the pure-JAX pair loops; default {UNROLL})")
+    return u
 
 
 def _slot_sum(fn, K, init):
@@ -54,7 +80,7 @@ def _slot_sum(fn, K, init):
     if K == 0:
         return init
     return jax.lax.fori_loop(0, K, lambda k, acc: jax.tree_util.tree_map(jnp.add, acc, fn(k)),
-                             init, unroll=min(UNROLL, K))
+                             init, unroll=min(slot_unroll(), K))
 
 
 # Inside the slot loops every small vector/matrix is a list of (n,) columns: XLA's CPU emitter
