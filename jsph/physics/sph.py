@@ -61,14 +61,11 @@ def slot_unroll() -> int:
     faster and compiles it more slowly (`benchmarks/throughput.py --unroll`,
     docs/benchmarks.md); the test suite, whose problems are small and whose time goes into
     compiling, runs with 1 (tests/conftest.py)."""
-    raw = os.environ.get(UNROLL_ENV)
-    if raw is None or raw == "":
+    raw = os.environ.get(UNROLL_ENV) or None
+    if raw is None:
         return UNROLL
     lo, hi = UNROLL_RANGE
-    try:
-        u = int(raw)
-    except ValueError:
-        u = None
+    u = int(raw) if raw.strip().isdigit() else None
     if u is None or not lo <= u <= hi:
         raise ValueError(f"${UNROLL_ENV} = {raw!r}: allowed an integer from {lo} to {hi} "
                          f"(slots per iteration of the pure-JAX pair loops; default {UNROLL})")
