@@ -76,6 +76,11 @@ OPS = {
 }
 
 
+# The arguments of (x, v, m, P, F) each op reads: the ones its reverse-mode gradient is taken in.
+READS = {"F": (0,), "force": (3,), "hourglass": (0, 4), "hourglass_energy": (0, 4),
+         "viscosity": (0, 1, 2), "fused": (0, 1, 2)}
+
+
 def _max_rel(u, z):
     """Largest |z - u| / max|u| over the leaves, on the host (op by op on the device every
     comparison would compile its own small program)."""
@@ -108,10 +113,10 @@ def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
         assert _max_rel(jax.tree.map(lambda u: u[r], va), jax.tree.map(lambda u: u[r], vb)) < 1e-10
     w = [jnp.asarray(np.random.default_rng(3).standard_normal(u.shape)) for u in jax.tree.leaves(ja)]
     loss = lambda f: (lambda *p: sum(jnp.sum(wi * o) for wi, o in zip(w, jax.tree.leaves(f(*p)))))
-    used = [i for i, g in enumerate(jax.jit(jax.grad(loss(fa), argnums=(0, 1, 2, 3, 4)))(*p0))
-            if float(np.max(np.abs(g))) > 0]
-    ga = jax.device_get(jax.jit(jax.grad(loss(fa), argnums=tuple(used)))(*p0))
-    gb = jax.device_get(jax.jit(jax.grad(loss(fb), argnums=tuple(used)))(*p0))
+    used = READS[name]
+    ga = jax.device_get(jax.jit(jax.grad(loss(fa), argnums=used))(*p0))
+    gb = jax.device_get(jax.jit(jax.grad(loss(fb), argnums=used))(*p0))
+    assert all(float(np.max(np.abs(g))) > 0 for g in ga), name      # each does reach the output
     assert _max_rel(ga, gb) < 1e-10, name
 
 
