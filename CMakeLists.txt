@@ -46,8 +46,8 @@ else()
     OUTPUT_VARIABLE JSPH_JAXLIB OUTPUT_STRIP_TRAILING_WHITESPACE)
 
   add_library(jsph_native SHARED
-    "${JSPH_DIR}/native_pairs.cc" "${JSPH_DIR}/native_material.cc"
-    "${JSPH_DIR}/native_reference.cc")
+    "${JSPH_DIR}/native_pairs.cc" "${JSPH_DIR}/native_adjoint.cc"
+    "${JSPH_DIR}/native_material.cc" "${JSPH_DIR}/native_reference.cc")
   set_target_properties(jsph_native PROPERTIES OUTPUT_NAME jsph_native PREFIX "lib" SUFFIX ".so")
   target_include_directories(jsph_native PRIVATE "${XLA_FFI_INCLUDE}")
   # The flags of jsph/native/library.py's FLAGS, nothing from the build type (-DNDEBUG, -O2, -g).

@@ -72,8 +72,6 @@ def main():
     ap.add_argument("--plastic", action="store_true",
                     help="the scene's Johnson–Cook sphere (default: elastic)")
     ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--iterations", type=int, default=30,
-                    help="contact sweeps per step in the reverse-mode program")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs of each derivative program")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory-vs-steps table")
     ap.add_argument("--programs", nargs="*", default=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
@@ -89,12 +87,8 @@ def main():
     sets.append("numerics.precision=float32")
     sim = jsph.build(jsph.load_scene(args.scene, sets))
     sim.n_steps = args.steps
-    # Reverse mode cannot differentiate the contact solver's early-stopping while_loop: it runs
-    # a fixed number of projected-Jacobi sweeps (contact.fixed_iterations). Its forward run is
-    # timed too, so that each mode is compared with the forward run of the same program.
-    fixed = sets + ["contact.fixed_iterations=true", f"contact.iterations={args.iterations}"]
-    sim_fixed = jsph.build(jsph.load_scene(args.scene, fixed))
-    sim_fixed.n_steps = args.steps
+    # Every mode differentiates the scene's own program: the contact solve stops at its
+    # tolerance and is differentiated through its optimality conditions (forward and reverse).
     of = "rebound_velocity"
     # sigma_c is inf (Griffith) in this scene, where it has no derivative: the three directions
     # are G_c, the impact velocity and Young's modulus.
@@ -108,21 +102,17 @@ def main():
                      if ln.startswith("Model name"))
     except (OSError, StopIteration):
         model = "unknown"
-    out = {"scene": args.scene, "overrides": sets, "reverse_overrides": fixed,
+    out = {"scene": args.scene, "overrides": sets,
            "particles": sim.model.n, "steps": args.steps, "repeats": args.repeats, "of": of,
            "one_direction": one,
            "three_directions": three, "kernels": sim.model.option("kernels"),
            "lscpu_model": model, "load_average_start": os.getloadavg()}
     log = lambda k, v: print(json.dumps({k: {"seconds": v["seconds"],
                                              "compile_seconds": v["compile_seconds"]}}), flush=True)
-    f_plain = gradients.dict_fn(sim, of, one)
-    f_fixed = gradients.dict_fn(sim_fixed, of, one)
-    out["forward_run"] = timed(f_plain, xs1, repeats=3)
+    out["forward_run"] = timed(gradients.dict_fn(sim, of, one), xs1, repeats=3)
     log("forward_run", out["forward_run"])
-    out["forward_run_fixed_iterations"] = timed(f_fixed, xs1, repeats=3)
-    log("forward_run_fixed_iterations", out["forward_run_fixed_iterations"])
     progs = {"jvp_1": (sim, one, xs1, "forward"), "jvp_3": (sim, three, xs3, "forward"),
-             "reverse_sqrt_checkpoint": (sim_fixed, one, xs1, "reverse")}
+             "reverse_sqrt_checkpoint": (sim, one, xs1, "reverse")}
     progs = {k: v for k, v in progs.items() if k in args.programs}
     for name, (s, keys, xs, mode) in progs.items():
         for rule in ("native_tangents", "pure_tangents"):      # interleaved: same load
@@ -130,9 +120,9 @@ def main():
                 fn = gradients.derivative_fn(s, of, keys, mode)
                 out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
             log(f"{name}/{rule}", out[name][rule])
-    fwd, fwd_fixed = out["forward_run"]["seconds"], out["forward_run_fixed_iterations"]["seconds"]
+    fwd = out["forward_run"]["seconds"]
     over = {"jvp_1": ("jvp_1_over_forward", fwd), "jvp_3": ("jvp_3_over_forward", fwd),
-            "reverse_sqrt_checkpoint": ("reverse_over_forward", fwd_fixed)}
+            "reverse_sqrt_checkpoint": ("reverse_over_forward", fwd)}
     out["ratios"] = {rule: {over[k][0]: out[k][rule]["seconds"] / over[k][1] for k in progs}
                      for rule in ("native_tangents", "pure_tangents")}
     out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
@@ -142,8 +132,8 @@ def main():
         for n in ((16, 64) if args.quick else (16, 64, 256)):
             row = {"steps": n}
             for name, ck in (("plain", False), ("sqrt_checkpoint", True)):
-                sim_fixed.n_steps = n
-                f = gradients.scalar_fn(sim_fixed, of, one[0], checkpoint=ck)
+                sim.n_steps = n
+                f = gradients.scalar_fn(sim, of, one[0], checkpoint=ck)
                 comp = jax.jit(jax.grad(f)).lower(xs1[one[0]]).compile()
                 m = comp.memory_analysis()
                 row[name + "_temp_bytes"] = getattr(m, "temp_size_in_bytes", None) if m is not None else None

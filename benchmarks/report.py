@@ -516,13 +516,13 @@ def calibrate_iteration() -> str:
 
 def _gradients(name: str) -> str:
     d = load(name)
-    fw, fwi = d["forward_run"], d["forward_run_fixed_iterations"]
+    fw = d["forward_run"]
     out = ["| | native tangents [s] | × forward | pure-JAX tangents [s] | × forward | goal |",
            "|---|---|---|---|---|---|",
            f"| forward run | {fw['seconds']:.2f} | 1 | {fw['seconds']:.2f} | 1 | |"]
     for key, label, base in (("jvp_1", f"forward mode, 1 direction ({', '.join(d['one_direction'])})", fw),
                              ("jvp_3", f"forward mode, {len(d['three_directions'])} directions in one pass", fw),
-                             ("reverse_sqrt_checkpoint", "reverse mode, √n checkpoints", fwi)):
+                             ("reverse_sqrt_checkpoint", "reverse mode, √n checkpoints", fw)):
         if key not in d:
             continue
         r = d[key]

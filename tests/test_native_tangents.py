@@ -381,6 +381,37 @@ def test_linear_ops_take_the_native_tangent():
         assert ("gather" in text) == gathers, name
 
 
+def test_reverse_mode_takes_the_native_transpose():
+    """The reverse-mode programs of the linear ops (in the run's inputs) and of the viscosity
+    sums (in x and v, the masses fixed) call their native transpose (native_adjoint.cc) and no
+    pure-JAX scatter or gather; and the transpose of a batched op (a gradient of a sum over
+    sweep members, every member its own (x, v), or its own v around one shared x, whose
+    cotangent is the members' sum) equals the pure-JAX one."""
+    import re
+    a, b = _irregular_models(3)
+    p0 = _op_inputs(a, 0)
+    for name, used, target in (("F", (0,), "grad_vjp"), ("force", (3,), "force_vjp"),
+                               ("hourglass_energy", (0, 4), "hourglass_energy_vjp"),
+                               ("viscosity", (0, 1), "viscosity_vjp"),
+                               ("fused", (0, 1), "grad_viscosity_vjp")):
+        loss = lambda *p: sum(jnp.sum(o) for o in jax.tree.leaves(OPS[name](b, *p)))
+        text = str(jax.make_jaxpr(jax.grad(loss, argnums=used))(*p0))
+        assert f"jsph_{target}_f64" in set(re.findall(r"jsph_\w+", text)), name
+        assert "scatter" not in text and "gather" not in text, name
+    for name in ("viscosity", "fused"):
+        w = [jnp.asarray(np.random.default_rng(5).standard_normal(u.shape))
+             for u in jax.tree.leaves(jax.eval_shape(lambda: OPS[name](a, *p0)))]
+        one = lambda M: (lambda x, v: sum(jnp.sum(wi * o) for wi, o in zip(
+            w, jax.tree.leaves(OPS[name](M, x, v, *p0[2:])))))
+        x, v = p0[0], p0[1]
+        xs, vs = jnp.stack([x, x + 1e-6 * jnp.cos(x)]), jnp.stack([v, -0.5 * v])
+        both = lambda M: jax.grad(lambda X, V: jnp.sum(jax.vmap(one(M))(X, V)), argnums=(0, 1))
+        shared = lambda M: jax.grad(lambda x, V: jnp.sum(jax.vmap(one(M), in_axes=(None, 0))(x, V)),
+                                    argnums=(0, 1))
+        assert _max_rel(jax.jit(both(a))(xs, vs), jax.jit(both(b))(xs, vs)) < 1e-10, name
+        assert _max_rel(jax.jit(shared(a))(x, vs), jax.jit(shared(b))(x, vs)) < 1e-10, name
+
+
 def test_impact_tangents_native_equal_jax():
     """A whole short stretch of an impact (the elastic 2-D disc at 300 m/s: contact, adhesion,
     hourglass, viscosity; 30 steps, float64, from the state of step 120, as the disc meets the substrate):

@@ -1,7 +1,7 @@
 """Native CPU loops (option ``numerics.kernels``): the SPH pair sums of `jsph.physics.sph`, the
 contact solver sweeps of `jsph.physics.contact` (`native_pairs.cc`) and the Johnson–Cook
 material-point update of `jsph.physics.plasticity` (`native_material.cc`) as XLA FFI custom calls
-written in C++, compiled into one library when jsph is installed (CMakeLists.txt). The same
+written in C++, with the pair sums' transposes for reverse mode (`native_adjoint.cc`), compiled into one library when jsph is installed (CMakeLists.txt). The same
 library holds the host-side rebuild of the reference-configuration data (`native_reference.cc`, a
 plain C function called through ctypes by `reference_data`), used by the builder and by every
 reference update of a native model.

@@ -8,7 +8,9 @@ linear in x and in the stored weights g, the internal force in P and (bilinearly
 and V, the energy-form hourglass sums in (x, F) and in hg, the viscosity sums in dwdr (and g
 where fused with F): each such part is a native loop on the tangents (`linear`: the op itself
 on the run's inputs, the weights' own tangent ops on the weights' tangents, which the packed
-loops, recomputing the weights, cannot read), with the pure-JAX transpose for reverse mode.
+loops, recomputing the weights, cannot read); in reverse mode the linear parts in the run's
+inputs and the viscosity tangent are transposed by native loops of their own
+(native_adjoint.cc), the others by the pure-JAX transpose.
 The viscosity sums in (x, v) and the hourglass sums in X are not linear: their parts are
 native tangent kernels, the derivative written out in C++. The reference data (X, V, L, the
 weights) have tangents only in a rollout that updates its reference
@@ -90,19 +92,22 @@ def instantiate(t, p):
 # Native tangents of the linear pair sums. F = sum_j (x_j - x_i) (x) L_i gw_ij is linear in x
 # (and in g), the internal force in P, the energy-form hourglass sums in (x, F) together, each
 # for fixed values of its other arguments. For those ops the JVP is the native
-# op applied to the tangent, and the transpose (reverse mode) is the pure-JAX transpose of the
-# pure function (its vjp), the adjoint pair sum. A primitive carries that pair of
-# rules (jvp: linear; transpose: pure; vmap: one native call per batch member, e.g. per tangent
-# direction, each at the native speed), because an FFI call by itself has neither.
+# op applied to the tangent, and the transpose (reverse mode) is the adjoint pair sum: a native
+# op of its own where the op names one (native_adjoint.cc), else the pure-JAX transpose of the
+# pure function (its vjp). A primitive carries that pair of rules (jvp: linear; transpose;
+# vmap: one native call per batch member, e.g. per tangent direction, each at the native
+# speed), because an FFI call by itself has neither.
 # ---------------------------------------------------------------------------------------------
 class _LinearSpec:
     """The static description of one linear native op (a primitive parameter: hashed by id)."""
-    __slots__ = ("call", "pure", "lin", "n_args", "n_pure", "out_shapes", "treedef", "batched")
+    __slots__ = ("call", "pure", "lin", "n_args", "n_pure", "out_shapes", "treedef", "batched",
+                 "transpose")
 
-    def __init__(self, call, pure, lin, n_args, n_pure, out_shapes, batched=False):
+    def __init__(self, call, pure, lin, n_args, n_pure, out_shapes, batched=False,
+                 transpose=None):
         self.call, self.pure, self.lin, self.n_pure = call, pure, tuple(lin), n_pure
         self.n_args, self.out_shapes, self.treedef = n_args, out_shapes, None
-        self.batched = batched
+        self.batched, self.transpose = batched, transpose
 
     def merge(self, lin_args, res_args):
         """The full argument list from the linear arguments and the others (in order)."""
@@ -145,6 +150,9 @@ def _linear_transpose(cts, *args, spec):
     out_avals = _linear_abstract(*lin_avals, *[jax.typeof(r) for r in res], spec=spec)
     cts = [jnp.zeros(a.shape, a.dtype) if type(c) is ad.Zero else c
            for c, a in zip(cts, out_avals)]
+    if spec.transpose is not None:
+        got = spec.transpose(cts, spec.merge([None] * k, res), lin_avals)
+        return [g if u else None for g, u in zip(got, undefined)] + [None] * len(res)
 
     def f(*lin_u):
         it = iter(lin_u)
@@ -177,7 +185,8 @@ def _linear_batch(args, dims, *, spec):
         call = jax.vmap(spec.call, in_axes=axes)
         pure = jax.vmap(spec.pure, in_axes=axes[:spec.n_pure])
         bspec = _LinearSpec(call, pure, spec.lin, spec.n_args, spec.n_pure,
-                            lambda *a: jax.eval_shape(call, *a), batched=True)
+                            lambda *a: jax.eval_shape(call, *a), batched=True,
+                            transpose=_batched_transpose(spec.transpose, axes, spec.lin))
         return _linear_p.bind(*moved, spec=bspec), [0] * len(_linear_abstract(
             *[jax.typeof(a) for a in moved], spec=bspec))
 
@@ -193,6 +202,37 @@ def _linear_batch(args, dims, *, spec):
     return outs, [0] * len(outs)
 
 
+def _batched_transpose(transpose, axes, lin):
+    """The native transpose of a linear op batched along the leading axes `axes` (None: not
+    batched): each member's transpose (a vmap of the unbatched one), and for a linear argument
+    that is the same for every member the sum of the members' cotangents."""
+    if transpose is None:
+        return None
+    lin_axes = [axes[i] for i in lin]
+
+    def t(cts, full, lin_avals):
+        res_axes = [None if i in lin else axes[i] for i in range(len(full))]
+        one = [ShapedArray(a.shape[1:] if ax is not None else a.shape, a.dtype)
+               for a, ax in zip(lin_avals, lin_axes)]
+        got = jax.vmap(lambda c, f: transpose(c, f, one), in_axes=(0, res_axes))(cts, full)
+        return [g if ax is not None else jnp.sum(g, axis=0) for g, ax in zip(got, lin_axes)]
+    return t
+
+
+def _native_transpose(t_op: str, args, attrs: dict):
+    """`linear`'s transpose rule on the native op `jsph_<t_op>`: the cotangents of every linear
+    argument (in order) from the arrays args(cts, full) (full: the op's arguments, None at the
+    linear positions), with the attributes of `attrs` that the transpose op declares."""
+    declared = {a for a, _ in OP_TABLE[t_op].attrs}
+    t_attrs = {k: v for k, v in attrs.items() if k in declared}
+
+    def transpose(cts, full, lin_avals):
+        shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in lin_avals]
+        call = _native_call(t_op, lambda *_: tuple(shapes), t_attrs)
+        return list(call(*args(cts, full)))
+    return transpose
+
+
 _linear_p.def_impl(_linear_apply)
 _linear_p.def_abstract_eval(_linear_abstract)
 mlir.register_lowering(_linear_p, mlir.lower_fun(_linear_apply, multiple_results=True))
@@ -201,18 +241,23 @@ ad.primitive_transposes[_linear_p] = _linear_transpose
 batching.primitive_batchers[_linear_p] = _linear_batch
 
 
-def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, **attrs):
+def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=None,
+           **attrs):
     """The native op `jsph_<op>` as a function that is linear in the arguments at positions
     `lin` (the others fixed data): its value comes from the C++ loop, its JVP is the same loop
-    on the tangents, its transpose the pure-JAX transpose of `pure` (the first `n_pure` arrays).
-    Used as the tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the
-    linear part of a fused op."""
+    on the tangents, its transpose (reverse mode) the native op `transpose = (t_op, args)`
+    where given (native_adjoint.cc: `jsph_<t_op>` on the arrays args(cts, full), full the op's
+    arguments with None at the linear positions, returns the cotangents of every linear
+    argument), else the pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the
+    tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the linear part of a
+    fused op."""
     call = _native_call(op, out_shapes, attrs)
     batched = OP_TABLE[op].batched
+    rule = None if transpose is None else _native_transpose(*transpose, attrs)
 
     def f(*arrays):
         spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes,
-                           batched)
+                           batched, rule)
         lin_args = [arrays[i] for i in spec.lin]
         res_args = [a for i, a in enumerate(arrays) if i not in spec.lin]
         flat = _linear_p.bind(*lin_args, *res_args, spec=spec)
@@ -228,7 +273,7 @@ def _substituted(primals, group, dts):
 
 
 def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, jvp=None,
-         parts=(), **attrs):
+         parts=(), transpose=None, **attrs):
     """The native op `jsph_<op>_<dtype>` as a function of arrays: its value comes from the C++
     loop, its derivatives from `jax.jvp(pure)` of the first `n_pure` arrays (all by default).
     Arrays past those are read by the native loop only: the reference geometry (X, V, L) from
@@ -242,8 +287,8 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     fn the tangents as they come, symbolic zeros included (`is_zero`), for an op that is
     multilinear in the parts' argument groups (the partial derivative in one group is then the
     op with that group's arguments replaced by their tangents). `linear_in` is the group of the
-    run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`);
-    `parts`, the others (`jsph.physics.sph`: tangent kernels of their own, several directions
+    run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`, with
+    the native `transpose` for reverse mode where given); `parts`, the others (`jsph.physics.sph`: tangent kernels of their own, several directions
     per call), add the derivative in (x, v) for the viscosity sums and in the reference data,
     whose tangents are non-zero in a rollout that updates its reference configuration
     (`jsph.physics.traced_reference`). Where
@@ -258,7 +303,7 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     call = _native_call(op, out_shapes, attrs)
     all_parts = [tuple(p) if len(p) == 3 else (*p, False) for p in parts]
     if linear_in is not None:
-        lin_fn = linear(op, pure, out_shapes, linear_in, n_pure, **attrs)
+        lin_fn = linear(op, pure, out_shapes, linear_in, n_pure, transpose, **attrs)
         all_parts.insert(0, (tuple(linear_in),
                              lambda primals, dts: lin_fn(*_substituted(primals, linear_in, dts)),
                              False))
@@ -291,17 +336,18 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
 
 
 def kernel(model, op: str, pure, out_shapes, native_attrs: dict | None = None, linear_in=None,
-           jvp=None, parts=(), **attrs):
+           jvp=None, parts=(), transpose=None, **attrs):
     """The loop `op` as the model's option 'kernels' (resolved at build time by `resolve`) says:
     `wrap(op, ...)` when it is 'native', else the pure-JAX function. `pure` takes the op's first
     `OP_TABLE[op].n_pure` arrays (all where None; the rest are the native side's own, see
     `wrap`) plus `attrs` as keywords; the native side gets `attrs` and `native_attrs` as FFI
-    attributes. `linear_in`, `parts` and `jvp` choose native tangents (see `wrap`)."""
+    attributes. `linear_in`, `parts`, `jvp` and `transpose` choose native derivatives (see
+    `wrap`)."""
     n_pure = OP_TABLE[op].n_pure
     bound = functools.partial(pure, **attrs)
     if model.option("kernels", "jax") == "native":
         return wrap(op, bound, out_shapes, n_pure, linear_in=linear_in, jvp=jvp,
-                    parts=parts, **attrs, **(native_attrs or {}))
+                    parts=parts, transpose=transpose, **attrs, **(native_attrs or {}))
     if n_pure is None:
         return bound
     return lambda *arrays: bound(*arrays[:n_pure])

@@ -67,6 +67,15 @@ OP_TABLE = {op.name: op for op in (
        batched=True),
     Op("grad_viscosity_jvp", ("x", "v", "m", "j:i32", "g", "dwdr", "dx", "dv", "X", "vol", "L"),
        8, _H, ("dF", "dA", "dB"), batched=True),
+    # The transposes (reverse mode) of the linear sums in the run's inputs and of the viscosity
+    # tangents in (dx, dv): cotangents of the outputs in, of the linear arguments out, reading
+    # the stored pair weights (native_adjoint.cc).
+    Op("grad_vjp", ("Fb", "j:i32", "g"), None, (), ("xb",)),
+    Op("force_vjp", ("fb", "j:i32", "c", "gsum", "vol"), None, (), ("Pb",)),
+    Op("hourglass_energy_vjp", ("sb", "Pib", "j:i32", "X", "hg"), None, (), ("xb", "Fb")),
+    Op("viscosity_vjp", ("x", "v", "m", "j:i32", "dwdr", "Ab", "Bb"), None, _H, ("dxb", "dvb")),
+    Op("grad_viscosity_vjp", ("x", "v", "m", "j:i32", "g", "dwdr", "Fb", "Ab", "Bb"), None, _H,
+       ("dxb", "dvb")),
     Op("jacobi", ("vs", "a:i32", "b:i32", "nrm", "ulo", "uhi", "cap", "ws", "wt", "ok:i32", "ims",
                   "vref", "P0"), None,
        (("tol", "double"), ("iters", "int64_t"), ("accel", "int64_t")),

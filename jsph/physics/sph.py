@@ -213,7 +213,8 @@ def deformation_gradient(model: Model, x):
     pr = model.pairs
     grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
                          native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                         parts=(_grad_weights_part(model.h),))
+                         parts=(_grad_weights_part(model.h),),
+                         transpose=("grad_vjp", lambda cts, a: (cts[0], a[1], a[2])))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
 
@@ -223,7 +224,8 @@ def internal_force(model: Model, P):
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
                           native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                          parts=(_force_weights_part(),))
+                          parts=(_force_weights_part(),),
+                          transpose=("force_vjp", lambda cts, a: (cts[0], *a[1:5])))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
 
@@ -255,7 +257,8 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
     sums = native.kernel(model, "hourglass_energy", _hourglass_energy_sums,
                          lambda x, *_: (_like(x), _tensor(x)),
                          native_attrs={"h": model.h}, linear_in=(0, 1),
-                         parts=(_hourglass_reference_part(model.h),))
+                         parts=(_hourglass_reference_part(model.h),),
+                         transpose=("hourglass_energy_vjp", lambda cts, a: (*cts, *a[2:5])))
     s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
 
@@ -320,7 +323,8 @@ def _viscosity_tangent(model: Model, grad: bool):
     every direction of a vmap in one call. The sums are linear in the stored weights (g, dwdr:
     the op's `weights`) and in the masses, so the tangent is this part plus the op on the
     weights' tangents; a mass tangent (no part of its own) takes the pure rule. It is linear in
-    the tangents (`native.linear`), so reverse mode transposes the pure tangent map."""
+    the tangents (`native.linear`); reverse mode transposes it with its own native loop
+    (`jsph_viscosity_vjp`, `jsph_grad_viscosity_vjp`, native_adjoint.cc)."""
     h = model.h
     if grad:
         def pure(x, v, m, j, g, dwdr, dx, dv):
@@ -329,15 +333,18 @@ def _viscosity_tangent(model: Model, grad: bool):
         shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
         # fixed: m, j, g, dwdr; geometry: X, V, L
         op, fixed, geometry = "grad_viscosity_jvp", (2, 3, 4, 5), (6, 7, 8)
+        transpose = ("grad_viscosity_vjp", lambda cts, a: (*a[:6], *cts))
     else:
         def pure(x, v, m, j, dwdr, dx, dv):
             return jax.jvp(lambda x, v: _viscosity_sums(x, v, m, j, dwdr, h=h), (x, v), (dx, dv))[1]
         shapes = lambda x, *_: (_like(x), _like(x))
         op, fixed, geometry = "viscosity_jvp", (2, 3, 4), (5,)        # m, j, dwdr; X
+        transpose = ("viscosity_vjp", lambda cts, a: (*a[:5], *cts))
     k = len(fixed) + 2
     # linear in (dx, dv); the pure tangent map takes the arrays before the reference geometry,
     # which only the packed loops read (they recompute the pair weights from it)
-    tangent = native.linear(op, pure, shapes, lin=(k, k + 1), n_pure=k + 2, h=h)
+    tangent = native.linear(op, pure, shapes, lin=(k, k + 1), n_pure=k + 2, h=h,
+                            transpose=transpose)
 
     def part(primals, dts):
         return tuple(tangent(*primals[:2], *[primals[i] for i in fixed], *dts,
