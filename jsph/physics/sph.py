@@ -358,7 +358,7 @@ def _grad_weights_part(h: float):
     weights' tangents, run by `jsph_grad_weights_jvp` (every direction of a vmap in one call;
     the packed primal loop recomputes the weights and cannot read tangents)."""
     tangent = native.linear("grad_weights_jvp", _grad_sum, lambda x, *_: _tensor(x), lin=(2,),
-                            h=h)
+                            h=h, transpose=("grad_weights_vjp", lambda cts, a: (a[0], a[1], *cts)))
     return (2,), lambda primals, dts: tangent(primals[0], primals[1], *dts)
 
 
@@ -369,19 +369,22 @@ def _viscosity_weights_part(model: Model, grad: bool):
     the weights' tangents, run by `jsph_viscosity_weights_jvp` / `jsph_grad_viscosity_weights_jvp`
     (native_pairs.cc), which form each pair's viscosity quantities once for every direction of a
     vmap in one call; the packed primal loops recompute the weights and cannot read tangents.
-    Linear in the tangents; reverse mode transposes the pure sums."""
+    Linear in the tangents; reverse mode transposes it natively (`jsph_viscosity_weights_vjp`,
+    `jsph_grad_viscosity_weights_vjp`, native_adjoint.cc)."""
     h = model.h
     if grad:
         def pure(x, v, m, j, g, dwdr):
             return (_grad_sum(x, j, g), *_viscosity_sums(x, v, m, j, dwdr, h=h))
         shapes = lambda x, *_: (_tensor(x), _like(x), _like(x))
         op, group = "grad_viscosity_weights_jvp", (4, 5)
+        transpose = ("grad_viscosity_weights_vjp", lambda cts, a: (*a[:4], *cts))
     else:
         def pure(x, v, m, j, dwdr):
             return _viscosity_sums(x, v, m, j, dwdr, h=h)
         shapes = lambda x, *_: (_like(x), _like(x))
         op, group = "viscosity_weights_jvp", (4,)
-    tangent = native.linear(op, pure, shapes, lin=group, h=h)
+        transpose = ("viscosity_weights_vjp", lambda cts, a: (*a[:4], *cts))
+    tangent = native.linear(op, pure, shapes, lin=group, h=h, transpose=transpose)
 
     def part(primals, dts):
         return tuple(tangent(*primals[:4], *dts))
@@ -393,12 +396,13 @@ def _force_weights_part():
     non-zero after a traced reference update: f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is
     bilinear in (c, gsum) and V, so the part is its own native op, `jsph_force_weights_jvp`
     (native_pairs.cc: P_j read once per pair for every direction of a vmap in one call); linear
-    in the tangents, with the pure tangent map as its transpose."""
+    in the tangents, transposed by `jsph_force_weights_vjp` (native_adjoint.cc)."""
     def pure(P, j, c, gsum, vol, dc, dgsum, dvol):
         return jax.jvp(lambda c, gsum, vol: _force_sum(P, j, c, gsum, vol), (c, gsum, vol),
                        (dc, dgsum, dvol))[1]
     tangent = native.linear("force_weights_jvp", pure, lambda P, j, c, gsum, *_: _like(gsum),
-                            lin=(5, 6, 7))
+                            lin=(5, 6, 7),
+                            transpose=("force_weights_vjp", lambda cts, a: (*a[:5], *cts)))
 
     def part(primals, dts):
         return tangent(*primals[:5], *dts)
@@ -428,8 +432,10 @@ def _geometry_live(x, dts) -> bool:
 def _hourglass_reference_ops(h: float):
     """(stored, geo): the two reference tangents of the energy-form hourglass sums as linear
     native ops, stored(x, F, j, X, hg, dX, dhg) (`jsph_hourglass_energy_ref_jvp`) and
-    geo(x, F, j, X, vol, dX, dvol) (`jsph_hourglass_energy_geo_jvp`, packed loops only), each
-    with the pure tangent map as its transpose."""
+    geo(x, F, j, X, vol, dX, dvol) (`jsph_hourglass_energy_geo_jvp`, packed loops only),
+    transposed by `jsph_hourglass_energy_ref_vjp` and `jsph_hourglass_energy_geo_vjp`
+    (native_adjoint.cc; geo forms hg = `_hourglass_weights`(X, V) and its transpose in the
+    loop)."""
     def pure_stored(x, F, j, X, hg, dX, dhg):
         return jax.jvp(lambda X, hg: _hourglass_energy_sums(x, F, j, X, hg), (X, hg),
                        (dX, dhg))[1]
@@ -438,8 +444,11 @@ def _hourglass_reference_ops(h: float):
         sums = lambda X, vol: _hourglass_energy_sums(x, F, j, X, _hourglass_weights(X, vol, j, h))
         return jax.jvp(sums, (X, vol), (dX, dvol))[1]
     shapes = lambda x, *_: (_like(x), _tensor(x))
-    return (native.linear("hourglass_energy_ref_jvp", pure_stored, shapes, lin=(5, 6), h=h),
-            native.linear("hourglass_energy_geo_jvp", pure_geo, shapes, lin=(5, 6), h=h))
+    args = lambda cts, a: (*a[:5], *cts)
+    return (native.linear("hourglass_energy_ref_jvp", pure_stored, shapes, lin=(5, 6), h=h,
+                          transpose=("hourglass_energy_ref_vjp", args)),
+            native.linear("hourglass_energy_geo_jvp", pure_geo, shapes, lin=(5, 6), h=h,
+                          transpose=("hourglass_energy_geo_vjp", args)))
 
 
 def _hourglass_reference_part(h: float):
@@ -447,7 +456,7 @@ def _hourglass_reference_part(h: float):
     reference data, non-zero in a rollout that updates its reference
     (`jsph.physics.traced_reference`). The sums are not linear in X (delta and the outer factor
     both hold X_ij), so the part is a tangent kernel of its own, linear in the tangents, with
-    the pure tangent map as its transpose:
+    a native transpose (`_hourglass_reference_ops`):
     - where `_geometry_live`, `jsph_hourglass_energy_geo_jvp`: the packed loop's derivative in
       (X, V), which recomputes hg from them, hg's tangent formed from (dX, dV) in the loop;
     - elsewhere (float64, 2-D, a CPU without AVX2, or only hg itself with a tangent),
