@@ -94,9 +94,9 @@ def test_native_tangents_equal_jax_on_an_irregular_reference(dim, name):
     """Per op, float64, on an irregular reference: the JVP through the native op (the native
     loop on the tangents where the op is linear) equals the pure-JAX JVP to 1e-10, for one
     direction and for three directions at once (vmap over a leading direction axis), and the
-    reverse-mode gradient (the pure transpose) equals the pure-JAX one. The masses have a
-    tangent here, so the viscosity ops take the pure rule (their native kernel:
-    test_native_viscosity_tangent_kernel_equals_jax)."""
+    reverse-mode gradient (the native transpose, native_adjoint.cc) equals the pure-JAX one.
+    The masses have a tangent here, so the viscosity ops take the pure rule (their native
+    kernel: test_native_viscosity_tangent_kernel_equals_jax)."""
     a, b = _irregular_models(dim)
     p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
     t0[0] = t0[0] - a.X                       # tangents of the size of the fields' variations

@@ -8,9 +8,9 @@ linear in x and in the stored weights g, the internal force in P and (bilinearly
 and V, the energy-form hourglass sums in (x, F) and in hg, the viscosity sums in dwdr (and g
 where fused with F): each such part is a native loop on the tangents (`linear`: the op itself
 on the run's inputs, the weights' own tangent ops on the weights' tangents, which the packed
-loops, recomputing the weights, cannot read); in reverse mode the linear parts in the run's
-inputs and the viscosity tangent are transposed by native loops of their own
-(native_adjoint.cc), the others by the pure-JAX transpose.
+loops, recomputing the weights, cannot read); in reverse mode each of those parts, and the
+viscosity and hourglass tangent kernels below, is transposed by a native loop of its own
+(native_adjoint.cc).
 The viscosity sums in (x, v) and the hourglass sums in X are not linear: their parts are
 native tangent kernels, the derivative written out in C++. The reference data (X, V, L, the
 weights) have tangents only in a rollout that updates its reference
@@ -258,9 +258,8 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=
     where given (native_adjoint.cc: `jsph_<t_op>` on the arrays args(cts, full), full the op's
     arguments with None at the linear positions, returns the cotangents of every linear
     argument) or the rule `transpose(cts, full, lin_avals)` -> those cotangents, else the
-    pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the
-    tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the linear part of a
-    fused op."""
+    pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the tangent of `wrap`'s
+    ops that are linear; callable on its own, e.g. for the linear part of a fused op."""
     call = _native_call(op, out_shapes, attrs)
     batched = OP_TABLE[op].batched
     rule = (transpose if transpose is None or callable(transpose)
@@ -299,8 +298,8 @@ def wrap(op: str, pure, out_shapes, n_pure: int | None = None, linear_in=None, j
     multilinear in the parts' argument groups (the partial derivative in one group is then the
     op with that group's arguments replaced by their tangents). `linear_in` is the group of the
     run's own inputs (x, P, (x, F)), taken by the native op on the tangents (`linear`, with
-    the native `transpose` for reverse mode where given); `parts`, the others (`jsph.physics.sph`: tangent kernels of their own, several directions
-    per call), add the derivative in (x, v) for the viscosity sums and in the reference data,
+    the native `transpose` for reverse mode where given); `parts`, the others
+    (`jsph.physics.sph`: tangent kernels of their own, several directions per call), add the derivative in (x, v) for the viscosity sums and in the reference data,
     whose tangents are non-zero in a rollout that updates its reference configuration
     (`jsph.physics.traced_reference`). Where
     a non-zero tangent falls outside every part, the tangent is `jax.jvp(pure)`. `jvp(primals,
