@@ -9,6 +9,8 @@ without checkpointing.
     python benchmarks/gradients.py [--scene sphere] [--quick] [--steps 200]
     python benchmarks/gradients.py --plastic --steps 200 --repeats 1 --no-memory --programs jvp_1 \
         --out gradients_plastic.json
+    python benchmarks/gradients.py --plastic --steps 200 --repeats 1 --programs reverse_sqrt_checkpoint \
+        --rules native_tangents --out gradients_plastic_reverse.json
 
 The sphere is elastic (material.plastic = false) unless --plastic: then it is the scene's
 Johnson–Cook sphere with contact and adhesion, as Table 3 runs it (the paper's resolution
@@ -77,6 +79,9 @@ def main():
     ap.add_argument("--programs", nargs="*", default=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
                     choices=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
                     help="the derivative programs to time (default all three)")
+    ap.add_argument("--rules", nargs="*", default=["native_tangents", "pure_tangents"],
+                    choices=["native_tangents", "pure_tangents"],
+                    help="the derivative rules to time (default both, interleaved)")
     ap.add_argument("--out", default="gradients.json")
     args = ap.parse_args()
     import jax
@@ -115,7 +120,7 @@ def main():
              "reverse_sqrt_checkpoint": (sim, one, xs1, "reverse")}
     progs = {k: v for k, v in progs.items() if k in args.programs}
     for name, (s, keys, xs, mode) in progs.items():
-        for rule in ("native_tangents", "pure_tangents"):      # interleaved: same load
+        for rule in args.rules:                                 # interleaved: same load
             with pure_tangents(rule == "pure_tangents"):
                 fn = gradients.derivative_fn(s, of, keys, mode)
                 out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
@@ -124,7 +129,7 @@ def main():
     over = {"jvp_1": ("jvp_1_over_forward", fwd), "jvp_3": ("jvp_3_over_forward", fwd),
             "reverse_sqrt_checkpoint": ("reverse_over_forward", fwd)}
     out["ratios"] = {rule: {over[k][0]: out[k][rule]["seconds"] / over[k][1] for k in progs}
-                     for rule in ("native_tangents", "pure_tangents")}
+                     for rule in args.rules}
     out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
     print(json.dumps(out["ratios"]), flush=True)
     if not args.no_memory:

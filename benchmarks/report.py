@@ -484,6 +484,10 @@ def gradients_plastic_quick() -> str:
     return _gradients("gradients_plastic_quick.json")
 
 
+def gradients_plastic_reverse() -> str:
+    return _gradients("gradients_plastic_reverse.json")
+
+
 def tangents_reference() -> str:
     d = load("tangents_reference.json")
     names = {"F": "F", "force": "internal force", "hourglass_energy": "hourglass (energy form)",
@@ -528,16 +532,23 @@ def _gradients(name: str) -> str:
         r = d[key]
         goal = d["goals"][{"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
                            "reverse_sqrt_checkpoint": "reverse_over_forward"}[key]]
-        n, p_ = r["native_tangents"]["seconds"], r["pure_tangents"]["seconds"]
-        out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {p_:.2f} | "
-                   f"{p_ / base['seconds']:.1f}× | ≤ {goal:g}× |")
+        n = r["native_tangents"]["seconds"]
+        pure = (f"{r['pure_tangents']['seconds']:.2f} | "
+                f"{r['pure_tangents']['seconds'] / base['seconds']:.1f}×"
+                if "pure_tangents" in r else "not run | ")
+        out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {pure} | ≤ {goal:g}× |")
     la, lb = d["load_average_start"], d["load_average_end"]
     kind = "elastic" if "material.plastic=false" in d["overrides"] else "Johnson–Cook"
+    both = any("pure_tangents" in d[k] for k in ("jvp_1", "jvp_3", "reverse_sqrt_checkpoint")
+               if k in d)
     out += ["", f"d {d['of']} / d the parameters, {kind} {d['scene']} ({d['particles']} particles), "
             f"{d['steps']} steps; "
             + ("one timed run each" if d.get("repeats", 1) == 1 else f"median of {d['repeats']} timed runs each")
-            + ", native and pure interleaved; "
-            f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
+            + (", native and pure interleaved; " if both else "; ")
+            + f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
+    rev = d.get("reverse_sqrt_checkpoint", {}).get("native_tangents", {}).get("temp_bytes")
+    if rev:
+        out[-1] += f" Reverse mode's compiled temporary memory: {rev / 2**20:.0f} MiB."
     return "\n".join(out)
 
 
@@ -785,6 +796,7 @@ TABLES = {
     "gradients": (gradients, ["gradients.json"]),
     "gradients_plastic": (gradients_plastic, ["gradients_plastic.json"]),
     "gradients_plastic_quick": (gradients_plastic_quick, ["gradients_plastic_quick.json"]),
+    "gradients_plastic_reverse": (gradients_plastic_reverse, ["gradients_plastic_reverse.json"]),
     "tangents_reference": (tangents_reference, ["tangents_reference.json"]),
     "calibrate_iteration": (calibrate_iteration, ["calibrate_iteration.json"]),
     "sweep": (sweep, ["sweep.json"]),
