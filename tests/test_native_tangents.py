@@ -39,12 +39,12 @@ def test_outcome_derivative_native_equals_jax(mode):
     assert abs(float(db) - float(da)) <= 1e-8 * abs(float(da))
 
 
-def _irregular_models(dim, dtype=jnp.float64):
+def _irregular_models(dim, dtype=jnp.float64, box=(6e-3, 5e-3, 4e-3)):
     """Models (float64 unless `dtype` says) on a perturbed lattice (reference positions moved by
     up to 15 % of the spacing, volumes +-30 %): every particle has its own L and pair weights."""
     import dataclasses
     rng = np.random.default_rng(11 + dim)
-    ps = geometry.box((6e-3, 5e-3, 4e-3)[:dim], 1e-3, "hcp")
+    ps = geometry.box(box[:dim], 1e-3, "hcp")
     ps = dataclasses.replace(ps, x=ps.x + 1.5e-4 * rng.uniform(-1, 1, ps.x.shape),
                              volume=ps.volume * rng.uniform(0.7, 1.3, ps.n))
     a = build_model(ps, 1.2e-3, ("sph", "hourglass", "viscosity"), options={"kernels": "jax"},
@@ -410,6 +410,35 @@ def test_reverse_mode_takes_the_native_transpose():
                                     argnums=(0, 1))
         assert _max_rel(jax.jit(both(a))(xs, vs), jax.jit(both(b))(xs, vs)) < 1e-10, name
         assert _max_rel(jax.jit(shared(a))(x, vs), jax.jit(shared(b))(x, vs)) < 1e-10, name
+
+
+def test_native_transposes_over_several_particle_ranges():
+    """The transposes that add to a neighbour's row run over eight fixed particle ranges, each
+    into a buffer of its own (native_adjoint.cc, `scatter_chunks`). On an irregular reference of
+    2,113 particles (more than 8 x 256, so every range is used), float64, 3-D, the reverse-mode
+    gradients of F, the force, the energy-form hourglass sums (in the run's inputs and in the
+    reference data after a traced update) and F with the viscosity sums (masses fixed) equal the
+    pure-JAX ones to 1e-10."""
+    import dataclasses
+    a, b = _irregular_models(3, box=(13e-3, 12e-3, 11e-3))
+    assert a.n > 8 * 256
+    p0 = _op_inputs(a, 0)
+    r0, _ = _reference_inputs(a, 2)
+    for name, used in (("F", (0,)), ("force", (3,)), ("hourglass_energy", (0, 4, 5)),
+                       ("fused", (0, 1))):
+        op = lambda M: (lambda x, v, m, P, F, ref: OPS[name](dataclasses.replace(M, **ref),
+                                                              x, v, m, P, F))
+        out = jax.eval_shape(op(a), *p0, r0)
+        w = [jnp.asarray(np.random.default_rng(7).standard_normal(u.shape))
+             for u in jax.tree.leaves(out)]
+        loss = lambda M: (lambda *p: sum(jnp.sum(wi * o) for wi, o in
+                                         zip(w, jax.tree.leaves(op(M)(*p)))))
+        ga, gb = ([np.asarray(u) for u in jax.tree.leaves(jax.jit(jax.grad(
+            loss(M), argnums=used, allow_int=True))(*p0, r0)) if u.dtype != jax.dtypes.float0]
+            for M in (a, b))
+        assert all(float(np.max(np.abs(u))) > 0 for u in ga[:2]), name
+        for u, z in zip(ga, gb):
+            assert float(np.max(np.abs(z - u))) <= 1e-10 * float(np.max(np.abs(u))), name
 
 
 def test_impact_tangents_native_equal_jax():
