@@ -24,7 +24,7 @@ rebuild; `ffi` turns each op into a JAX function with its derivative and batchin
 CMakeLists.txt builds them at install time. The names below are the package's face
 (`jsph.native.kernel`, `jsph.native.simd_path`, ...).
 """
-from .ffi import call, instantiate, is_zero, kernel, linear, wrap  # noqa: F401
+from .ffi import instantiate, is_zero, kernel, linear, wrap  # noqa: F401
 from .library import (BUILD_INFO, BUILD_MODES, CHOICES, FLAGS, HEADERS, SOURCES,  # noqa: F401
                       NativeUnavailable, available, build, installed, library_path,
                       packed_applies, reference_data, resolve, simd_path, simd_supported,

@@ -219,15 +219,6 @@ def _batched_transpose(transpose, axes, lin):
     return t
 
 
-def call(op: str, out_shapes, **attrs):
-    """The native op `jsph_<op>` as a plain function of arrays, checked against the op table,
-    with no derivative rule (e.g. a transpose op inside a transpose rule of `linear`)."""
-    reason = _load()
-    if reason:
-        raise NativeUnavailable(f"the native op {op!r} is unavailable: {reason}")
-    return _native_call(op, out_shapes, attrs)
-
-
 def _native_transpose(t_op: str, args, attrs: dict):
     """`linear`'s transpose rule on the native op `jsph_<t_op>`: the cotangents of every linear
     argument (in order) from the arrays args(cts, full) (full: the op's arguments, None at the
@@ -257,13 +248,12 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=
     on the tangents, its transpose (reverse mode) the native op `transpose = (t_op, args)`
     where given (native_adjoint.cc: `jsph_<t_op>` on the arrays args(cts, full), full the op's
     arguments with None at the linear positions, returns the cotangents of every linear
-    argument) or the rule `transpose(cts, full, lin_avals)` -> those cotangents, else the
-    pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the tangent of `wrap`'s
-    ops that are linear; callable on its own, e.g. for the linear part of a fused op."""
+    argument), else the pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the
+    tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the linear part of a
+    fused op."""
     call = _native_call(op, out_shapes, attrs)
     batched = OP_TABLE[op].batched
-    rule = (transpose if transpose is None or callable(transpose)
-            else _native_transpose(*transpose, attrs))
+    rule = None if transpose is None else _native_transpose(*transpose, attrs)
 
     def f(*arrays):
         spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes,
