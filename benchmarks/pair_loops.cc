@@ -203,7 +203,8 @@ int main(int argc, char** argv) {
       pack([&](int64_t a, int64_t b) {
         L::pack_force(pk, P.data(), L_.data(), X.data(), vol.data(), h, a, b);
       });
-      blocks([&](int64_t a, int64_t b) { L::force_block16(pk, j.data(), h, o.out1.data(), n, K, a, b); });
+      float* f[1] = {o.out1.data()};
+      blocks([&](int64_t a, int64_t b) { L::template force_block16<1>(pk, nullptr, j.data(), h, f, n, K, a, b); });
     });
     add("hourglass", impl, 3, 1, [&](Variant& o) {
       pack([&](int64_t a, int64_t b) {
@@ -217,8 +218,9 @@ int main(int argc, char** argv) {
       pack([&](int64_t a, int64_t b) {
         L::pack_hourglass(pk, x.data(), F.data(), X.data(), vol.data(), h, a, b);
       });
+      float *s_[1] = {o.out1.data()}, *Pi[1] = {o.out2.data()};
       blocks([&](int64_t a, int64_t b) {
-        L::hourglass_energy_block16(pk, j.data(), h, o.out1.data(), o.out2.data(), n, K, a, b);
+        L::template hourglass_energy_block16<1>(pk, nullptr, j.data(), h, s_, Pi, n, K, a, b);
       });
     });
     add("viscosity", impl, 3, 3, [&](Variant& o) {

@@ -302,6 +302,42 @@ def test_packed_viscosity_tangent_equals_jax():
             assert _max_rel(jax.tree.map(lambda u: u[q], va), jax.tree.map(lambda u: u[q], vb)) < 2e-5
 
 
+def test_packed_passes_of_several_members_equal_single_passes():
+    """float32 in 3-D: the force, the energy-form hourglass sums and the F + viscosity tangent
+    kernel run up to four tangent directions (or sweep members on one reference) in one packed
+    pass. Six directions in one vmap (passes of four and two) give, direction by direction, the
+    one-direction JVP to 1e-6 of the largest entry (each member's arithmetic is a single pass's;
+    XLA may round the ops after the loop differently when they are batched) and the pure-JAX
+    JVP to float32 rounding (2e-5, the forward loops' bound); a vmapped primal over five
+    members gives each member's single call to 1e-6."""
+    a, b = _irregular_models(3, jnp.float32, box=(12e-3, 9e-3, 7e-3))
+    x, v, m, P, F = _op_inputs(a, 3)
+    p0 = [jnp.asarray(q, jnp.float32) for q in (x, v, m, P, F)]
+    r = np.random.default_rng(8)
+    for name in ("force", "hourglass_energy", "fused"):
+        used = READS[name]
+        f = lambda M, *q: OPS[name](M, *[q[used.index(i)] if i in used else p0[i] for i in range(5)])
+        prim = tuple(p0[i] for i in used)
+        T = [jnp.asarray(r.standard_normal((6,) + u.shape) * np.std(np.asarray(u)), jnp.float32)
+             for u in prim]
+        one = lambda M: jax.jit(lambda *t: jax.jvp(lambda *q: f(M, *q), prim, t)[1])
+        six = jax.jit(jax.vmap(lambda *t: jax.jvp(lambda *q: f(b, *q), prim, t)[1]))
+        got = jax.device_get(six(*T))
+        for q in range(6):
+            t = tuple(u[q] for u in T)
+            mine = jax.tree.map(lambda u: u[q], got)
+            single = jax.device_get(one(b)(*t))
+            assert _max_rel(single, mine) < 1e-6, (name, q)
+            assert _max_rel(jax.device_get(one(a)(*t)), mine) < 2e-5, (name, q)
+        if name == "fused":
+            continue
+        members = [u[None] + 0.1 * w[:5] for u, w in zip(prim, T)]
+        swept = jax.device_get(jax.jit(jax.vmap(lambda *q: f(b, *q)))(*members))
+        for q in range(5):
+            single = jax.device_get(jax.jit(lambda *u: f(b, *u))(*[w[q] for w in members]))
+            assert _max_rel(single, jax.tree.map(lambda u: u[q], swept)) < 1e-6, (name, q)
+
+
 def test_packed_hourglass_reference_tangent_equals_jax():
     """float32 in 3-D, where the packed loops run: the energy-form hourglass loop recomputes
     hg = V_i V_j W / R^2 from the reference geometry, so its tangent in the reference data is
@@ -368,13 +404,14 @@ def test_packed_hourglass_reference_tangent_equals_jax():
 
 def test_linear_ops_take_the_native_tangent():
     """The tangent programs of the linear ops call the native loop (the linear primitive of
-    jsph.native), once per direction, and no pure-JAX pair gather; the nonlinear hourglass
-    keeps the pure-JAX tangent (gathers)."""
+    jsph.native) and no pure-JAX pair gather: F once per direction, the force and the hourglass
+    sums, whose loops take the batch axes, once for all three directions; the nonlinear
+    hourglass keeps the pure-JAX tangent (gathers)."""
     a, b = _irregular_models(3)
     p0, t0 = _op_inputs(a, 0), _op_inputs(a, 1)
     T = [jnp.stack([t, 2 * t, 3 * t]) for t in t0]
-    for name, n_lin, gathers in (("F", 3, False), ("force", 3, False),
-                                 ("hourglass_energy", 3, False), ("hourglass", 0, True)):
+    for name, n_lin, gathers in (("F", 3, False), ("force", 1, False),
+                                 ("hourglass_energy", 1, False), ("hourglass", 0, True)):
         fb = lambda *p: OPS[name](b, *p)
         text = str(jax.make_jaxpr(jax.vmap(lambda t: jax.jvp(fb, p0, t)[1]))(T))
         assert text.count("jsph_native_linear") == n_lin, name

@@ -19,8 +19,10 @@ Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX deriv
 pure-JAX function, and the contact solve its implicit derivative
 (`contact.solve._jacobi_tangent`). All equal the pure-JAX derivatives to round-off
 (tests/test_native_tangents.py). `vmap` runs the batch members one after the other through
-the native loop (`vmap_method="sequential"`), tangent directions included, except the tangent
-kernels that take the batch axes themselves (`Op.batched`).
+the native loop (`vmap_method="sequential"`), tangent directions included, except the ops
+that take the batch axes themselves (`Op.batched`): the tangent kernels, and the internal force
+and the energy-form hourglass sums, whose members on one reference (tangent directions, a
+sweep's members) share a packed pass.
 """
 from __future__ import annotations
 

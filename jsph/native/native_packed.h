@@ -55,7 +55,7 @@ struct Loops {
     for (int64_t i = i0; i < i1; ++i) {
       float r[11] = {};
       for (int a = 0; a < 3; ++a) r[a] = x[i * 3 + a], r[3 + a] = X[i * 3 + a];
-      r[6] = V_[i] * inv_vref;
+      r[6] = V_ ? V_[i] * inv_vref : 0.f;      // null: the viscosity tangent without F
       if (v)
         for (int a = 0; a < 3; ++a) r[7 + a] = v[i * 3 + a];
       if (m) r[10] = m[i];
@@ -180,36 +180,67 @@ struct Loops {
       for (int a = 0; a < 3; ++a) f[i * 3 + a] = acc[a][i - i0];
   }
 
-  static void hourglass_energy_block16(const Packed& p, const int32_t* __restrict j, float h,
-                                       float* __restrict s, float* __restrict Pi, int64_t n,
-                                       int64_t K, int64_t i0, int64_t i1) {
-    alignas(64) float acc[3][kBlock] = {}, accP[9][kBlock] = {};
+  // Rows of the further members of a multi-member hourglass pass: x (0-2), F (3-11), as
+  // pack_hourglass's columns (X and V are the first member's, shared).
+  static void pack_hourglass_xf(const Packed& q, const float* x, const float* F, int64_t i0,
+                                int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      float v[16] = {};
+      for (int a = 0; a < 3; ++a) v[a] = x[i * 3 + a];
+      for (int a = 0; a < 9; ++a) v[3 + a] = F[i * 9 + a];
+      pack_row(q, i, v, 16);
+    }
+  }
+
+  // The energy-form hourglass sums of NT <= 4 members (x, F) on one reference geometry (X, V) in
+  // one pass: member 0 in rows p (pack_hourglass's), members 1.. in q[0..] (pack_hourglass_xf's).
+  // The pair weight hg is formed once for all of them: the sums are linear in (x, F), so the
+  // members are the tangent directions of a forward-mode derivative, or the members of a sweep
+  // that share the reference. Each member's arithmetic is that of a pass of its own (NT = 1).
+  template <int NT>
+  static void hourglass_energy_block16(const Packed& p, const Packed* q,
+                                       const int32_t* __restrict j, float h, float* const* s,
+                                       float* const* Pi, int64_t n, int64_t K, int64_t i0,
+                                       int64_t i1) {
+    alignas(64) float acc[NT][3][kBlock] = {}, accP[NT][9][kBlock] = {};
     const float vref = volume_unit(h);
     const Spline16 S(h, vref);
     const V zr = zero(), half = set1(0.5f), vr = set1(vref);
-    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                           const V* r) {
-      V Xij[3], R2 = zr;
-      for (int b = 0; b < 3; ++b) {
-        Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
-        R2 = fmadd(Xij[b], Xij[b], R2);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT > 1 ? NT - 1 : 1][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int u = 0; u + 1 < NT; ++u) neighbour_cols(q[u].rows, jk + i, m, d[u]);
+        V Xij[3], R2 = zr;
+        for (int b = 0; b < 3; ++b) {
+          Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
+          R2 = fmadd(Xij[b], Xij[b], R2);
+        }
+        const V hw = hourglass_weight(p, S, vr, i, r, real_pairs(R2, m), R2);
+        for (int t = 0; t < NT; ++t) {
+          const Packed& pt = t == 0 ? p : q[t - 1];
+          const V* rt = t == 0 ? r : d[t - 1];
+          for (int a = 0; a < 3; ++a) {
+            V pred = zr;
+            for (int b = 0; b < 3; ++b)
+              pred = fmadd(add(col(pt, 3 + 3 * a + b, i), rt[3 + 3 * a + b]), Xij[b], pred);
+            const V dxa = sub(rt[a], col(pt, a, i));
+            const V w = mul(hw, fmsub(half, pred, dxa));
+            store(acc[t][a] + l, add(load(acc[t][a] + l), w));
+            for (int b = 0; b < 3; ++b)
+              store(accP[t][a * 3 + b] + l, fmadd(w, Xij[b], load(accP[t][a * 3 + b] + l)));
+          }
+        }
       }
-      const V hw = hourglass_weight(p, S, vr, i, r, real_pairs(R2, m), R2);
-      for (int a = 0; a < 3; ++a) {
-        V pred = zr;
-        for (int b = 0; b < 3; ++b)
-          pred = fmadd(add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]), Xij[b], pred);
-        const V dxa = sub(r[a], col(p, a, i));
-        const V w = mul(hw, fmsub(half, pred, dxa));
-        store(acc[a] + l, add(load(acc[a] + l), w));
-        for (int b = 0; b < 3; ++b)
-          store(accP[a * 3 + b] + l, fmadd(w, Xij[b], load(accP[a * 3 + b] + l)));
-      }
-    });
-    for (int64_t i = i0; i < i1; ++i) {
-      for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
-      for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
     }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        for (int a = 0; a < 3; ++a) s[t][i * 3 + a] = acc[t][a][i - i0];
+        for (int c = 0; c < 9; ++c) Pi[t][i * 9 + c] = accP[t][c][i - i0];
+      }
   }
 
   // The tangent of hourglass_energy_block16's sums in the reference geometry (X, V), for a
@@ -315,7 +346,7 @@ struct Loops {
                          const float* V_, float h, int64_t i0, int64_t i1) {
     const float inv_vref = 1.f / volume_unit(h);
     for (int64_t i = i0; i < i1; ++i) {
-      float r[13];
+      float r[16] = {};
       const float *Pi = P + i * 9, *Li = L + i * 9;
       for (int a = 0; a < 3; ++a)
         for (int b = 0; b < 3; ++b) {
@@ -323,37 +354,59 @@ struct Loops {
           for (int c = 0; c < 3; ++c) s += Pi[a * 3 + c] * Li[c * 3 + b];
           r[a * 3 + b] = s;
         }
-      for (int a = 0; a < 3; ++a) r[9 + a] = X[i * 3 + a];
-      r[12] = V_[i] * inv_vref;
+      if (X) {                    // null: the rows of a further member (P L alone)
+        for (int a = 0; a < 3; ++a) r[9 + a] = X[i * 3 + a];
+        r[12] = V_[i] * inv_vref;
+      }
       pack_row(p, i, r, 13);
     }
   }
 
-  static void force_block16(const Packed& p, const int32_t* __restrict j, float h,
-                            float* __restrict f, int64_t n, int64_t K, int64_t i0, int64_t i1) {
-    alignas(64) float acc[3][kBlock] = {};
+  // The internal force of NT <= 4 members P on one reference geometry (X, V, L) in one pass:
+  // member 0 in rows p (pack_force's), members 1.. in q[0..] (their P L alone). The force is
+  // linear in P, so the members are the tangent directions of a forward-mode derivative or the
+  // members of a sweep that share the reference; the pair's weight V_i V_j dW/dR / R is formed
+  // once for all, and each member's arithmetic is that of a pass of its own (NT = 1).
+  template <int NT>
+  static void force_block16(const Packed& p, const Packed* q, const int32_t* __restrict j,
+                            float h, float* const* f, int64_t n, int64_t K, int64_t i0,
+                            int64_t i1) {
+    alignas(64) float acc[NT][3][kBlock] = {};
     const float vref = volume_unit(h);
     const Spline16 S(h, vref);          // V_i V_j dW/dR in units of V_ref, restored below
     const V zr = zero();
-    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                           const V* r) {
-      V XX[3], R2 = zr;
-      for (int a = 0; a < 3; ++a) {
-        XX[a] = sub(col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
-        R2 = fmadd(XX[a], XX[a], R2);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT > 1 ? NT - 1 : 1][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int u = 0; u + 1 < NT; ++u) neighbour_cols(q[u].rows, jk + i, m, d[u]);
+        V XX[3], R2 = zr;
+        for (int a = 0; a < 3; ++a) {
+          XX[a] = sub(col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
+          R2 = fmadd(XX[a], XX[a], R2);
+        }
+        const Mask ok = real_pairs(R2, m);
+        V dw, dw_r;
+        spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+        const V w = maskz_mul(ok, mul(col(p, 12, i), r[12]), dw_r);
+        for (int t = 0; t < NT; ++t) {
+          const Packed& pt = t == 0 ? p : q[t - 1];
+          const V* rt = t == 0 ? r : d[t - 1];
+          for (int a = 0; a < 3; ++a) {
+            V u = zr;
+            for (int b = 0; b < 3; ++b)
+              u = fmadd(add(col(pt, a * 3 + b, i), rt[a * 3 + b]), XX[b], u);
+            store(acc[t][a] + l, fmadd(w, u, load(acc[t][a] + l)));
+          }
+        }
       }
-      const Mask ok = real_pairs(R2, m);
-      V dw, dw_r;
-      spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
-      const V w = maskz_mul(ok, mul(col(p, 12, i), r[12]), dw_r);
-      for (int a = 0; a < 3; ++a) {
-        V t = zr;
-        for (int b = 0; b < 3; ++b) t = fmadd(add(col(p, a * 3 + b, i), r[a * 3 + b]), XX[b], t);
-        store(acc[a] + l, fmadd(w, t, load(acc[a] + l)));
-      }
-    });
-    for (int64_t i = i0; i < i1; ++i)
-      for (int a = 0; a < 3; ++a) f[i * 3 + a] = vref * acc[a][i - i0];
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i)
+        for (int a = 0; a < 3; ++a) f[t][i * 3 + a] = vref * acc[t][a][i - i0];
   }
 
   // Row layout of the viscosity loop: x (0-2), v (3-5), m (6), X (7-9).
@@ -391,62 +444,112 @@ struct Loops {
     on = lt(vr, zr) & gt(r2, zr) & real;
   }
 
-  // Row layout of the viscosity tangent loop: x (0-2), v (3-5), m (6), X (7-9), and one
-  // direction's dx (10-12), dv (13-15).
-  static void pack_viscosity_jvp(const Packed& p, const float* x, const float* v, const float* m,
-                                 const float* X, const float* dx, const float* dv, int64_t i0,
-                                 int64_t i1) {
+  // Rows q of the tangent loop in (x, v): two directions' (dx, dv) per 16-float row, direction
+  // t of a pass in table t / 2 at columns 6 (t % 2) + (dx 0-2, dv 3-5).
+  static void pack_xv2(const Packed& q, const float* const* dx, const float* const* dv, int nt,
+                       int64_t i0, int64_t i1) {
     for (int64_t i = i0; i < i1; ++i) {
-      float r[16];
-      for (int a = 0; a < 3; ++a) {
-        r[a] = x[i * 3 + a], r[3 + a] = v[i * 3 + a], r[7 + a] = X[i * 3 + a];
-        r[10 + a] = dx[i * 3 + a], r[13 + a] = dv[i * 3 + a];
-      }
-      r[6] = m[i];
-      pack_row(p, i, r, 16);
+      float r[16] = {};
+      for (int t = 0; t < nt; ++t)
+        for (int a = 0; a < 3; ++a)
+          r[6 * t + a] = dx[t][i * 3 + a], r[6 * t + 3 + a] = dv[t][i * 3 + a];
+      pack_row(q, i, r, 16);
     }
   }
 
-  // The tangent (dA, dB) of viscosity_block16's sums in one direction (dx, dv): the formulas of
-  // native_pairs.cc's viscosity_jvp_block, on the packed rows, dW/dR recomputed from X.
-  static void viscosity_jvp_block16(const Packed& p, const int32_t* __restrict j, float h,
-                                    float* __restrict dA, float* __restrict dB, int64_t n,
-                                    int64_t K, int64_t i0, int64_t i1) {
-    alignas(64) float accA[3][kBlock] = {}, accB[3][kBlock] = {};
-    const Spline16 S(h);
-    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), two = set1(2.f);
-    for_each_group16(p, j, n, K, i0, i1, [&](int64_t k, int64_t i, int64_t l, int64_t m,
-                                           const V* r) {
-      V xij[3], vij[3], dxij[3], r2, vr, dw;
-      Mask on;
-      viscosity_pair16(p, r, i, m, S, xij, vij, r2, vr, dw, on);
-      for (int a = 0; a < 3; ++a) dxij[a] = sub(col(p, 10 + a, i), r[10 + a]);
-      const V P = add(r2, eps2);
-      const V mu = div(mul(hv, vr), P);
-      const V inv_r = maskz_div(on, set1(1.f), sqrt(r2));    // 0 off the pairs that act
-      const V c = mul(r[6], dw);
-      V e[3], dr2 = zr, dvr = zr, edx = zr;
-      for (int a = 0; a < 3; ++a) {
-        e[a] = mul(xij[a], inv_r);
-        const V dvij = sub(col(p, 13 + a, i), r[13 + a]);
-        dr2 = fmadd(xij[a], dxij[a], dr2);
-        dvr = fmadd(dvij, xij[a], fmadd(vij[a], dxij[a], dvr));
-        edx = fmadd(e[a], dxij[a], edx);
+  // The tangents of grad_block16<true>'s sums in NT <= 4 directions (dx, dv) in one pass: dF
+  // (kGrad) and (dA, dB), the formulas of native_pairs.cc's viscosity_jvp_block. Each pair's
+  // primal numbers (X_ij, the spline, gw, x_ij, v_ij, mu, the mask) are formed once for all the
+  // directions, so a direction costs its own rows' transpose and its arithmetic, not a pass.
+  // Rows p: pack_grad's with the viscosity (x 0-2, X 3-5, V 6, v 7-9, m 10); rows q[0], q[1]:
+  // pack_xv2's (directions 0-1, 2-3). With x_ij = x_i - x_j, e = x_ij / r and
+  // P = r^2 + 0.01 h^2, mu = h v_ij.x_ij / P, c = m_j dW/dR:
+  //   dF_i = sum_j -dx_ij (x) g_ij,
+  //   dmu = (h dvr - 2 mu x_ij.dx_ij) / P,  de = (dx_ij - e (e.dx_ij)) / r,
+  //   dA_i = sum_j c (dmu e + mu de),  dB_i = sum_j c (2 mu dmu e + mu^2 de)
+  // over the pairs that act (approaching, apart, real).
+  template <bool kGrad, int NT>
+  static void grad_viscosity_jvp_block16(const Packed& p, const Packed* q,
+                                         const int32_t* __restrict j, const float* __restrict L,
+                                         float h, float* const* dF, float* const* dA,
+                                         float* const* dB, int64_t n, int64_t K, int64_t i0,
+                                         int64_t i1) {
+    alignas(64) float M[kGrad ? NT : 1][9][kBlock] = {}, accA[NT][3][kBlock] = {},
+                      accB[NT][3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), two = set1(2.f),
+            one = set1(1.f), inv_vref = set1(1.f / vref);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT > 2 ? 2 : 1][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int u = 0; u < (NT > 2 ? 2 : 1); ++u) neighbour_cols(q[u].rows, jk + i, m, d[u]);
+        V XX[3], xij[3], vij[3], R2 = zr, r2 = zr, vr = zr;
+        for (int a = 0; a < 3; ++a) {
+          XX[a] = sub(col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
+          R2 = fmadd(XX[a], XX[a], R2);
+          xij[a] = sub(col(p, a, i), r[a]);
+          vij[a] = sub(col(p, 7 + a, i), r[7 + a]);
+          r2 = fmadd(xij[a], xij[a], r2);
+          vr = fmadd(vij[a], xij[a], vr);
+        }
+        const Mask ok = real_pairs(R2, m);
+        V dw, dw_r;
+        spline16(S, safe_r2(ok, R2), dw, dw_r, nullptr);
+        const V s = maskz_mul(ok, r[6], dw_r);         // gw = s X_ij
+        const Mask on = lt(vr, zr) & gt(r2, zr) & ok;
+        const V Pd = add(r2, eps2);
+        const V mu = div(mul(hv, vr), Pd);
+        const V inv_r = maskz_div(on, one, sqrt(r2));  // 0 off the pairs that act
+        const V c = mul(mul(r[10], dw), inv_vref);     // m_j dW/dR
+        const V cmu = mul(c, mu), cmumu = mul(cmu, mu);
+        V e[3];
+        for (int a = 0; a < 3; ++a) e[a] = mul(xij[a], inv_r);
+        for (int t = 0; t < NT; ++t) {
+          const Packed& qt = q[t / 2];
+          const V* dr = d[t / 2];
+          const int o = 6 * (t % 2);
+          V dxij[3], dr2 = zr, dvr = zr, edx = zr;
+          for (int a = 0; a < 3; ++a) {
+            dxij[a] = sub(col(qt, o + a, i), dr[o + a]);
+            const V dvij = sub(col(qt, o + 3 + a, i), dr[o + 3 + a]);
+            dr2 = fmadd(xij[a], dxij[a], dr2);
+            dvr = fmadd(dvij, xij[a], fmadd(vij[a], dxij[a], dvr));
+            edx = fmadd(e[a], dxij[a], edx);
+          }
+          if constexpr (kGrad)
+            for (int b = 0; b < 3; ++b) {
+              const V gwb = mul(s, XX[b]);
+              for (int a = 0; a < 3; ++a)
+                store(M[t][a * 3 + b] + l, fnmadd(dxij[a], gwb, load(M[t][a * 3 + b] + l)));
+            }
+          const V dmu = div(fnmadd(mu, mul(two, dr2), mul(hv, dvr)), Pd);
+          const V cdmu = mul(c, dmu), cdmu2 = mul(two, mul(cdmu, mu));
+          for (int a = 0; a < 3; ++a) {
+            const V de = mul(fnmadd(e[a], edx, dxij[a]), inv_r);
+            store(accA[t][a] + l, add(load(accA[t][a] + l), fmadd(cdmu, e[a], mul(cmu, de))));
+            store(accB[t][a] + l, add(load(accB[t][a] + l), fmadd(cdmu2, e[a], mul(cmumu, de))));
+          }
+        }
       }
-      const V dmu = div(fnmadd(mu, mul(two, dr2), mul(hv, dvr)), P);   // (h dvr - mu dr2) / P
-      const V cdmu = mul(c, dmu), cmu = mul(c, mu);
-      for (int a = 0; a < 3; ++a) {
-        const V de = mul(fnmadd(e[a], edx, dxij[a]), inv_r);          // (dx - e (e.dx)) / r
-        const V gA = fmadd(cdmu, e[a], mul(cmu, de));
-        const V gB = fmadd(mul(two, mul(cdmu, mu)), e[a], mul(mul(cmu, mu), de));
-        store(accA[a] + l, add(load(accA[a] + l), gA));
-        store(accB[a] + l, add(load(accB[a] + l), gB));
-      }
-    });
-    for (int64_t i = i0; i < i1; ++i)
-      for (int a = 0; a < 3; ++a) {
-        dA[i * 3 + a] = accA[a][i - i0];
-        dB[i * 3 + a] = accB[a][i - i0];
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        const int64_t o = i - i0;
+        if constexpr (kGrad) {
+          const float* Li = L + i * 9;
+          for (int a = 0; a < 3; ++a)
+            for (int b = 0; b < 3; ++b) {
+              float s = 0;
+              for (int c = 0; c < 3; ++c) s += M[t][a * 3 + c][o] * Li[b * 3 + c];
+              dF[t][i * 9 + a * 3 + b] = s;
+            }
+        }
+        for (int a = 0; a < 3; ++a) dA[t][i * 3 + a] = accA[t][a][o], dB[t][i * 3 + a] = accB[t][a][o];
       }
   }
 

@@ -26,7 +26,8 @@
 //                   mu = h v_ij.x_ij / (|x_ij|^2 + 0.01 h^2),  x_ij = x_i - x_j, v_ij = v_i - v_j
 //   (float32 in 3-D on a CPU with AVX-512 or AVX2+FMA, chosen at run time: grad,
 //   grad_viscosity, force, hourglass, hourglass_energy and viscosity read the neighbours' values
-//   from packed 64-byte rows, see native_simd.h and native_packed.h)
+//   from packed 64-byte rows, see native_simd.h and native_packed.h; force and hourglass_energy
+//   take vmap's batch axes, and the members on one reference share a packed pass, kDir at a time)
 //   jsph_hourglass_energy_ref_jvp  the tangent of jsph_hourglass_energy in the reference data
 //                   (dX, dhg): a traced reference update (portable loop, reads stored hg)
 //   jsph_hourglass_energy_geo_jvp  the same tangent in (dX, dV) on the packed loops, whose
@@ -38,7 +39,8 @@
 //   the directions of one primal share one pass over the pairs, kDir at a time)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
 //                   directions (dx, dv), several directions per call (viscosity_jvp_block;
-//                   float32 3-D: viscosity_jvp_block16 on packed rows, one pass per direction)
+//                   float32 3-D: grad_viscosity_jvp_block16 on packed rows, up to kDir
+//                   directions per pass)
 //   jsph_jacobi     the projected Jacobi sweeps of the contact solve (jsph.physics.contact.solve._jacobi): on
 //                   the compacted list of engaged constraints, until the relative residual is
 //                   below tol or after `iters` sweeps. Serial: a few hundred constraints.
@@ -645,35 +647,6 @@ ffi::Error GradViscosityImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffe
 }
 
 template <ffi::DataType DT>
-ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
-                     ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
-                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, int64_t stored,
-                     ffi::ResultBuffer<DT> f) {
-  using T = ffi::NativeType<DT>;
-  int64_t n, K;
-  int D;
-  if (auto e = Dims(gsum.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
-  const T *pP = P.typed_data(), *pc = c.typed_data(), *ps = gsum.typed_data(),
-          *pv = vol.typed_data();
-  const int32_t* pj = j.typed_data();
-  T* pf = f->typed_data();
-  if (!stored)
-    if (auto e = packed_call<DT>(
-          pool, n, D, true,
-          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-            impl.pack_force(p, pP, L.typed_data(), X.typed_data(), pv, T(h), i0, i1);
-          },
-          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-            impl.force_block16(p, pj, T(h), pf, n, K, i0, i1);
-          }))
-      return *e;
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    by_dim(D, [&](auto d) { force_block<T, d.value>(pP, pj, pc, ps, pv, pf, n, K, i0, i1); });
-  });
-  return ffi::Error::Success();
-}
-
-template <ffi::DataType DT>
 ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
                          ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
                          ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> f) {
@@ -696,36 +669,6 @@ ffi::Error HourglassImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
     return *e;
   parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
     by_dim(D, [&](auto d) { hourglass_block<T, d.value>(px, pF, pj, pX, ph, pf, n, K, i0, i1); });
-  });
-  return ffi::Error::Success();
-}
-
-template <ffi::DataType DT>
-ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
-                               ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
-                               ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> s,
-                               ffi::ResultBuffer<DT> Pi) {
-  using T = ffi::NativeType<DT>;
-  int64_t n, K;
-  int D;
-  if (auto e = Dims(x.dimensions(), j.dimensions(), n, K, D); e.failure()) return e;
-  const T *px = x.typed_data(), *pF = F.typed_data(), *pX = X.typed_data(),
-          *ph = hg.typed_data();
-  const int32_t* pj = j.typed_data();
-  T *ps = s->typed_data(), *pP = Pi->typed_data();
-  if (auto e = packed_call<DT>(
-          pool, n, D, true,
-          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-            impl.pack_hourglass(p, px, pF, pX, vol.typed_data(), T(h), i0, i1);
-          },
-          [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-            impl.hourglass_energy_block16(p, pj, T(h), ps, pP, n, K, i0, i1);
-          }))
-    return *e;
-  parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-    by_dim(D, [&](auto d) {
-      hourglass_energy_block<T, d.value>(px, pF, pj, pX, ph, ps, pP, n, K, i0, i1);
-    });
   });
   return ffi::Error::Success();
 }
@@ -851,6 +794,17 @@ ffi::Error tangent_dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimension
   return ffi::Error::Success();
 }
 
+// f(std::integral_constant<int, nt>) for a direction count 1 <= nt <= kDir.
+template <class F>
+void by_count(int nt, F&& f) {
+  switch (nt) {
+    case 1: f(std::integral_constant<int, 1>{}); break;
+    case 2: f(std::integral_constant<int, 2>{}); break;
+    case 3: f(std::integral_constant<int, 3>{}); break;
+    default: f(std::integral_constant<int, 4>{}); break;
+  }
+}
+
 // viscosity_jvp (kGrad false): x, v, m, j, dwdr, dx, dv -> dA, dB;
 // grad_viscosity_jvp (kGrad true): the same with g after j, -> dF, dA, dB.
 template <ffi::DataType DT, bool kGrad>
@@ -883,47 +837,56 @@ ffi::Error viscosity_jvp_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Bu
                               tb, nd, groups);
   if (e.failure()) return e;
   if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
-  // float32 in 3-D with a packed variant: each direction its own packed pass (the rows hold one
-  // direction's dx, dv beside x, v, m, X), F's tangent the packed F loop on dx.
+  // float32 in 3-D with a packed variant: per member group the primal rows are packed once, then
+  // every chunk of up to kDir directions packs its (dx, dv) rows (two per table) and runs one pass
+  // (grad_viscosity_jvp_block16: the pair's primal numbers once for all the chunk's directions).
   if constexpr (DT == ffi::F32) {
-    bool packed = false;
-    for (int64_t grp = 0; grp < groups; ++grp)
-      for (int64_t t = 0; t < nd; ++t) {
-        const int64_t b = grp * nd + t;
-        const T *px = x.typed_data() + tb.offset(b, sx), *pv = v.typed_data() + tb.offset(b, sv),
-                *pm = m.typed_data() + tb.offset(b, sm), *pX = X.typed_data() + tb.offset(b, sX),
-                *pdx = dx.typed_data() + tb.offset(b, sdx),
-                *pdv = dv.typed_data() + tb.offset(b, sdv);
-        const int32_t* pj = j.typed_data() + tb.offset(b, sj);
-        T *pdA = dA->typed_data() + b * n * D, *pdB = dB->typed_data() + b * n * D;
-        auto e = packed_call<DT>(
-            pool, n, D, true,
-            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-              impl.pack_viscosity_jvp(p, px, pv, pm, pX, pdx, pdv, i0, i1);
-            },
-            [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-              impl.viscosity_jvp_block16(p, pj, T(h), pdA, pdB, n, K, i0, i1);
+    auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+      simd::Packed p, q[2];
+      if (!simd::packed(n, true, p, 0) || !simd::packed(n, true, q[0], 1) ||
+          (nd > 2 && !simd::packed(n, true, q[1], 2)))
+        return no_packed_memory();
+      for (int64_t grp = 0; grp < groups; ++grp) {
+        const int64_t b0 = grp * nd;
+        const T *px = x.typed_data() + tb.offset(b0, sx), *pv = v.typed_data() + tb.offset(b0, sv),
+                *pm = m.typed_data() + tb.offset(b0, sm), *pX = X.typed_data() + tb.offset(b0, sX),
+                *pV = kGrad ? vol->typed_data() + tb.offset(b0, sV) : nullptr,
+                *pL = kGrad ? L->typed_data() + tb.offset(b0, sL) : nullptr;
+        const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          impl.pack_grad(p, px, pX, pV, T(h), pv, pm, i0, i1);
+        });
+        simd::zero_tail(p, n);
+        for (int64_t c = 0; c < nd; c += kDir) {
+          const int nt = int(std::min<int64_t>(kDir, nd - c));
+          const T* pdx[kDir] = {};
+          const T* pdv[kDir] = {};
+          T *pdF[kDir] = {}, *pdA[kDir] = {}, *pdB[kDir] = {};
+          for (int t = 0; t < nt; ++t) {
+            const int64_t b = b0 + c + t;
+            pdx[t] = dx.typed_data() + tb.offset(b, sdx);
+            pdv[t] = dv.typed_data() + tb.offset(b, sdv);
+            pdA[t] = dA->typed_data() + b * n * 3;
+            pdB[t] = dB->typed_data() + b * n * 3;
+            if constexpr (kGrad) pdF[t] = (*dF)->typed_data() + b * n * 9;
+          }
+          for (int u = 0; 2 * u < nt; ++u) {
+            parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+              impl.pack_xv2(q[u], pdx + 2 * u, pdv + 2 * u, std::min(2, nt - 2 * u), i0, i1);
             });
-        if (!e) break;                     // no packed variant here: the portable loop below
-        if (e->failure()) return *e;
-        packed = true;
-        if constexpr (kGrad) {
-          const T *pV = vol->typed_data() + tb.offset(b, sV),
-                  *pL = L->typed_data() + tb.offset(b, sL);
-          T* pdF = (*dF)->typed_data() + b * n * D * D;
-          auto f = packed_call<DT>(
-              pool, n, D, true,
-              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-                impl.pack_grad(p, pdx, pX, pV, T(h), nullptr, nullptr, i0, i1);
-              },
-              [&](auto impl, const auto& p, int64_t i0, int64_t i1) {
-                impl.template grad_block16<false>(p, pj, pL, T(h), pdF, nullptr, nullptr, n, K,
-                                                  i0, i1);
-              });
-          if (f && f->failure()) return *f;
+            simd::zero_tail(q[u], n);
+          }
+          by_count(nt, [&](auto count) {
+            parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+              impl.template grad_viscosity_jvp_block16<kGrad, decltype(count)::value>(
+                  p, q, pj, pL, T(h), pdF, pdA, pdB, n, K, i0, i1);
+            });
+          });
         }
       }
-    if (packed) return ffi::Error::Success();
+      return ffi::Error::Success();
+    });
+    if (done) return *done;
   }
   direction_chunks(pool, groups, nd, n, [&](int64_t first, int nt, int64_t i0, int64_t i1) {
     const T* pdx[kDir];
@@ -1010,23 +973,151 @@ ffi::Error HourglassEnergyRefJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ff
   return ffi::Error::Success();
 }
 
+// The internal force and the energy-form hourglass sums take vmap's batch axes (Op.batched).
+// Members that share the reference geometry (the tangent directions of a forward-mode
+// derivative; the members of a sweep on one reference) run kDir at a time in one packed pass
+// (force_block16 / hourglass_energy_block16 with NT members: the pair weight formed once, each
+// member's arithmetic that of a pass of its own); every other batch index is a group of its own.
+// The portable loops (float64, 2-D, `stored` for the force) run the members one by one.
+template <ffi::DataType DT>
+ffi::Error ForceImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
+                     ffi::Buffer<DT> c, ffi::Buffer<DT> gsum, ffi::Buffer<DT> vol,
+                     ffi::Buffer<DT> X, ffi::Buffer<DT> L, double h, int64_t stored,
+                     ffi::ResultBuffer<DT> f) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sP[kA], sj[kA], sc[kA], sg[kA], sV[kA], sX[kA], sL[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(f->dimensions(), 2,
+                              {{P.dimensions(), 3, sP, false}, {j.dimensions(), 2, sj, true},
+                               {c.dimensions(), 3, sc, true}, {gsum.dimensions(), 2, sg, true},
+                               {vol.dimensions(), 1, sV, true}, {X.dimensions(), 2, sX, true},
+                               {L.dimensions(), 3, sL, true}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(gsum.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure())
+    return e;
+  if (!stored) {
+    auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+      simd::Packed p[kDir];
+      for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)  // the tables a pass reads
+        if (!simd::packed(n, true, p[u], u)) return no_packed_memory();
+      for (int64_t grp = 0; grp < groups; ++grp) {
+        const int64_t b0 = grp * nd;
+        const T *pX = X.typed_data() + tb.offset(b0, sX), *pV = vol.typed_data() + tb.offset(b0, sV),
+                *pL = L.typed_data() + tb.offset(b0, sL);
+        const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+        for (int64_t c0 = 0; c0 < nd; c0 += kDir) {
+          const int nt = int(std::min<int64_t>(kDir, nd - c0));
+          T* pf[kDir] = {};
+          for (int t = 0; t < nt; ++t) pf[t] = f->typed_data() + (b0 + c0 + t) * n * 3;
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            for (int t = 0; t < nt; ++t)
+              impl.pack_force(p[t], P.typed_data() + tb.offset(b0 + c0 + t, sP), pL,
+                              t == 0 ? pX : nullptr, pV, T(h), i0, i1);
+          });
+          for (int t = 0; t < nt; ++t) simd::zero_tail(p[t], n);
+          by_count(nt, [&](auto count) {
+            parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+              impl.template force_block16<decltype(count)::value>(p[0], p + 1, pj, T(h), pf, n,
+                                                                   K, i0, i1);
+            });
+          });
+        }
+      }
+      return ffi::Error::Success();
+    });
+    if (done) return *done;
+  }
+  for (int64_t b = 0; b < tb.size; ++b)
+    parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+      by_dim(D, [&](auto d) {
+        force_block<T, d.value>(P.typed_data() + tb.offset(b, sP), j.typed_data() + tb.offset(b, sj),
+                                c.typed_data() + tb.offset(b, sc),
+                                gsum.typed_data() + tb.offset(b, sg),
+                                vol.typed_data() + tb.offset(b, sV), f->typed_data() + b * n * D, n,
+                                K, i0, i1);
+      });
+    });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> F,
+                               ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X, ffi::Buffer<DT> hg,
+                               ffi::Buffer<DT> vol, double h, ffi::ResultBuffer<DT> s,
+                               ffi::ResultBuffer<DT> Pi) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sF[kA], sj[kA], sX[kA], sh[kA], sV[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(s->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, false}, {F.dimensions(), 3, sF, false},
+                               {j.dimensions(), 2, sj, true}, {X.dimensions(), 2, sX, true},
+                               {hg.dimensions(), 2, sh, true}, {vol.dimensions(), 1, sV, true}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p[kDir];
+    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)   // the tables a pass reads
+      if (!simd::packed(n, true, p[u], u)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *pX = X.typed_data() + tb.offset(b0, sX), *pV = vol.typed_data() + tb.offset(b0, sV);
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      for (int64_t c0 = 0; c0 < nd; c0 += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c0));
+        T *ps[kDir] = {}, *pP[kDir] = {};
+        for (int t = 0; t < nt; ++t) {
+          ps[t] = s->typed_data() + (b0 + c0 + t) * n * 3;
+          pP[t] = Pi->typed_data() + (b0 + c0 + t) * n * 9;
+        }
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          for (int t = 0; t < nt; ++t) {
+            const T *px = x.typed_data() + tb.offset(b0 + c0 + t, sx),
+                    *pF = F.typed_data() + tb.offset(b0 + c0 + t, sF);
+            if (t == 0)
+              impl.pack_hourglass(p[0], px, pF, pX, pV, T(h), i0, i1);
+            else
+              impl.pack_hourglass_xf(p[t], px, pF, i0, i1);
+          }
+        });
+        for (int t = 0; t < nt; ++t) simd::zero_tail(p[t], n);
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template hourglass_energy_block16<decltype(count)::value>(p[0], p + 1, pj, T(h),
+                                                                           ps, pP, n, K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  if (done) return *done;
+  for (int64_t b = 0; b < tb.size; ++b)
+    parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+      by_dim(D, [&](auto d) {
+        hourglass_energy_block<T, d.value>(
+            x.typed_data() + tb.offset(b, sx), F.typed_data() + tb.offset(b, sF),
+            j.typed_data() + tb.offset(b, sj), X.typed_data() + tb.offset(b, sX),
+            hg.typed_data() + tb.offset(b, sh), s->typed_data() + b * n * D,
+            Pi->typed_data() + b * n * D * D, n, K, i0, i1);
+      });
+    });
+  return ffi::Error::Success();
+}
+
 // The error of a packed-only op called where the packed loops do not run (jsph.physics.sph
 // calls it only where native.packed_applies() holds and takes the stored-weight op elsewhere).
 ffi::Error not_packed(const char* op) {
   return ffi::Error::InvalidArgument(
       std::string("jsph: ") + op + " runs on the packed loops only (float32, 3-D, AVX2 or "
       "AVX-512); elsewhere the stored pair weights' tangent ops apply");
-}
-
-// f(std::integral_constant<int, nt>) for a direction count 1 <= nt <= kDir.
-template <class F>
-void by_count(int nt, F&& f) {
-  switch (nt) {
-    case 1: f(std::integral_constant<int, 1>{}); break;
-    case 2: f(std::integral_constant<int, 2>{}); break;
-    case 3: f(std::integral_constant<int, 3>{}); break;
-    default: f(std::integral_constant<int, 4>{}); break;
-  }
 }
 
 // The reference tangent of the packed energy-form hourglass sums in (X, V)

@@ -102,8 +102,8 @@ inline Isa isa() {
 
 // The packed copy of one call: rows (n, 16) and columns (16, stride), stride = n rounded up to
 // 16 plus 16, so a 16-lane load at any i < n stays inside (the tail is zero). It lives in the
-// calling thread's buffer number `slot` (a call that packs two row sets, e.g. a tangent kernel's
-// primal and tangent rows, uses slots 0 and 1), grown and never shrunk (no allocation per step);
+// calling thread's buffer number `slot` (a call that packs several row sets, e.g. a tangent
+// kernel's primal and tangent rows, uses slots 0 to 3), grown and never shrunk (no allocation per step);
 // the call packs it, then its blocks (on any pool thread) read it, and the call returns only
 // after they finish.
 struct Packed {
@@ -118,7 +118,7 @@ inline bool packed(int64_t n, bool with_cols, Packed& p, int slot = 0) {
     int64_t cap = 0;
     ~Buf() { std::free(ptr); }
   };
-  thread_local Buf bufs[2];
+  thread_local Buf bufs[4];
   Buf& buf = bufs[slot];
   p.stride = (n + W - 1) / W * W + W;
   const int64_t need = n * W + (with_cols ? W * p.stride : 0);

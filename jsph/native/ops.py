@@ -41,9 +41,12 @@ OP_TABLE = {op.name: op for op in (
     Op("grad", ("x", "j:i32", "g", "X", "vol", "L"), 3, _HS, ("F",)),
     Op("grad_viscosity", ("x", "v", "m", "j:i32", "g", "dwdr", "X", "vol", "L"), 6, _HS,
        ("F", "A", "B")),
-    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _HS, ("f",)),
+    # force and hourglass_energy take the batch axes: the members that share the reference (the
+    # directions of a forward-mode derivative, a sweep on one reference) share a pass.
+    Op("force", ("P", "j:i32", "c", "gsum", "vol", "X", "L"), 5, _HS, ("f",), batched=True),
     Op("hourglass", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("f",)),
-    Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi")),
+    Op("hourglass_energy", ("x", "F", "j:i32", "X", "hg", "vol"), 5, _H, ("s", "Pi"),
+       batched=True),
     # The tangent of hourglass_energy in the reference data (X, hg), portable loop, several
     # directions per call.
     Op("hourglass_energy_ref_jvp", ("x", "F", "j:i32", "X", "hg", "dX", "dhg"), 7, _H,
