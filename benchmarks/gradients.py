@@ -1,16 +1,21 @@
 """Cost of gradients against a forward run: forward mode with one direction (jvp) and with three
-directions in one batched pass (vmap of jvp), and a reverse-mode gradient (sqrt-checkpointed),
-of the rebound velocity; each with the native tangents of the linear pair sums (the library's
-rule, jsph.native) and, interleaved on the same machine, with every tangent taken from the
-pure-JAX functions (the rule before native tangents), so that the two are compared under the
-same load. Also the compiled temporary memory of reverse mode against the step count, with and
-without checkpointing.
+directions in one batched pass (vmap of jvp), and a reverse-mode gradient (checkpointed on
+the levels `gradients.checkpoint_levels` picks, or --levels), of the rebound velocity; each
+with the native tangents of the linear pair sums (the library's rule, jsph.native) and,
+interleaved on the same machine, with every tangent taken from the pure-JAX functions (the
+rule before native tangents), so that the two are compared under the same load. Also the
+compiled temporary memory of reverse mode against the step count, on one (a plain scan), two
+and three checkpoint levels, each with `gradients.estimated_memory`.
 
     python benchmarks/gradients.py [--scene sphere] [--quick] [--steps 200]
     python benchmarks/gradients.py --plastic --steps 200 --repeats 1 --no-memory --programs jvp_1 \
         --out gradients_plastic.json
-    python benchmarks/gradients.py --plastic --steps 200 --repeats 1 --programs reverse_sqrt_checkpoint \
+    python benchmarks/gradients.py --plastic --steps 0 --repeats 0 --no-memory --programs reverse \
         --rules native_tangents --out gradients_plastic_reverse.json
+
+--steps 0 runs the scene's whole run (0.35 us, 2,278 steps at the paper's resolution); --repeats 0
+times each program's first call alone (buffer allocation included), for programs too long to
+repeat.
 
 The sphere is elastic (material.plastic = false) unless --plastic: then it is the scene's
 Johnson–Cook sphere with contact and adhesion, as Table 3 runs it (the paper's resolution
@@ -35,8 +40,9 @@ def timed(fn, *args, repeats=3):
     t = time.perf_counter()
     comp = lowered.compile()
     compile_s = time.perf_counter() - t
+    t = time.perf_counter()
     jax.block_until_ready(comp(*args))          # first call: buffers allocated
-    times = []
+    times = [] if repeats else [time.perf_counter() - t]
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(comp(*args))
@@ -73,11 +79,14 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--plastic", action="store_true",
                     help="the scene's Johnson–Cook sphere (default: elastic)")
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=2, help="timed runs of each derivative program")
+    ap.add_argument("--steps", type=int, default=200, help="steps of each run (0: the scene's run)")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="timed runs of each derivative program (0: its first call alone)")
+    ap.add_argument("--levels", type=int, default=None,
+                    help="reverse mode's checkpoint levels (default: gradients.checkpoint_levels)")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory-vs-steps table")
-    ap.add_argument("--programs", nargs="*", default=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
-                    choices=["jvp_1", "jvp_3", "reverse_sqrt_checkpoint"],
+    ap.add_argument("--programs", nargs="*", default=["jvp_1", "jvp_3", "reverse"],
+                    choices=["jvp_1", "jvp_3", "reverse"],
                     help="the derivative programs to time (default all three)")
     ap.add_argument("--rules", nargs="*", default=["native_tangents", "pure_tangents"],
                     choices=["native_tangents", "pure_tangents"],
@@ -91,7 +100,9 @@ def main():
         ["discretization.spacing=5e-6"] if args.quick else [])
     sets.append("numerics.precision=float32")
     sim = jsph.build(jsph.load_scene(args.scene, sets))
-    sim.n_steps = args.steps
+    sim.n_steps = args.steps or sim.n_steps
+    steps = sim.n_steps
+    levels = args.levels or gradients.checkpoint_levels(sim, steps)
     # Every mode differentiates the scene's own program: the contact solve stops at its
     # tolerance and is differentiated through its optimality conditions (forward and reverse).
     of = "rebound_velocity"
@@ -108,40 +119,47 @@ def main():
     except (OSError, StopIteration):
         model = "unknown"
     out = {"scene": args.scene, "overrides": sets,
-           "particles": sim.model.n, "steps": args.steps, "repeats": args.repeats, "of": of,
+           "particles": sim.model.n, "steps": steps, "repeats": args.repeats, "of": of,
            "one_direction": one,
            "three_directions": three, "kernels": sim.model.option("kernels"),
            "lscpu_model": model, "load_average_start": os.getloadavg()}
     log = lambda k, v: print(json.dumps({k: {"seconds": v["seconds"],
                                              "compile_seconds": v["compile_seconds"]}}), flush=True)
-    out["forward_run"] = timed(gradients.dict_fn(sim, of, one), xs1, repeats=3)
+    out["forward_run"] = timed(gradients.dict_fn(sim, of, one), xs1,
+                               repeats=3 if args.repeats else 0)
     log("forward_run", out["forward_run"])
     progs = {"jvp_1": (sim, one, xs1, "forward"), "jvp_3": (sim, three, xs3, "forward"),
-             "reverse_sqrt_checkpoint": (sim, one, xs1, "reverse")}
+             "reverse": (sim, one, xs1, "reverse")}
     progs = {k: v for k, v in progs.items() if k in args.programs}
     for name, (s, keys, xs, mode) in progs.items():
         for rule in args.rules:                                 # interleaved: same load
             with pure_tangents(rule == "pure_tangents"):
-                fn = gradients.derivative_fn(s, of, keys, mode)
+                fn = gradients.derivative_fn(s, of, keys, mode, levels=levels)
                 out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
+                if mode == "reverse":
+                    out[name][rule].update(
+                        checkpoint_levels=levels,
+                        checkpoint_lengths=list(gradients.checkpoint_lengths(steps, levels)),
+                        estimated_bytes=gradients.estimated_memory(sim, steps, levels))
             log(f"{name}/{rule}", out[name][rule])
     fwd = out["forward_run"]["seconds"]
     over = {"jvp_1": ("jvp_1_over_forward", fwd), "jvp_3": ("jvp_3_over_forward", fwd),
-            "reverse_sqrt_checkpoint": ("reverse_over_forward", fwd)}
+            "reverse": ("reverse_over_forward", fwd)}
     out["ratios"] = {rule: {over[k][0]: out[k][rule]["seconds"] / over[k][1] for k in progs}
                      for rule in args.rules}
     out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
     print(json.dumps(out["ratios"]), flush=True)
     if not args.no_memory:
         mem = []
-        for n in ((16, 64) if args.quick else (16, 64, 256)):
+        for n in ((16, 100) if args.quick else (16, 64, 256)):
             row = {"steps": n}
-            for name, ck in (("plain", False), ("sqrt_checkpoint", True)):
+            for name, ck in (("plain", 1), ("sqrt_checkpoint", 2), ("levels_3", 3)):
                 sim.n_steps = n
                 f = gradients.scalar_fn(sim, of, one[0], checkpoint=ck)
                 comp = jax.jit(jax.grad(f)).lower(xs1[one[0]]).compile()
                 m = comp.memory_analysis()
                 row[name + "_temp_bytes"] = getattr(m, "temp_size_in_bytes", None) if m is not None else None
+                row[name + "_estimated_bytes"] = gradients.estimated_memory(sim, n, ck)
             mem.append(row)
             print(json.dumps(row), flush=True)
         out["reverse_memory_vs_steps"] = mem

@@ -526,12 +526,12 @@ def _gradients(name: str) -> str:
            f"| forward run | {fw['seconds']:.2f} | 1 | {fw['seconds']:.2f} | 1 | |"]
     for key, label, base in (("jvp_1", f"forward mode, 1 direction ({', '.join(d['one_direction'])})", fw),
                              ("jvp_3", f"forward mode, {len(d['three_directions'])} directions in one pass", fw),
-                             ("reverse_sqrt_checkpoint", "reverse mode, √n checkpoints", fw)):
+                             ("reverse", "reverse mode, checkpointed", fw)):
         if key not in d:
             continue
         r = d[key]
         goal = d["goals"][{"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
-                           "reverse_sqrt_checkpoint": "reverse_over_forward"}[key]]
+                           "reverse": "reverse_over_forward"}[key]]
         n = r["native_tangents"]["seconds"]
         pure = (f"{r['pure_tangents']['seconds']:.2f} | "
                 f"{r['pure_tangents']['seconds'] / base['seconds']:.1f}×"
@@ -539,16 +539,30 @@ def _gradients(name: str) -> str:
         out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {pure} | ≤ {goal:g}× |")
     la, lb = d["load_average_start"], d["load_average_end"]
     kind = "elastic" if "material.plastic=false" in d["overrides"] else "Johnson–Cook"
-    both = any("pure_tangents" in d[k] for k in ("jvp_1", "jvp_3", "reverse_sqrt_checkpoint")
+    both = any("pure_tangents" in d[k] for k in ("jvp_1", "jvp_3", "reverse")
                if k in d)
     out += ["", f"d {d['of']} / d the parameters, {kind} {d['scene']} ({d['particles']} particles), "
             f"{d['steps']} steps; "
-            + ("one timed run each" if d.get("repeats", 1) == 1 else f"median of {d['repeats']} timed runs each")
+            + ({0: "each program's first call timed", 1: "one timed run each"}.get(
+                d.get("repeats", 1), f"median of {d['repeats']} timed runs each"))
             + (", native and pure interleaved; " if both else "; ")
             + f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
-    rev = d.get("reverse_sqrt_checkpoint", {}).get("native_tangents", {}).get("temp_bytes")
-    if rev:
-        out[-1] += f" Reverse mode's compiled temporary memory: {rev / 2**20:.0f} MiB."
+    rev = d.get("reverse", {}).get("native_tangents", {})
+    if rev.get("temp_bytes"):
+        out[-1] += (f" Reverse mode on {rev['checkpoint_levels']} checkpoint levels (scans of up to "
+                    f"{' × '.join(map(str, rev['checkpoint_lengths']))} steps): compiled temporary "
+                    f"memory {rev['temp_bytes'] / 2**20:,.0f} MiB (estimated "
+                    f"{rev['estimated_bytes'] / 2**20:,.0f} MiB by `gradients.estimated_memory`).")
+    mem = d.get("reverse_memory_vs_steps")
+    if mem and "levels_3_temp_bytes" in mem[0]:
+        out += ["", "| steps | plain scan [MiB] | 2 levels (√n) [MiB] | 3 levels [MiB] |",
+                "|---|---|---|---|"]
+        for r in mem:
+            cells = [f"{r[k + '_temp_bytes'] / 2**20:,.0f} (est. {r[k + '_estimated_bytes'] / 2**20:,.0f})"
+                     for k in ("plain", "sqrt_checkpoint", "levels_3")]
+            out.append(f"| {r['steps']} | " + " | ".join(cells) + " |")
+        out += ["", "Compiled temporary memory of reverse mode (XLA's memory analysis) and, in "
+                "brackets, `gradients.estimated_memory`."]
     return "\n".join(out)
 
 

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 
 from .physics import boundary, elastic, sph, terms
 from .core.errors import ERR_DET_F, ERR_NONFINITE, flag_error
+from .core import smallmat
 from .physics.model import Model, State, masses  # noqa: F401 (step.masses: the masses the terms read)
 
 
@@ -133,7 +134,7 @@ def sph_internal(model: Model, params, state: State, v_half, m, local):
         P = P + local["hg_Q"]
     sub["F"] = F
     state = state.replace(terms={**state.terms, "sph": sub})
-    detF = jnp.linalg.det(F)
+    detF = smallmat.det(F)
     state = flag_error(state, ERR_DET_F, detF <= 0.0)
     return sph.internal_force(model, P), state
 

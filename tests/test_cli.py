@@ -176,12 +176,14 @@ def test_grad_several_parameters_with_timings(tmp_path, capsys, mode):
     """`jsph grad` with two --wrt on the two-mass link (k = 0.5, F_c = 0.5: the link breaks
     at t ~ 1.3 and the masses part, before any second contact): `ad`, `fd`, `fd_step` and
     `relative_error` keyed by parameter, AD within 1e-6 of the central differences for both
-    (the outcome depends on both: dV/dG_c < 0, dV/dsigma_c > 0), and the timings of each part."""
+    (the outcome depends on both: dV/dG_c < 0, dV/dsigma_c > 0), the timings of each part and
+    the compiled memory; reverse mode on the three checkpoint levels asked for."""
     path = tmp_path / "g.json"
+    levels = ["--checkpoint-levels", "3"] if mode == "reverse" else []
     code, out, _ = _run(["grad", "two-mass", "--wrt", "adhesion.G_c", "--wrt", "adhesion.sigma_c",
                          "--of", "rebound_velocity", "--mode", mode, "--set", "run.t_end=2.0",
                          "--set", "spring.k=0.5", "--set", "adhesion.sigma_c=0.5",
-                         "--summary", str(path)], capsys)
+                         "--summary", str(path), *levels], capsys)
     assert code == 0
     g = json.loads(path.read_text())
     assert g == json.loads(out)
@@ -192,8 +194,11 @@ def test_grad_several_parameters_with_timings(tmp_path, capsys, mode):
     assert g["ad"]["adhesion.G_c"] < 0 < g["ad"]["adhesion.sigma_c"]
     for k in keys:
         assert g["relative_error"][k] < 1e-6, g
-    for field in ("forward_seconds", "ad_seconds", "fd_seconds", "compile_seconds"):
+    for field in ("forward_seconds", "ad_seconds", "fd_seconds", "compile_seconds", "temp_bytes"):
         assert g[field] > 0, field
+    if mode == "reverse":
+        assert g["checkpoint_levels"] == 3 and len(g["checkpoint_lengths"]) == 3
+        assert np.prod(g["checkpoint_lengths"]) >= 2000 and g["estimated_temp_bytes"] > 0
 
 
 def test_grad_one_parameter_keeps_numbers_and_bad_key_is_named(tmp_path, capsys):
@@ -212,3 +217,9 @@ def test_grad_one_parameter_keeps_numbers_and_bad_key_is_named(tmp_path, capsys)
                          "--summary", str(tmp_path / "bad.json")], capsys)
     assert code == 2 and "adhesion.nope" in err and "allowed" in err
     assert not (tmp_path / "bad.json").exists()
+    for extra, words in ((["--mode", "reverse", "--checkpoint-levels", "0"], "allowed 1 to 8"),
+                         (["--checkpoint-levels", "2"], "reverse only")):
+        code, _, err = _run(["grad", "two-mass", "--wrt", "adhesion.G_c", "--of", "rebound_velocity",
+                             *extra, "--summary", str(tmp_path / "bad.json")], capsys)
+        assert code == 2 and "--checkpoint-levels" in err and words in err, err
+        assert not (tmp_path / "bad.json").exists()

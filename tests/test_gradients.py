@@ -59,19 +59,49 @@ def test_forward_several_directions_in_one_pass(small):
         assert out[field] > 0, field
 
 
-def test_reverse_mode_through_the_early_exit_solve():
+def test_reverse_mode_through_the_early_exit_solve_on_nested_checkpoints():
     """The contact solve's early exit (a while_loop) has no reverse-mode derivative of its own;
     its implicit derivative (contact.solve._jacobi_tangent) makes reverse mode work without
-    contact.fixed_iterations. Two-mass link (k = 0, F_c = 0.5): dV/dG_c equals the closed form
-    -(2/3) c / sqrt(1 - 2 G_c c), c = 1/M + 1/m, and the forward-mode value."""
+    contact.fixed_iterations. Two-mass link (k = 0, F_c = 0.5) over 1,500 steps: dV/dG_c equals
+    the closed form -(2/3) c / sqrt(1 - 2 G_c c), c = 1/M + 1/m, and the forward-mode value, on
+    one checkpoint level (a plain scan), two (the default here) and three
+    (`gradients.rollout_checkpointed`), each further level with less compiled temporary memory."""
     import math
-    sim = jsph.build(jsph.load_scene("two-mass", ["run.t_end=0.6", "adhesion.sigma_c=0.5"]))
+    sim = jsph.build(jsph.load_scene("two-mass", ["run.t_end=1.5", "adhesion.sigma_c=0.5"]))
     assert not sim.model.option("contact.fixed_iterations")
-    _, rev = gradients.value_and_derivative(sim, "rebound_velocity", "adhesion.G_c", "reverse")
+    assert sim.n_steps == 1500 and gradients.checkpoint_levels(sim, sim.n_steps) == 2
     _, fwd = gradients.value_and_derivative(sim, "rebound_velocity", "adhesion.G_c", "forward")
     c = 1.0 / 1.0 + 1.0 / 2.0
-    assert rev == pytest.approx(-(2 / 3) * c / math.sqrt(1 - 2 * 0.2 * c), rel=1e-8)
-    assert rev == pytest.approx(fwd, rel=1e-10)
+    exact = -(2 / 3) * c / math.sqrt(1 - 2 * 0.2 * c)
+    assert fwd == pytest.approx(exact, rel=1e-8)
+    xs = {"adhesion.G_c": sim.params["adhesion.G_c"]}
+    temp = []
+    for levels in (1, 2, 3):
+        fn = gradients.derivative_fn(sim, "rebound_velocity", ["adhesion.G_c"], "reverse",
+                                     levels=levels)
+        comp = jax.jit(fn).lower(xs).compile()
+        rev = float(comp(xs)[1]["adhesion.G_c"])
+        assert rev == pytest.approx(fwd, rel=1e-10), levels
+        temp.append(comp.memory_analysis().temp_size_in_bytes)
+    assert temp[0] > temp[1] > temp[2], temp
+
+
+def test_checkpoint_lengths_cover_the_run_with_balanced_levels():
+    """The nested scans' lengths, outermost first: their product covers n and one outermost
+    segment fewer would not, each is within one of n^(1/L), and two levels are the sqrt(n)
+    scheme (ceil(sqrt(n)) steps per segment)."""
+    import math
+    for n in (1, 2, 7, 100, 200, 1139, 1750, 2278, 4096):
+        assert gradients.checkpoint_lengths(n, 1) == (n,)
+        assert gradients.checkpoint_lengths(n, 2) == (math.ceil(n / math.ceil(math.sqrt(n))),
+                                                      math.ceil(math.sqrt(n)))
+        for levels in (2, 3, 4):
+            ls = gradients.checkpoint_lengths(n, levels)
+            assert len(ls) == levels and math.prod(ls) >= n
+            assert math.prod(ls[1:]) * (ls[0] - 1) < n            # no idle outermost segment
+            assert all(abs(m - n ** (1 / levels)) <= 1.0 + 1e-9 for m in ls), (n, levels, ls)
+    with pytest.raises(ValueError, match="levels 0"):
+        gradients.checkpoint_lengths(10, 0)
 
 
 def test_rebound_velocity_gradient(small):

@@ -256,8 +256,9 @@ def test_native_reference_data_equals_numpy(dim):
 
 
 def test_native_derivatives_equal_jax():
-    """jvp and vjp of all four terms through the native ops equal those of the pure-JAX loops (the
-    native ops take their derivative rule from the pure functions), float64."""
+    """jvp and vjp of the sum of all the terms through the native ops (their native tangents and
+    transposes, the pure rule where the masses have a tangent) equal those of the pure-JAX
+    loops, float64 (op by op on an irregular reference: tests/test_native_tangents.py)."""
     _, a, b = _models(3, jnp.float64)
     args = _fields(a)
     tangents = _fields(a, seed=1)
@@ -267,12 +268,12 @@ def test_native_derivatives_equal_jax():
         return (r["force"] + r["hourglass"] + r["hourglass_energy"] + r["viscosity"]
                 + r["F"].sum(axis=-1))
 
-    ja = jax.jvp(lambda *p: total(a, *p), args, tangents)[1]
-    jb = jax.jvp(lambda *p: total(b, *p), args, tangents)[1]
+    jvp = lambda M: jax.jit(lambda p, t: jax.jvp(lambda *q: total(M, *q), p, t)[1])
+    ja, jb = jvp(a)(args, tangents), jvp(b)(args, tangents)
     assert float(jnp.max(jnp.abs(jb - ja)) / jnp.max(jnp.abs(ja))) < 1e-12
     w = jnp.asarray(np.random.default_rng(2).standard_normal(ja.shape))
-    ga = jax.grad(lambda *p: jnp.sum(w * total(a, *p)), argnums=(0, 1, 3))(*args)
-    gb = jax.grad(lambda *p: jnp.sum(w * total(b, *p)), argnums=(0, 1, 3))(*args)
+    grad = lambda M: jax.jit(jax.grad(lambda *p: jnp.sum(w * total(M, *p)), argnums=(0, 1, 3)))
+    ga, gb = grad(a)(*args), grad(b)(*args)
     for u, z in zip(ga, gb):
         assert float(jnp.max(jnp.abs(z - u)) / jnp.max(jnp.abs(u))) < 1e-12
 
@@ -373,13 +374,14 @@ def test_native_material_derivatives_equal_jax():
 
     def loss(f):
         return lambda c, Fn: sum(jnp.sum(wi * o) for wi, o in zip(w, f(c, args[0], Fn, *args[2:])))
-    ga, gb = jax.grad(loss(fa), argnums=(0, 1))(c, args[1]), jax.grad(loss(fb), argnums=(0, 1))(c, args[1])
+    grad = lambda f: jax.jit(jax.grad(loss(f), argnums=(0, 1)))
+    ga, gb = grad(fa)(c, args[1]), grad(fb)(c, args[1])
     for u, z in zip(ga, gb):
         assert float(jnp.max(jnp.abs(u))) > 0
         assert float(jnp.max(jnp.abs(z - u)) / jnp.max(jnp.abs(u))) < 1e-12
     tc = jnp.asarray(np.random.default_rng(5).standard_normal(c.shape)) * c
-    ja = jax.jvp(loss(fa), (c, args[1]), (tc, jnp.zeros_like(args[1])))[1]
-    jb = jax.jvp(loss(fb), (c, args[1]), (tc, jnp.zeros_like(args[1])))[1]
+    jvp = lambda f: jax.jit(lambda *p: jax.jvp(loss(f), p, (tc, jnp.zeros_like(args[1])))[1])
+    ja, jb = jvp(fa)(c, args[1]), jvp(fb)(c, args[1])
     assert abs(float(jb - ja)) <= 1e-12 * abs(float(ja))
 
 

@@ -164,7 +164,10 @@ def test_energy_closes(runs):
 def test_rebound_gradient_in_G_c(mode):
     """k = 0: dV/dG_C = -(2/3) c / sqrt(1 - 2 G_C c), c = 1/M + 1/m (= -1/sqrt(0.4) here),
     through the breaking step (the partial multiplier makes V continuous and smooth in G_C).
-    Reverse mode needs the fixed-trip-count solver (contact.fixed_iterations)."""
+    Reverse mode runs the solve with a fixed trip count here (contact.fixed_iterations, 4
+    sweeps), so it checks the derivative through the unrolled sweeps; the early-exit solve's
+    implicit derivative in reverse mode: test_gradients.py::
+    test_reverse_mode_through_the_early_exit_solve_on_nested_checkpoints."""
     from jsph.step import make_step, rollout
     sets = [("run.t_end", 0.6), ("adhesion.sigma_c", 0.5)]
     if mode == "grad":

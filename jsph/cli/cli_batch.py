@@ -3,7 +3,7 @@
     jsph sweep SCENE --vary impact.velocity=100:1000:100 [--vary adhesion.G_c=0.002,0.01]
                [--set K=V ...] [--batch B] [--devices N] [--summary sweep.json]
     jsph grad SCENE --wrt adhesion.G_c [--wrt adhesion.sigma_c ...] --of rebound_velocity
-              [--mode forward|reverse] [--set ...] [--summary g.json]
+              [--mode forward|reverse] [--checkpoint-levels L] [--set ...] [--summary g.json]
     jsph calibrate SCENE --window 650:inf --velocities 300:1000:100 --param adhesion.G_c
                [--param adhesion.sigma_c] [--check-velocities 350:950:100] [--iterations N]
                [--lr 0.1] [--width 1] [--devices N] [--summary calib.json]
@@ -48,6 +48,9 @@ def add_parsers(sub):
                         "(forward mode pushes them all in one batched pass)")
     g.add_argument("--of", required=True, help="a scalar outcome, e.g. rebound_velocity")
     g.add_argument("--mode", choices=("forward", "reverse"), default="forward")
+    g.add_argument("--checkpoint-levels", type=int, default=None, metavar="L",
+                   help="reverse mode: nested checkpoint levels (1: no checkpoints; default: the "
+                        "fewest whose estimated memory fits 4 GiB, see gradients.checkpoint_levels)")
     g.add_argument("--fd-step", type=float, default=1e-4, help="relative finite-difference step")
     g.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     g.add_argument("--summary", metavar="PATH.json")
@@ -111,7 +114,12 @@ def cmd_sweep(args):
 def cmd_grad(args):
     flat = scene_mod.load(args.scene, list(args.sets))
     wrt = args.wrt[0] if len(args.wrt) == 1 else args.wrt
-    out = check(build(flat), args.of, wrt, mode=args.mode, rel_step=args.fd_step)
+    levels = args.checkpoint_levels
+    if levels is not None and args.mode != "reverse":
+        raise scene_mod.SceneError(f"--checkpoint-levels {levels}: applies to --mode reverse only")
+    if levels is not None and not 1 <= levels <= 8:
+        raise scene_mod.SceneError(f"--checkpoint-levels {levels}: allowed 1 to 8")
+    out = check(build(flat), args.of, wrt, mode=args.mode, rel_step=args.fd_step, levels=levels)
     print(_write(args.summary, out))
     return 0
 

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..core import smallmat
 from .model import Model, State, masses
 
 OUTCOMES = ("bounce", "stick", "not_separated")
@@ -134,7 +135,7 @@ def observe(model: Model, params, state: State) -> dict:
         r2 = jnp.sum(r**2, axis=1)
         inertia = (jnp.sum(mi * r2) * jnp.eye(3, dtype=r.dtype)
                    - jnp.einsum("n,ni,nj->ij", mi, r, r))
-        omega = jnp.linalg.solve(inertia, L)
+        omega = smallmat.solve(inertia, L)
         e_rot = 0.5 * jnp.dot(omega, L)
     else:
         Lz = jnp.sum(mi * (r[:, 0] * u[:, 1] - r[:, 1] * u[:, 0]))

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core import kernel
+from ..core import kernel, smallmat
 from ..core.errors import ERR_DISTORTION, ERR_NEIGHBOR_OVERFLOW, ERR_REFERENCE
 from .model import Model, State
 from .plasticity import restarted_substate
@@ -139,10 +139,10 @@ def kernel_data(X, volume, idx, mask, h: float):
     wref = jnp.where(mask, kernel.w(r, h, d), 0.0)
     gw = (Vp[idx] * dwdr / r)[..., None] * dX                      # V_j dW/dr (X_i - X_j)/r
     B = -jnp.einsum("nka,nkb->nab", dX, gw)                        # sum (X_j - X_i) (x) gw
-    det = jnp.abs(jnp.linalg.det(B))
+    det = jnp.abs(smallmat.det(B))
     eye = jnp.eye(d, dtype=X.dtype)
     # a degenerate B (flagged by the caller) is replaced by I so that no NaN enters the trace
-    Binv = jnp.linalg.inv(jnp.where((det >= 1e-8)[:, None, None], B, eye))
+    Binv = smallmat.inv(jnp.where((det >= 1e-8)[:, None, None], B, eye))
     L = jnp.swapaxes(Binv, 1, 2)
     jT = jnp.where(mask, idx, jnp.arange(n, dtype=idx.dtype)[:, None]).T          # (K, n)
     maskT = mask.T
@@ -171,7 +171,7 @@ def update(model: Model, state: State, sizes: dict) -> State:
     ref = state.terms["reference"]
     sub = state.terms["sph"]
     F = sub["F"].astype(wd)
-    detF = jnp.linalg.det(F)
+    detF = smallmat.det(F)
     X = state.x.astype(wd)
     vol = ref["volume"].astype(wd) * detF
     idx, mask, need, cells = neighbor_list(X, model.body, model.h, sizes["capacity"],
@@ -201,12 +201,19 @@ def update(model: Model, state: State, sizes: dict) -> State:
 def make_step(model: Model, base_step):
     """step(params, state) -> state: `base_step(model)` (a `jsph.step.make_step`) on the model
     with the carried reference data, then the traced update where that step flagged
-    ERR_DISTORTION (a `lax.cond`: under `vmap` both branches run, the update every step)."""
+    ERR_DISTORTION (a `lax.cond`: under `vmap` both branches run, the update every step).
+
+    The update is `jax.checkpoint`-ed: reverse mode keeps a cond's residuals for both branches
+    at every step, and the update's (the candidate lists, the (n, K, d) pair geometry) are
+    larger than the rest of the step's; without the checkpoint a two-level gradient of the
+    quick Johnson-Cook sphere compiled to 488 MB of temporaries, with it to 229 MB. The
+    backward pass recomputes the update only at the steps that made one."""
     sizes = plan(model)
 
     def step(params, state: State) -> State:
         m = model_of(model, state.terms["reference"])
         state = base_step(m)(params, state)
         due = (state.error & int(ERR_DISTORTION)) != 0
-        return jax.lax.cond(due, lambda s: update(m, s, sizes), lambda s: s, state)
+        return jax.lax.cond(due, jax.checkpoint(lambda s: update(m, s, sizes)), lambda s: s,
+                            state)
     return step

@@ -9,10 +9,12 @@ functions.
 Two modes:
 - forward (`jax.jvp`): one tangent pass alongside the primal; memory does not grow with the
   step count; the right choice for one or two parameters;
-- reverse (`jax.vjp`) with checkpointing: the rollout is a scan over ceil(sqrt(n)) segments whose
-  bodies are `jax.checkpoint`-ed inner scans, so the backward pass stores one state per segment
-  and recomputes each segment once: memory O(sqrt(n) |state|) instead of O(n |state|), at the
-  price of one extra forward pass.
+- reverse (`jax.vjp`) with nested checkpoints (`rollout_checkpointed`): on two levels the
+  rollout is a scan over ceil(sqrt(n)) segments whose bodies are `jax.checkpoint`-ed inner
+  scans, so the backward pass stores one state per segment and recomputes each segment once:
+  memory O(sqrt(n)) states and step residuals instead of O(n), at the price of one extra
+  forward pass; each further level divides the memory again (O(L n^(1/L))) for one more
+  forward pass. `checkpoint_levels` picks the fewest levels whose estimated memory fits 4 GiB.
 
 `check(sim, of, wrt)` compares AD with a central finite difference (what `jsph grad` prints).
 
@@ -44,23 +46,113 @@ def _guarded(step, n_end):
     return body
 
 
-def rollout_sqrt(step, params, state, n_steps: int, observe, n_end=None):
-    """Rollout with sqrt(n) checkpointing; returns (final state, observations at the segment
-    ends, the last one being the final state's)."""
-    seg = max(1, int(math.ceil(math.sqrt(n_steps))))
-    n_seg = int(math.ceil(n_steps / seg))
-    g = _guarded(step, n_steps if n_end is None else n_end)
+def checkpoint_lengths(n_steps: int, levels: int) -> tuple:
+    """Scan lengths of a rollout checkpointed on `levels` nested levels, outermost first: each
+    close to n_steps^(1/levels), their product covering n_steps (`rollout_checkpointed` runs the
+    segments that fit whole, then the rest as one shorter segment). Two levels are
+    ceil(n / ceil(sqrt(n))) segments of ceil(sqrt(n)) steps."""
+    if levels < 1:
+        raise ValueError(f"checkpoint levels {levels}: allowed 1 (no checkpoints) or more")
+    lengths, rest = [], max(1, int(n_steps))
+    for k in range(levels, 0, -1):
+        m = max(1, math.ceil(rest ** (1.0 / k) - 1e-9))
+        while m > 1 and (m - 1) ** k >= rest:      # guard the float root
+            m -= 1
+        lengths.append(m)
+        rest = math.ceil(rest / m)
+    return tuple(reversed(lengths))
 
-    @jax.checkpoint
-    def segment(s):
-        s, _ = jax.lax.scan(lambda s, _: (g(params, s), None), s, None, length=seg)
+
+def _nested(step, params, s, n: int, levels: int):
+    """The state after exactly n steps, on `levels` nested levels of checkpointed scans: the
+    segments of prod(checkpoint_lengths(n, levels)[1:]) steps that fit whole, then the remaining
+    steps as one checkpointed segment, each segment nested the same way one level down. No step
+    is guarded by a `lax.cond`: a cond inside the scan made the model's constant pair arrays
+    residuals of every step (7.7 times the compiled memory of the elastic quick sphere's
+    two-level gradient)."""
+    if levels == 1 or n <= 1:
+        s, _ = jax.lax.scan(lambda s, _: (step(params, s), None), s, None, length=n)
         return s
+    inner = math.prod(checkpoint_lengths(n, levels)[1:])
+    q, r = divmod(n, inner)
+    seg = jax.checkpoint(lambda s: _nested(step, params, s, inner, levels - 1))
+    s, _ = jax.lax.scan(lambda s, _: (seg(s), None), s, None, length=q)
+    if r:
+        s = jax.checkpoint(lambda s: _nested(step, params, s, r, levels - 1))(s)
+    return s
+
+
+def rollout_checkpointed(step, params, state, n_steps: int, observe, n_end=None,
+                         levels: int = 2):
+    """Rollout with nested checkpoints; returns (final state, observations at the outermost
+    segment ends, the last one being the final state's).
+
+    With lengths (l_1, ..., l_L) = `checkpoint_lengths(n, L)` the rollout is a scan of l_1
+    `jax.checkpoint`-ed segments, each a scan of l_2 checkpointed segments, and so on down to
+    scans of l_L steps (`_nested`: exactly n steps, the last segment of a level shorter where
+    n does not factor). The backward pass keeps one state per segment of each level it is in
+    and the residuals of one innermost scan, memory (l_1 + ... + l_{L-1}) |state| + l_L
+    |residuals of a step|, and recomputes each level once: L - 1 forward passes on top of the
+    primal one. Two levels are the sqrt(n) scheme; a third pays where a step's residuals times
+    sqrt(n) do not fit (the paper's Johnson-Cook sphere over its whole run,
+    docs/benchmarks.md). A traced `n_end` guards every step (members of a batch stopping
+    early)."""
+    if levels == 1:
+        return rollout_plain(step, params, state, n_steps, observe, n_end)
+    g = step if n_end is None else _guarded(step, n_end)
+    inner = math.prod(checkpoint_lengths(n_steps, levels)[1:])
+    q, r = divmod(n_steps, inner)
+    segment = jax.checkpoint(lambda s: _nested(g, params, s, inner, levels - 1))
 
     def outer(s, _):
         s = segment(s)
         return s, observe(params, s)
 
-    return jax.lax.scan(outer, state, None, length=n_seg)
+    final, series = jax.lax.scan(outer, state, None, length=q)
+    if r:
+        final = jax.checkpoint(lambda s: _nested(g, params, s, r, levels - 1))(final)
+        last = observe(params, final)
+        series = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), series, last)
+    return final, series
+
+
+# Reverse mode's memory model for `checkpoint_levels`: a step's residuals are the reference data
+# it reads (carried in the state of a scene that updates them) and about 0.8 kB a particle in
+# float32 besides; the backward pass of an innermost scan needs about six steps' worth more.
+# Fitted to the compiled programs of the quick sphere at two and three levels (elastic 0.4 kB,
+# Johnson-Cook 0.7 kB a particle besides the reference data; the memory tables of
+# benchmarks/gradients.py show the estimate against the compiled figure).
+STEP_RESIDUAL_BYTES = 800
+# The default budget of the compiled temporary memory of a reverse-mode program (issue 22's goal).
+MEMORY_BUDGET = 4 * 2**30
+
+
+def estimated_memory(sim, n_steps: int, levels: int) -> float:
+    """Estimated compiled temporary bytes of a reverse-mode rollout on `levels` levels: one carried
+    state (with the reference data of a scene that updates them) per segment of each outer
+    level, and the residuals of the innermost scan's steps plus six steps' worth of working
+    memory."""
+    lengths = checkpoint_lengths(n_steps, levels)
+    leaves = jax.tree_util.tree_leaves(jax.eval_shape(sim.init, sim.params))
+    state = sum(a.size * a.dtype.itemsize for a in leaves)
+    ref = 0
+    if rereferences(sim):
+        ref = sum(np.asarray(a).nbytes
+                  for a in jax.tree_util.tree_leaves(traced_reference.carried(sim.model)))
+    scale = np.dtype(sim.model.X.dtype).itemsize / 4
+    step = ref + STEP_RESIDUAL_BYTES * scale * sim.model.n
+    if levels == 1:
+        return float((n_steps + 6) * step)
+    return float(sum(lengths[:-1]) * (state + ref) + (lengths[-1] + 6) * step)
+
+
+def checkpoint_levels(sim, n_steps: int, budget: float = MEMORY_BUDGET) -> int:
+    """The fewest checkpoint levels (2, 3 or 4; each costs one more forward pass) whose
+    `estimated_memory` fits `budget` bytes, else 4."""
+    for levels in (2, 3):
+        if estimated_memory(sim, n_steps, levels) <= budget:
+            return levels
+    return 4
 
 
 def rollout_plain(step, params, state, n_steps: int, observe, n_end=None):
@@ -101,10 +193,12 @@ def rereferences(sim) -> bool:
     return getattr(sim, "rereference", None) is not None
 
 
-def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,
+def outcomes(sim, params, checkpoint: bool | int = False, n_steps: int | None = None,
              n_end=None) -> dict:
     """All scalar outcomes of a full run from sim.init(params) (pure, differentiable). `n_steps`
     is the scan length (default sim.n_steps); a traced `n_end` <= n_steps stops a member early.
+    `checkpoint` (for reverse mode): False, a plain scan; an int L, `rollout_checkpointed` on L
+    levels; True, on the levels `checkpoint_levels` picks for the scene and the step count.
 
     A scene that updates its reference configuration makes the updates inside the scan, at the
     steps where the host driver makes them, with their derivative (`traced_reference`): the
@@ -121,7 +215,8 @@ def outcomes(sim, params, checkpoint: bool = False, n_steps: int | None = None,
     else:
         step, observe = make_step(sim.model), make_observe(sim.model)
     if checkpoint:
-        final, series = rollout_sqrt(step, params, state, n, observe, n_end)
+        levels = checkpoint_levels(sim, n) if checkpoint is True else int(checkpoint)
+        final, series = rollout_checkpointed(step, params, state, n, observe, n_end, levels)
     else:
         final, series = rollout_plain(step, params, state, n, observe, n_end)
     if rereferences(sim):      # the outcomes read the final reference, as the driver's summary
@@ -221,12 +316,13 @@ def dict_fn(sim, of: str, wrts, checkpoint=False):
     return f
 
 
-def derivative_fn(sim, of: str, wrts, mode: str = "forward"):
+def derivative_fn(sim, of: str, wrts, mode: str = "forward", levels: int | None = None):
     """A function {key: x} -> (value, {key: d value / d key}) of the parameters `wrts` (not yet
     jitted). Forward mode pushes all the directions through one run: the primal is computed
     once and the tangents carry a leading direction axis (`jax.vmap` of `jax.jvp`, the primal
     being unbatched), so m parameters cost one pass with m tangents, not m runs. Reverse mode
-    is one sqrt-checkpointed `jax.value_and_grad` for all of them; the contact solve's early exit
+    is one checkpointed `jax.value_and_grad` for all of them (on `levels` nested levels, by
+    default those `checkpoint_levels` picks); the contact solve's early exit
     does not stand in its way, since the solve is differentiated through its optimality
     conditions (`contact.solve._jacobi_tangent`), not through its sweeps."""
     wrts = list(wrts)
@@ -244,7 +340,7 @@ def derivative_fn(sim, of: str, wrts, mode: str = "forward"):
             return val, {k: der[i] for i, k in enumerate(wrts)}
         return fwd
     if mode == "reverse":
-        f = dict_fn(sim, of, wrts, checkpoint=True)
+        f = dict_fn(sim, of, wrts, checkpoint=True if levels is None else int(levels))
         return jax.value_and_grad(f)
     raise ValueError(f"mode {mode!r}: allowed 'forward' or 'reverse'")
 
@@ -270,7 +366,8 @@ def _timed(comp, *args):
     return out, time.perf_counter() - t
 
 
-def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> dict:
+def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4,
+          levels: int | None = None) -> dict:
     """AD derivatives against central finite differences with step rel_step * |x| (or rel_step
     if x = 0), with the timings of each part. `wrt` is a key or a list of keys; with one key the
     fields are numbers, with several `at`, `ad`, `fd`, `fd_step` and `relative_error` are
@@ -278,7 +375,10 @@ def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> d
 
     - forward_seconds: one run of the compiled forward program (the outcome alone);
     - compile_seconds: compiling the derivative program; ad_seconds: running it once;
-    - fd_seconds: the 2 m runs of the finite differences (with the compiled forward program)."""
+    - fd_seconds: the 2 m runs of the finite differences (with the compiled forward program);
+    - temp_bytes: the derivative program's compiled temporary memory (XLA's memory analysis);
+      in reverse mode also checkpoint_levels (`levels`, default `checkpoint_levels`),
+      checkpoint_lengths and estimated_temp_bytes (`estimated_memory`)."""
     wrts = [wrt] if isinstance(wrt, str) else list(wrt)
     if not wrts:
         raise ValueError("--wrt: name at least one differentiable parameter")
@@ -287,7 +387,15 @@ def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> d
     fwd_comp, fwd_compile = _compiled(dict_fn(sim, of, wrts), xs)
     _timed(fwd_comp, xs)                 # the first call of a program also allocates its buffers
     _, t_fwd = _timed(fwd_comp, xs)
-    ad_comp, t_compile = _compiled(derivative_fn(sim, of, wrts, mode), xs)
+    n = sim.n_steps
+    if mode == "reverse":
+        levels = int(levels) if levels is not None else checkpoint_levels(sim, n)
+    ad_comp, t_compile = _compiled(derivative_fn(sim, of, wrts, mode, levels=levels), xs)
+    mem = ad_comp.memory_analysis()
+    extra = {"temp_bytes": getattr(mem, "temp_size_in_bytes", None) if mem is not None else None}
+    if mode == "reverse":
+        extra.update(checkpoint_levels=levels, checkpoint_lengths=list(checkpoint_lengths(n, levels)),
+                     estimated_temp_bytes=estimated_memory(sim, n, levels))
     (val, ad), t_ad = _timed(ad_comp, xs)
     val = float(val)
     if not np.isfinite(val) and rereferences(sim):
@@ -317,5 +425,5 @@ def check(sim, of: str, wrt, mode: str = "forward", rel_step: float = 1e-4) -> d
             "mode": mode, "directions": len(wrts), "forward_seconds": t_fwd,
             "forward_compile_seconds": fwd_compile, "compile_seconds": t_compile,
             "ad_seconds": t_ad, "fd_seconds": t_fd,
-            "ad_over_forward": t_ad / t_fwd if t_fwd > 0 else None,
+            "ad_over_forward": t_ad / t_fwd if t_fwd > 0 else None, **extra,
             "precision": str(np.dtype(xs[wrts[0]].dtype))}
