@@ -346,7 +346,7 @@ def derivative_fn(sim, of: str, wrts, mode: str = "forward", levels: int | None 
 
 
 def value_and_derivative(sim, of: str, wrt: str, mode: str = "forward"):
-    """(value, d value / d wrt) by forward (jvp) or reverse (sqrt-checkpointed vjp) mode."""
+    """(value, d value / d wrt) by forward (jvp) or reverse (checkpointed vjp) mode."""
     _check_names(sim, of, [wrt])
     fn = derivative_fn(sim, of, [wrt], mode)
     val, der = jax.jit(fn)({wrt: sim.params[wrt]})
