@@ -333,14 +333,10 @@ def _material_inputs(dim, dtype, seed=0):
 
 
 def _material(kernels, eos_index, softening):
+    """The material-point op as the step builds it (plasticity.material_op), on the kernels given."""
     from jsph.physics import plasticity
-    shapes = lambda c, Fo, Fn, sig, *rest: (
-        jax.ShapeDtypeStruct(sig.shape, sig.dtype), jax.ShapeDtypeStruct(Fn.shape, Fn.dtype),
-        *[jax.ShapeDtypeStruct(Fn.shape[:1], Fn.dtype)] * 6)
     model = type("M", (), {"option": lambda self, k, d=None: kernels})()
-    return native.kernel(model, "material", plasticity._material_point, shapes,
-                         eos_index=eos_index, softening=softening,
-                         iterations=plasticity.NEWTON_ITERATIONS)
+    return plasticity.material_op(model, eos_index, softening)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -383,6 +379,46 @@ def test_native_material_derivatives_equal_jax():
     jvp = lambda f: jax.jit(lambda *p: jax.jvp(loss(f), p, (tc, jnp.zeros_like(args[1])))[1])
     ja, jb = jvp(fa)(c, args[1]), jvp(fb)(c, args[1])
     assert abs(float(jb - ja)) <= 1e-12 * abs(float(ja))
+
+
+@pytest.mark.parametrize("dim,eos_index,softening", [(3, 1, 1), (2, 0, 0)])
+def test_native_material_tangent_loop_equals_the_jax_jvp(dim, eos_index, softening):
+    """The material update's native tangent loop (dual numbers, at the value loop's root) equals
+    the JVP of the pure-JAX update (the implicit derivative of its converged return) to 1e-10 in
+    float64: three directions in every input at once (vmap: one pass), and a two-member sweep
+    with its own primal per member. Some points sit at exact ties of the update's max / min
+    (undeformed: J = 1 in the equation of state; T = T0 in the thermal factor)."""
+    from jsph.physics import plasticity
+    c, args = _material_inputs(dim, jnp.float64, seed=7)
+    Fo, Fn, sig, Po, p, T, J0, V = args
+    rest = jnp.arange(Fn.shape[0]) < 40                     # undeformed, cold points
+    eye = jnp.eye(dim, dtype=Fn.dtype)
+    Fo = jnp.where(rest[:, None, None], eye, Fo)
+    Fn = jnp.where(rest[:, None, None], eye, Fn)
+    J0 = jnp.where(rest, 1.0, J0)
+    T = jnp.where(rest, c[plasticity.MATERIAL_CONSTANTS.index("material.T0")], T)
+    primals = (c, Fo, Fn, sig, Po, p, T, J0, V)
+    rng = np.random.default_rng(8)
+    dirs = tuple(jnp.asarray(rng.standard_normal((3,) + a.shape))
+                 * (jnp.abs(a) + 1e-3 * jnp.max(jnp.abs(a))) for a in primals)
+    fa, fb = _material("jax", eos_index, softening), _material("native", eos_index, softening)
+
+    def tangents(f):
+        return jax.jit(jax.vmap(lambda *t: jax.jvp(f, primals, t)[1]))
+    ta, tb = tangents(fa)(*dirs), tangents(fb)(*dirs)
+    assert "jsph_material_jvp" in tangents(fb).lower(*dirs).as_text()
+    for name, u, z in zip(("sigma", "P", "p", "pdot", "T", "de", "dwp", "strain"), ta, tb):
+        scale = float(jnp.max(jnp.abs(u)))
+        assert scale > 0, name
+        assert float(jnp.max(jnp.abs(z - u))) <= 1e-10 * scale, name
+    assert float(jnp.max(jnp.abs(ta[2]))) > 0              # plastic points in the batch
+    # a sweep: two members, each its own primal (F_new scaled) and one direction
+    sweep = lambda f: jax.jit(jax.vmap(lambda s, *t: jax.jvp(
+        lambda *a: f(a[0], a[1], a[2] * s, *a[3:]), primals, t)[1]))
+    s2 = jnp.asarray([1.0, 1.0 + 1e-3])
+    one = tuple(d[:2] for d in dirs)
+    for u, z in zip(sweep(fa)(s2, *one), sweep(fb)(s2, *one)):
+        assert float(jnp.max(jnp.abs(z - u))) <= 1e-10 * float(jnp.max(jnp.abs(u)))
 
 
 SCRIPT = textwrap.dedent("""

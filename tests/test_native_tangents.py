@@ -479,11 +479,12 @@ def test_native_transposes_over_several_particle_ranges():
 
 
 def test_impact_tangents_native_equal_jax():
-    """A whole short stretch of an impact (the elastic 2-D disc at 300 m/s: contact, adhesion,
-    hourglass, viscosity; 30 steps, float64, from the state of step 120, as the disc meets the substrate):
-    the tangents of the final positions and velocities with respect to log E and to a scaling of
-    the velocities, pushed in one batched pass, are the same with the native kernels (native
-    tangents for the linear sums, pure-JAX for the rest) as with the pure-JAX loops, to 1e-10.
+    """A whole short stretch of an impact (the Johnson–Cook 2-D disc at 300 m/s, yielding:
+    contact, adhesion, hourglass, viscosity; 30 steps, float64, from the state of step 120, as
+    the disc meets the substrate): the tangents of the final positions and velocities with
+    respect to log E and to a scaling of the velocities, pushed in one batched pass, are the same
+    with the native kernels (native tangent loops for the pair sums and the material update, the
+    implicit derivative of the contact solve) as with the pure-JAX loops, to 1e-10.
     The contact solve's implicit derivative is an iterative solve on both sides (native sweeps
     and pure-JAX sweeps, each stopped at contact.tolerance by its own criterion), so the
     tolerance is set to round-off here: the rules are compared, not two stopping points."""
@@ -491,10 +492,11 @@ def test_impact_tangents_native_equal_jax():
     from jsph.step import make_step, rollout
     sims = {k: jsph.build(jsph.load_scene("disc2d", [
         "discretization.spacing=5e-6", "numerics.precision=float64", "impact.velocity=300",
-        "material.plastic=false", "adhesion.relaxation=0.5", "contact.tolerance=1e-14",
+        "adhesion.relaxation=0.5", "contact.tolerance=1e-14",
         "contact.iterations=5000", f"numerics.kernels={k}"]))
         for k in ("jax", "native")}
     s0 = simulate(sims["native"], n_steps=120)[0]
+    assert float(jnp.max(s0.terms["sph"]["p"])) > 0        # Johnson-Cook: the disc has yielded
     out = {}
     for k, sim in sims.items():
         step = make_step(sim.model)

@@ -15,10 +15,11 @@ The viscosity sums in (x, v) and the hourglass sums in X are not linear: their p
 native tangent kernels, the derivative written out in C++. The reference data (X, V, L, the
 weights) have tangents only in a rollout that updates its reference
 (`jsph.physics.traced_reference`); elsewhere those parts are skipped (symbolic zeros).
-Ganzenmüller's hourglass force and the Johnson–Cook update take the JAX derivative of the
+The Johnson–Cook update's tangent is a native loop on dual numbers (`jvp`:
+`plasticity.material_op`), Ganzenmüller's hourglass force takes the JAX derivative of the
 pure-JAX function, and the contact solve its implicit derivative
 (`contact.solve._jacobi_tangent`). All equal the pure-JAX derivatives to round-off
-(tests/test_native_tangents.py). `vmap` runs the batch members one after the other through
+(tests/test_native_tangents.py, tests/test_native.py). `vmap` runs the batch members one after the other through
 the native loop (`vmap_method="sequential"`), tangent directions included, except the ops
 that take the batch axes themselves (`Op.batched`): the tangent kernels, and the internal force
 and the energy-form hourglass sums, whose members on one reference (tangent directions, a

@@ -65,7 +65,8 @@ except ImportError:
 _HERE = pathlib.Path(__file__).parent
 SOURCES = (_HERE / "native_pairs.cc", _HERE / "native_adjoint.cc",    # one library
            _HERE / "native_material.cc", _HERE / "native_reference.cc")
-HEADERS = (_HERE / "native_common.h", _HERE / "native_simd.h", _HERE / "native_packed.h")
+HEADERS = (_HERE / "native_batch.h", _HERE / "native_common.h", _HERE / "native_dual.h",
+           _HERE / "native_simd.h", _HERE / "native_packed.h")
 # No -march: the baseline target, with the packed loops' ISA variants chosen at run time.
 FLAGS = ("-O3", "-fno-math-errno", "-std=c++17")         # CMakeLists.txt compiles with these
 

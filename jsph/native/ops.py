@@ -97,6 +97,13 @@ OP_TABLE = {op.name: op for op in (
     Op("material", ("c", "Fo", "Fn", "sig", "Po", "p", "T_", "J0", "V"), None,
        (("eos_index", "int64_t"), ("softening", "int64_t"), ("iterations", "int64_t")),
        ("sig_out", "P_out", "p_out", "pdot_out", "T_out", "de_out", "dwp_out", "strain_out")),
+    # The material update's tangent in (c, Fo, Fn, sig, Po, p, T_, J0, V), several directions per
+    # call, at the value loop's root (its pdot): native_material.cc on dual numbers.
+    Op("material_jvp", ("c", "Fo", "Fn", "sig", "Po", "p", "T_", "J0", "V", "pdot", "dc", "dFo",
+                        "dFn", "dsig", "dPo", "dp", "dT", "dJ0", "dV"), None,
+       (("eos_index", "int64_t"), ("softening", "int64_t")),
+       ("dsig_out", "dP_out", "dp_out", "dpdot_out", "dT_out", "dde_out", "ddwp_out",
+        "dstrain_out"), batched=True),
 )}
 OPS = tuple(OP_TABLE)
 # The equations of state in the order of the material loop's eos_index (native_material.cc:

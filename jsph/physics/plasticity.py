@@ -22,11 +22,11 @@ the Cauchy stress sigma = s - p I is updated hypoelastically in the current conf
   The deviator is rotated with Q (s -> Q s Q^T), which for a rigid rotation R^n -> R^{n+1} is
   exactly R^{n+1} R^{n T}: the update is incrementally objective (tests/test_plasticity.py).
 - Elastic predictor s_tr = Q s^n Q^T + 2 G dev(dD); J2 radial return, Eq. (9) solved implicitly
-  for dp (safeguarded Newton with bisection fallback, fixed iteration count so it traces; the last
-  iterations are Newton steps, so AD through them gives the implicit-function derivative). With
-  option kernels = 'native' the per-particle update (`_material_point`) runs as one C++ pass
-  (jsph/native/native_material.cc) whose Newton iteration stops once converged; its derivatives are
-  those of `_material_point` (tests/test_native.py checks values and derivatives).
+  for dp (safeguarded Newton with bisection fallback, fixed iteration count so it traces; its
+  derivative is implicit, at the root: `radial_return`). With option kernels = 'native' the
+  per-particle update (`_material_point`) runs as one C++ pass (jsph/native/native_material.cc)
+  whose Newton iteration stops once converged, and its tangent as a second C++ pass on dual
+  numbers at that root; both equal `_material_point` and its JVP (tests/test_native.py).
 - Pressure p = eos.pressure(J) with the total volume ratio J (a state function).
 - First Piola–Kirchhoff stress for the TLSPH force: P = J sigma F^{-T} (J and F relative to the
   current reference configuration).
@@ -168,7 +168,8 @@ def _flow_and_slope(params, p, dp, dt, therm):
     return y, (d_hard * rate + hard * d_rate) * therm
 
 
-def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=NEWTON_ITERATIONS):
+def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=NEWTON_ITERATIONS,
+                  root=None):
     """Plastic strain increment dp (n,) >= 0 solving the J2 consistency condition
 
         q_tr - 3 G dp = sigma_Y(p + dp, dp / dt, T)
@@ -180,7 +181,12 @@ def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=
     Derivative: implicit, from g(dp; theta) = 0 at the root, d dp = -(dg/dtheta . dtheta) /
     (dg/d dp) where yielding and 0 where not (`_return_tangent`), instead of through the
     iterations: one evaluation of g's derivatives instead of the tangents of `iterations` Newton
-    steps, and exact at the converged root whatever path the iterations took."""
+    steps, and exact at the converged root whatever path the iterations took.
+
+    root: the root where it is already known (the native value loop's, `_material_point_tangent`),
+    then differentiated the same way without iterating."""
+    if root is not None:
+        return _return_at(params, q_tr, p, T, G, dt, thermal_softening, root)
     return _return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
 
 
@@ -194,16 +200,32 @@ def _return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
     return _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
 
 
-@_return.defjvp
-def _return_tangent(ts, iterations, primals, tangents):
-    x = _return(*primals, ts, iterations)
+def _implicit_tangent(ts, x, theta, dtheta):
+    """d x at the root x of g(theta, x) = 0: -(dg/dtheta . dtheta) / (dg/dx) where x > 0."""
     g = lambda th, x: _g(*th, x, ts)
-    theta, dtheta = tuple(primals), tuple(tangents)
     _, dg = jax.jvp(lambda *th: g(th, x), theta, dtheta)
     # the exact slope of g in x (the iteration's slope is only a guide near p = 0); at x > 0
     x_safe = jnp.where(x > 0, x, 1.0)
     _, dgdx = jax.jvp(lambda x: g(theta, x), (x_safe,), (jnp.ones_like(x),))
-    return x, jnp.where(x > 0, -dg / dgdx, 0.0)
+    return jnp.where(x > 0, -dg / dgdx, 0.0)
+
+
+@_return.defjvp
+def _return_tangent(ts, iterations, primals, tangents):
+    x = _return(*primals, ts, iterations)
+    return x, _implicit_tangent(ts, x, tuple(primals), tuple(tangents))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
+def _return_at(params, q_tr, p, T, G, dt, thermal_softening, root):
+    """`radial_return` whose root is given (the value of a converged iteration elsewhere)."""
+    return root
+
+
+@_return_at.defjvp
+def _return_at_tangent(ts, primals, tangents):
+    x = primals[-1]
+    return x, _implicit_tangent(ts, x, tuple(primals[:-1]), tuple(tangents[:-1]))
 
 
 def _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
@@ -236,7 +258,7 @@ def _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
 # Material-point update (pure; used by the SPH hook and driven directly by the tests)
 # ---------------------------------------------------------------------------------------------
 def material_update(params, F_old, F_new, sigma, p, T, J0, dt, *, eos_kind="linear",
-                    thermal_softening=True, iterations=NEWTON_ITERATIONS):
+                    thermal_softening=True, iterations=NEWTON_ITERATIONS, root=None):
     """One hypoelastic–plastic step of a batch of material points.
 
     F_old, F_new (n, d, d) deformation gradients relative to the current reference; sigma (n, 3, 3)
@@ -245,7 +267,8 @@ def material_update(params, F_old, F_new, sigma, p, T, J0, dt, *, eos_kind="line
 
     Returns dict: sigma (n,3,3), P (n,d,d) first Piola–Kirchhoff [Pa], p, pdot [1/s], T, dp,
     q (von Mises after the return) [Pa], J (total volume ratio), w_p_density (plastic work per unit
-    reference volume of this step) [J/m^3]."""
+    reference volume of this step) [J/m^3]. root: the radial return's dp where already known
+    (`radial_return`)."""
     d = F_new.shape[-1]
     I3 = jnp.eye(3, dtype=F_new.dtype)
     E, nu, rho0 = params["material.E"], params["material.nu"], params["material.rho"]
@@ -260,7 +283,7 @@ def material_update(params, F_old, F_new, sigma, p, T, J0, dt, *, eos_kind="line
     s_old = _dev(sigma)
     s_tr = Q @ s_old @ jnp.swapaxes(Q, -1, -2) + 2.0 * G * _dev(dD)
     q_tr = von_mises(s_tr)
-    dp = radial_return(params, q_tr, p, T, G, dt, thermal_softening, iterations)
+    dp = radial_return(params, q_tr, p, T, G, dt, thermal_softening, iterations, root)
     scale = jnp.where(q_tr > 0, 1.0 - 3.0 * G * dp / jnp.where(q_tr > 0, q_tr, 1.0), 1.0)
     s_new = s_tr * scale[..., None, None]
     q = q_tr - 3.0 * G * dp
@@ -321,23 +344,62 @@ def _pack_constants(params, dtype):
 
 
 def _material_point(c, F_old, F_new, sigma, P_old, p, T, J0, V, *, eos_index, softening,
-                    iterations):
+                    iterations, root=None):
     """The per-particle part of `stress_update` as a pure function of arrays (the reference of
     the native loop `jsph_material`, and the source of its derivatives): `material_update` with
     the constants c (MATERIAL_CONSTANTS), plus the step's stress power de (trapezoid in P), its
     plastic work dwp [J] and the Green-strain norm of F_new (the re-reference trigger).
-    eos_index: into native.NATIVE_EOS; softening: 0/1; iterations: of the radial return. Returns
-    (sigma, P, p, pdot, T, de, dwp, strain)."""
+    eos_index: into native.NATIVE_EOS; softening: 0/1; iterations: of the radial return (root:
+    its dp where known, `radial_return`). Returns (sigma, P, p, pdot, T, de, dwp, strain)."""
     params = dict(zip(MATERIAL_CONSTANTS, c))
     out = material_update(params, F_old, F_new, sigma, p, T, J0, params["run.dt"],
                           eos_kind=native.NATIVE_EOS[eos_index],
-                          thermal_softening=bool(softening), iterations=iterations)
+                          thermal_softening=bool(softening), iterations=iterations, root=root)
     de = V * 0.5 * jnp.sum((P_old + out["P"]) * (F_new - F_old), axis=(-2, -1))
     d = F_new.shape[-1]
     Ed = 0.5 * (jnp.swapaxes(F_new, -1, -2) @ F_new - jnp.eye(d, dtype=F_new.dtype))
     strain = _safe_sqrt(jnp.sum(Ed * Ed, axis=(-2, -1)))
     return (out["sigma"], out["P"], out["p"], out["pdot"], out["T"], de,
             V * out["w_p_density"], strain)
+
+
+def _material_point_tangent(c, F_old, F_new, sigma, P_old, p, T, J0, V, pdot, *tangents,
+                            eos_index, softening):
+    """The tangents of `_material_point`'s outputs in the directions `tangents` (of c ... V), at
+    the root dp = pdot dt of a radial return already solved (the native value loop's pdot): the
+    reference of the native tangent loop `jsph_material_jvp`, and through its vjp that loop's
+    transpose in reverse mode (no Newton iteration to redo)."""
+    primals = (c, F_old, F_new, sigma, P_old, p, T, J0, V)
+    root = pdot * c[MATERIAL_CONSTANTS.index("run.dt")]
+    point = functools.partial(_material_point, eos_index=eos_index, softening=softening,
+                              iterations=0, root=root)
+    return jax.jvp(point, primals, tangents)[1]
+
+
+def _material_shapes(c, F_old, F_new, sigma, *rest):
+    like = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)
+    scalar = jax.ShapeDtypeStruct(F_new.shape[:-2], F_new.dtype)
+    return (like(sigma), like(F_new), *([scalar] * 6))
+
+
+def material_op(model, eos_index: int, softening: int):
+    """The per-particle update `_material_point` as the model's option 'kernels' says
+    (`native.kernel`): natively, the C++ value loop, and for its derivative the C++ tangent loop
+    on dual numbers (several directions per pass, at the value loop's root), whose transpose in
+    reverse mode is the vjp of `_material_point_tangent`."""
+    attrs = dict(eos_index=eos_index, softening=softening)
+    if model.option("kernels", "jax") != "native":
+        return native.kernel(model, "material", _material_point, _material_shapes, **attrs,
+                             iterations=NEWTON_ITERATIONS)
+    tangent = native.linear("material_jvp",
+                            functools.partial(_material_point_tangent, **attrs),
+                            lambda *a: _material_shapes(*a[:4]), lin=range(10, 19), **attrs)
+
+    def jvp(primals, tangents, out):
+        dts = [native.instantiate(t, a) for t, a in zip(tangents, primals)]
+        return tangent(*primals, out[3], *dts)
+    return native.kernel(model, "material", _material_point, _material_shapes, jvp=jvp,
+                         **attrs, iterations=NEWTON_ITERATIONS)
 
 
 def stress_update(model: Model, params, sub: dict, F, v_half):
@@ -349,14 +411,8 @@ def stress_update(model: Model, params, sub: dict, F, v_half):
     by the native loop when the model's option 'kernels' is 'native' (`jsph.native`)."""
     del v_half
     dtype = F.dtype
-    n = F.shape[0]
-    like = lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype)
-    scalar = jax.ShapeDtypeStruct((n,), dtype)
-    shapes = lambda c, Fo, Fn, sig, Po, *rest: (like(sig), like(Fn), *([scalar] * 6))
-    point = native.kernel(model, "material", _material_point, shapes,
-                          eos_index=native.NATIVE_EOS.index(model.option("eos", "linear")),
-                          softening=int(model.option("thermal_softening", True)),
-                          iterations=NEWTON_ITERATIONS)
+    point = material_op(model, native.NATIVE_EOS.index(model.option("eos", "linear")),
+                        int(model.option("thermal_softening", True)))
     sigma, P, p, pdot, T, de, dwp, strain = point(
         _pack_constants(params, dtype), sub["F"], F, sub["sigma"], sub["P"], sub["p"], sub["T"],
         _J0(model).astype(dtype), model.volume.astype(dtype))
