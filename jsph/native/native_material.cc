@@ -162,7 +162,7 @@ Dual<T, K> return_tangent(const Consts<Dual<T, K>>& k, T x, Dual<T, K> q_tr, Dua
   const S rate = S(1) + k.C * (ratio > S(1) ? log(ratio) : S(0));
   const S g = q_tr - S(3) * k.G * S(x) - hard * rate * therm;
   // dg/dx at fixed theta, exact (d pt^N / d pt = N pt^N / pt, pt = p + x > 0 here).
-  const T pt = value(p) + x, ptN = value(safe_pow(S(pt), k.N));
+  const T pt = value(p) + x, ptN = safe_pow(pt, value(k.N));
   const T r = x / value(k.dt) / value(k.pdot0);
   const T d_hard = value(k.B) * value(k.N) * ptN / pt;
   const T d_rate = r > T(1) ? value(k.C) / x : T(0);
