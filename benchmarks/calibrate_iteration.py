@@ -78,8 +78,8 @@ def main(argv=None):
     out["forward_sweep"] = timed(lambda th, b: loss(th, b), theta, batch, repeats=args.repeats,
                                  warmup=args.warmup)
     print("forward sweep", out["forward_sweep"], flush=True)
-    out["iteration"] = timed(lambda th, b: (loss(th, b), jax.jacfwd(lambda t: loss(t, b)[0])(th)),
-                             theta, batch, repeats=args.repeats, warmup=args.warmup)
+    out["iteration"] = timed(calibrate.iteration(loss), theta, batch, repeats=args.repeats,
+                             warmup=args.warmup)
     print("iteration", out["iteration"], flush=True)
     out["iteration_over_forward_sweep"] = out["iteration"]["seconds"] / out["forward_sweep"]["seconds"]
     out["goal"] = 3.0

@@ -113,6 +113,22 @@ def make_loss(sim, n_max, fit_keys, mode, width, observable="soft_stuck_fraction
     return loss
 
 
+def iteration(loss):
+    """(theta, batch) -> ((loss, outcome per member), d loss / d theta): what one calibration
+    iteration computes, in one forward-mode pass. The loss and the outcomes are the jvp's primal
+    (`jacfwd(..., has_aux=True)`): taking them from a separate `loss(theta, batch)` would run the
+    whole rollout a second time, primal only, since XLA does not merge that scan with the
+    differentiated one."""
+    def f(theta, batch):
+        val, s = loss(theta, batch)
+        return val, (val, s)
+
+    def value_and_jac(theta, batch):
+        g, out = jax.jacfwd(f, has_aux=True)(theta, batch)
+        return out, g
+    return value_and_jac
+
+
 def loss_function(flat: dict, velocities, *, window=None, targets=None, fit=("adhesion.G_c",),
                   width: float = 1.0, observable: str = "sticking_margin",
                   devices: int | None = None):
@@ -137,7 +153,7 @@ def loss_function(flat: dict, velocities, *, window=None, targets=None, fit=("ad
     mesh = sharding.batch_mesh(ndev)
     batch = sharding.shard({"params": P, "n_end": n_end, "target": target, "weight": weight}, mesh)
     loss = make_loss(sim, n_max, fit, mode, width, observable, mesh)
-    jitted = jax.jit(lambda th, b: (loss(th, b), jax.jacfwd(lambda t: loss(t, b)[0])(th)))
+    jitted = jax.jit(iteration(loss))
     n = len(velocities)
 
     def value_and_jac(theta):
