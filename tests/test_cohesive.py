@@ -335,6 +335,19 @@ def test_sticking_margin_gradient_matches_finite_differences():
     assert out["relative_error"] < 1e-4, out
 
 
+def test_sticking_margin_gradient_at_first_yield_matches_finite_differences():
+    """At 300 m/s the disc's target particles make first plastic steps of dp ~ pdot0 dt, next to
+    the kink of the rate factor max(pdot/pdot0, 1). The radial return must converge there: an
+    unresolved root took the implicit tangent's slope from the wrong side of the kink, and the
+    forward-mode d margin / d G_c departed from central differences by 1.4e-2. float64."""
+    from jsph.runs import gradients
+    sets = [d for d in DISC if not d.startswith("impact.velocity")]
+    sim = jsph.build(jsph.load_scene("disc2d", sets + ["impact.velocity=300"]))
+    out = gradients.check(sim, "sticking_margin", "adhesion.G_c", mode="forward", rel_step=1e-5)
+    assert abs(out["ad"]) > 0
+    assert out["relative_error"] < 1e-4, out
+
+
 def test_window_loss_is_the_documented_logistic_mean():
     """loss = mean softplus(-y m / width), y = +1 inside the window (HI = inf allowed), -1 outside,
     recomputed from the margins the loss function returns; the gradient is finite and non-zero."""

@@ -214,6 +214,13 @@ def test_radial_return_implicit_derivative_equals_finite_differences_of_an_indep
     G = c["E"] / (2 * (1 + c["nu"]))
     pts = [(4e8, 0.0, 300.0, 1e-9), (3e8, 0.2, 500.0, 1e-7), (6e8, 0.05, 350.0, 1e-5),
            (2.5e8, 0.4, 800.0, 1e-9), (1e8, 0.3, 300.0, 1e-9)]    # the last stays elastic
+    # First plastic steps of an impact (p = 0.238, dt = 1.6e-10 s): the trial stress just over
+    # yield, the root at 0.5 and 0.86 of pdot0 dt (rate factor 1) and just past it (rate factor
+    # > 1, where the root moves four orders of magnitude slower with the trial stress)
+    dt_k, p_k, T_k = 1.6109e-10, 0.2378, 331.76
+    H = c["B"] * c["N"] * p_k ** (c["N"] - 1) * (1 - ((T_k - c["T0"]) / (c["T_melt"] - c["T0"])) ** c["M"])
+    pts += [(jc_closed_form(c, p_k, 0.0, T_k) + (3 * G + H) * f * c["pdot0"] * dt_k, p_k, T_k, dt_k)
+            for f in (0.5, 0.856, 2.0)]
 
     def root(q, p0, T, dt, G=G, **k):
         cc = dict(c, **k)
@@ -242,16 +249,21 @@ def test_radial_return_implicit_derivative_equals_finite_differences_of_an_indep
         if x0 == 0.0:
             assert np.all(jac == 0.0)
             continue
+        assert float(jsph_root(z0, pt)) == pytest.approx(x0, rel=1e-8), pt
         for i, k in enumerate(names):
             if (k == "p" and p0 == 0.0) or (k == "T" and T == c["T0"]):
                 continue              # p = 0 and T = T0 are kinks (p^N and the clipped theta^M)
-            h = 1e-6
+            # a step far inside the few pascals over which a first step's root changes slope
+            h = 1e-9 if dt == dt_k else 1e-6
             up = {kk: v * (1 + h) if kk == k else v for kk, v in base.items()}
             dn = {kk: v * (1 - h) if kk == k else v for kk, v in base.items()}
             args = lambda b: (b["q"], b["p"], b["T"], b["dt"])
             kw = lambda b: {"G": b["G"], "A": b["A"], "B": b["B"], "N": b["N"], "C": b["C"]}
             fd = (root(*args(up), **kw(up)) - root(*args(dn), **kw(dn))) / (2 * h)
-            assert abs(jac[i] - fd) <= 1e-6 * abs(x0) + 1e-7 * abs(fd), (pt, k, jac[i], fd)
+            # the differences' own error: brentq's root is exact to the rounding of g, ~ eps q,
+            # over the slope 3G (negligible at h = 1e-6, about 1e-6 of fd at first yield)
+            noise = 4 * np.finfo(float).eps * q / (3 * G) / (2 * h)
+            assert abs(jac[i] - fd) <= 1e-6 * abs(x0) + 1e-7 * abs(fd) + noise, (pt, k, jac[i], fd)
 
 
 def test_linear_eos_and_mie_gruneisen_hugoniot():

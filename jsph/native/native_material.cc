@@ -123,7 +123,7 @@ template <typename T>
 T radial_return(const Consts<T>& k, T q_tr, T p, T therm, int64_t iterations) {
   const T y0 = (k.A + k.B * safe_pow(p, k.N)) * therm;   // rate factor 1 at pdot = 0
   if (!(q_tr > y0)) return T(0);
-  T lo = 0, hi = q_tr / (T(3) * k.G);
+  T lo = 0, hi = (q_tr - y0) / (T(3) * k.G);   // g(hi) <= 0: plasticity._newton_return
   T x = T(0.5) * (lo + hi);
   const T eps = std::numeric_limits<T>::epsilon();
   for (int64_t it = 0; it < iterations; ++it) {

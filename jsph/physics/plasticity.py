@@ -175,8 +175,8 @@ def radial_return(params, q_tr, p, T, G, dt, thermal_softening=True, iterations=
         q_tr - 3 G dp = sigma_Y(p + dp, dp / dt, T)
 
     (elastic, dp = 0, when q_tr <= sigma_Y(p, 0, T)). g(dp) = q_tr - 3G dp - sigma_Y is strictly
-    decreasing, g(0) > 0 when yielding and g(q_tr/3G) <= 0: the root is bracketed; Newton steps that
-    leave the bracket are replaced by bisection.
+    decreasing, g(0) > 0 when yielding and g((q_tr - sigma_Y(p, 0, T)) / 3G) <= 0: the root is
+    bracketed; Newton steps that leave the bracket are replaced by bisection.
 
     Derivative: implicit, from g(dp; theta) = 0 at the root, d dp = -(dg/dtheta . dtheta) /
     (dg/d dp) where yielding and 0 where not (`_return_tangent`), instead of through the
@@ -233,7 +233,12 @@ def _newton_return(params, q_tr, p, T, G, dt, thermal_softening, iterations):
     y0 = flow_stress(params, p, jnp.zeros_like(p), T, thermal_softening)
     yielding = q_tr > y0
     lo = jnp.zeros_like(q_tr)
-    hi = jnp.where(yielding, q_tr / (3.0 * G), 0.0)
+    # g(hi) = y0 - sigma_Y(p + hi, hi / dt, T) <= 0, as sigma_Y only grows with dp: a bracket as
+    # wide as the excess over yield, which its bisection resolves relative to the root's size. A
+    # first plastic step's root, dp ~ pdot0 dt, sits at the rate factor's kink; from q_tr / 3G,
+    # 24 halvings leave it off by up to pdot0 dt, and the implicit tangent then takes the slope
+    # of the kink's wrong side (docs/validation.md, "The radial return at first yield").
+    hi = jnp.where(yielding, (q_tr - y0) / (3.0 * G), 0.0)
     x = 0.5 * (lo + hi)
     therm = thermal_factor(params, T, thermal_softening)
 
