@@ -17,9 +17,8 @@ its parameters. This notebook
 Everything runs on a laptop CPU. `QUICK = True` (what the test suite sets through the
 `JSPH_NOTEBOOK_QUICK` environment variable) uses a coarser particle spacing and fewer velocities.
 
-**How long it takes.** Quick: 190 s of CPU time, measured on a 2-core AMD EPYC (10 minutes of
-wall time there with the machine shared at load 23); the default settings: 277 s of CPU time
-(14 minutes of wall time at load 20).""")
+**How long it takes.** Quick: 146 s of CPU time and 90 s of wall time, measured on a 2-core AMD
+EPYC at load 1.6; the default settings: 186 s of CPU time and 116 s of wall time.""")
 code("""import os, time
 import numpy as np
 import matplotlib

@@ -350,15 +350,23 @@ def test_sticking_margin_gradient_at_first_yield_matches_finite_differences():
 
 def test_window_loss_is_the_documented_logistic_mean():
     """loss = mean softplus(-y m / width), y = +1 inside the window (HI = inf allowed), -1 outside,
-    recomputed from the margins the loss function returns; the gradient is finite and non-zero."""
+    recomputed from the margins the loss function returns; its gradient, from the same
+    forward-mode pass (`calibrate.iteration`), against central differences of the loss in
+    theta = log value, float64."""
     flat = jsph.load_scene("disc2d", DISC)
     vj, theta0, info = calibrate.loss_function(flat, [300.0, 700.0], window=(650.0, math.inf),
                                                width=0.5, fit=["adhesion.G_c", "adhesion.sigma_c"])
     (loss, s), g = vj(theta0)
-    s = np.asarray(s)
+    s, g = np.asarray(s), np.asarray(g)
     y = np.array([-1.0, 1.0])
     assert float(loss) == pytest.approx(np.mean(np.logaddexp(0.0, -y * s / 0.5)), rel=1e-12)
-    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.abs(np.asarray(g)) > 0)
+    assert np.all(np.isfinite(g)) and np.all(np.abs(g) > 0)
+    h = 1e-5
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = h
+        fd = (float(vj(theta0 + e)[0][0]) - float(vj(theta0 - e)[0][0])) / (2 * h)
+        assert g[i] == pytest.approx(fd, rel=1e-4), (i, g, fd)
 
 
 def test_calibration_fits_the_scene_model_with_its_reference_updates():
