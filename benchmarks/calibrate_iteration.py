@@ -51,7 +51,6 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=1, help="untimed calls before the timed ones")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    import jax
     import jax.numpy as jnp
     import numpy as np
     import jsph

@@ -260,9 +260,9 @@ def test_radial_return_implicit_derivative_equals_finite_differences_of_an_indep
             args = lambda b: (b["q"], b["p"], b["T"], b["dt"])
             kw = lambda b: {"G": b["G"], "A": b["A"], "B": b["B"], "N": b["N"], "C": b["C"]}
             fd = (root(*args(up), **kw(up)) - root(*args(dn), **kw(dn))) / (2 * h)
-            # the differences' own error: brentq's root is exact to the rounding of g, ~ eps q,
-            # over the slope 3G (negligible at h = 1e-6, about 1e-6 of fd at first yield)
-            noise = 4 * np.finfo(float).eps * q / (3 * G) / (2 * h)
+            # at first yield, the differences' own error: brentq's root is exact to the rounding
+            # of g, ~ eps q, over the slope 3G (about 1e-6 of fd at h = 1e-9)
+            noise = 4 * np.finfo(float).eps * q / (3 * G) / (2 * h) if dt == dt_k else 0.0
             assert abs(jac[i] - fd) <= 1e-6 * abs(x0) + 1e-7 * abs(fd) + noise, (pt, k, jac[i], fd)
 
 
