@@ -3,7 +3,7 @@ program `jsph calibrate` runs per iteration (the loss and its forward-mode deriv
 fitted parameters, every velocity a member of one vmapped batch, `calibrate.loss_function`)
 against the same batch program without the derivative (the loss alone: a forward sweep).
 
-    python benchmarks/calibrate_iteration.py --repeats 1 --warmup 0   # paper resolution, 10 velocities
+    python benchmarks/calibrate_iteration.py --repeats 2 --warmup 1   # paper resolution, 10 velocities
     python benchmarks/calibrate_iteration.py --quick --steps 300
 
 The scene's sphere (Johnson–Cook, contact, traced reference updates) with the bond law of

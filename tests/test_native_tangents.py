@@ -338,18 +338,20 @@ def test_packed_passes_of_several_members_equal_single_passes():
             assert _max_rel(single, jax.tree.map(lambda u: u[q], swept)) < 1e-6, (name, q)
 
 
-def test_packed_hourglass_reference_tangent_equals_jax():
-    """float32 in 3-D, where the packed loops run: the energy-form hourglass loop recomputes
-    hg = V_i V_j W / R^2 from the reference geometry, so its tangent in the reference data is
-    its derivative in (X, V) (jsph_hourglass_energy_geo_jvp), hg's tangent formed in the loop.
-    On an irregular reference with tangents as a traced update makes them (`_reference_inputs`:
-    the weights' tangents those of kernel_data), together with tangents in x and F, it equals
-    the pure-JAX JVP to float32 rounding (2e-5 of the largest entry, the forward loops' bound),
-    for one direction and three in a vmap; the stored weights' tangents are not read (doubling
-    them leaves the native tangent bit-identical where the packed loops run); reverse mode
-    through kernel_data equals the pure one; and a tangent in the stored weights alone (X, V
-    without one) takes the stored-weight kernel."""
-    name = "hourglass_energy"
+@pytest.mark.parametrize("name", ["hourglass_energy", "F", "force", "fused"])
+def test_packed_reference_tangents_equal_jax(name):
+    """float32 in 3-D, where the packed loops run: the loops recompute the pair weights
+    (hg = V_i V_j W / R^2; g = L_i gw, c = L_j gw, gsum and dW/dR) from the reference geometry,
+    so their tangent in the reference data is their derivative in (X, V, L), the weights'
+    tangents formed in the loop (jsph_hourglass_energy_geo_jvp, jsph_grad_geo_jvp,
+    jsph_force_geo_jvp, jsph_grad_viscosity_geo_jvp). On an irregular reference with tangents
+    as a traced update makes them (`_reference_inputs`: the weights' tangents those of
+    kernel_data), together with tangents in the run's inputs, it equals the pure-JAX JVP to
+    float32 rounding (2e-5 of the largest entry, the forward loops' bound), for one direction
+    and three in a vmap; the stored weights' tangents are not read (doubling them leaves the
+    native tangent bit-identical where the packed loops run); reverse mode through kernel_data
+    equals the pure one; and a tangent in the stored weights alone (X, V and L without one)
+    takes the stored-weight kernel."""
     import dataclasses
     from jsph.physics import traced_reference
     f32 = jnp.float32

@@ -223,16 +223,22 @@ def _batched_transpose(transpose, axes, lin):
 
 
 def _native_transpose(t_op: str, args, attrs: dict):
-    """`linear`'s transpose rule on the native op `jsph_<t_op>`: the cotangents of every linear
-    argument (in order) from the arrays args(cts, full) (full: the op's arguments, None at the
-    linear positions), with the attributes of `attrs` that the transpose op declares."""
+    """`linear`'s transpose rule on the native op `jsph_<t_op>`: the cotangents of the linear
+    arguments (in order) from the arrays args(cts, full) (full: the op's arguments, None at the
+    linear positions), with the attributes of `attrs` that the transpose op declares. Where
+    the transpose op returns fewer outputs than there are linear arguments, the rest get zero
+    cotangents: the reference geometry's tangents of an op that is a function of its stored
+    pair weights (`jsph.physics.sph`, the weights' tangents formed from the geometry's), whose
+    cotangent goes to the weights alone."""
     declared = {a for a, _ in OP_TABLE[t_op].attrs}
     t_attrs = {k: v for k, v in attrs.items() if k in declared}
+    n_out = len(OP_TABLE[t_op].rets)
 
     def transpose(cts, full, lin_avals):
-        shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in lin_avals]
+        shapes = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in lin_avals[:n_out]]
         call = _native_call(t_op, lambda *_: tuple(shapes), t_attrs)
-        return list(call(*args(cts, full)))
+        return list(call(*args(cts, full))) + [jnp.zeros(a.shape, a.dtype)
+                                                for a in lin_avals[n_out:]]
     return transpose
 
 
@@ -245,7 +251,7 @@ batching.primitive_batchers[_linear_p] = _linear_batch
 
 
 def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=None,
-           **attrs):
+           call_args=None, **attrs):
     """The native op `jsph_<op>` as a function that is linear in the arguments at positions
     `lin` (the others fixed data): its value comes from the C++ loop, its JVP is the same loop
     on the tangents, its transpose (reverse mode) the native op `transpose = (t_op, args)`
@@ -253,8 +259,15 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=
     arguments with None at the linear positions, returns the cotangents of every linear
     argument), else the pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the
     tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the linear part of a
-    fused op."""
-    call = _native_call(op, out_shapes, attrs)
+    fused op. `call_args(arrays)`, where given, picks the native op's arrays from the
+    function's: a tangent op in the reference geometry takes the geometry's tangents and not
+    the stored weights' (`sph._grad_weights_part`), which stay arguments for the transpose."""
+    if call_args is None:
+        call = _native_call(op, out_shapes, attrs)
+    else:
+        def call(*a):           # the output shapes from the function's arrays, not the op's
+            shapes = out_shapes(*a)
+            return _native_call(op, lambda *_: shapes, attrs)(*call_args(a))
     batched = OP_TABLE[op].batched
     rule = None if transpose is None else _native_transpose(*transpose, attrs)
 

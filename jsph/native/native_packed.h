@@ -409,6 +409,77 @@ struct Loops {
         for (int a = 0; a < 3; ++a) f[t][i * 3 + a] = vref * acc[t][a][i - i0];
   }
 
+  // The tangent of force_block16's sum in the reference geometry (X, V, L), for a traced
+  // reference update: the derivative of what that loop computes from them, the weights'
+  // tangents formed here and no stored weight tangent read. With w = V_i V_j dW/dR / R,
+  // XX = X_i - X_j and f_i = sum_j w (P_i L_i + P_j L_j) XX:
+  //   dw = (dV_i V_j + V_i dV_j) dW/dR / R + V_i V_j (d2W/dR2 - dW/dR / R) XX.dXX / R^2,
+  //   df_i = sum_j dw (P_i L_i + P_j L_j) XX + w [(P_i dL_i + P_j dL_j) XX
+  //                                              + (P_i L_i + P_j L_j) dXX].
+  // Rows p: pack_force's (P L, X, V); rows q[t], one table per direction, pack_force's with
+  // (dL, dX, dV) in place of (L, X, V): P dL (0-8), dX (9-11), dV (12).
+  template <int NT>
+  static void force_geo_jvp_block16(const Packed& p, const Packed* q,
+                                    const int32_t* __restrict j, float h, float* const* df,
+                                    int64_t n, int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float acc[NT][3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), one = set1(1.f);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int t = 0; t < NT; ++t) neighbour_cols(q[t].rows, jk + i, m, d[t]);
+        V XX[3], R2 = zr;
+        for (int a = 0; a < 3; ++a) {
+          XX[a] = sub(col(p, 9 + a, i), r[9 + a]);      // X_i - X_j
+          R2 = fmadd(XX[a], XX[a], R2);
+        }
+        const Mask ok = real_pairs(R2, m);
+        const V R2s = safe_r2(ok, R2);
+        V dw, dw_r, d2w;
+        spline16(S, R2s, dw, dw_r, nullptr, &d2w);
+        const V Vi = col(p, 12, i), vv = mul(Vi, r[12]);
+        const V dwr_ok = maskz_mul(ok, one, dw_r);
+        const V w = mul(vv, dwr_ok);
+        const V g2 = mul(sub(d2w, dw_r), maskz_div(ok, one, R2s));
+        V PL[9], u[3];
+        for (int a = 0; a < 3; ++a) {
+          u[a] = zr;
+          for (int b = 0; b < 3; ++b) {
+            PL[a * 3 + b] = add(col(p, a * 3 + b, i), r[a * 3 + b]);
+            u[a] = fmadd(PL[a * 3 + b], XX[b], u[a]);
+          }
+        }
+        for (int t = 0; t < NT; ++t) {
+          const Packed& qt = q[t];
+          const V* dt = d[t];
+          V dXX[3], XdX = zr;
+          for (int b = 0; b < 3; ++b) {
+            dXX[b] = sub(col(qt, 9 + b, i), dt[9 + b]);
+            XdX = fmadd(XX[b], dXX[b], XdX);
+          }
+          const V dvv = fmadd(col(qt, 12, i), r[12], mul(Vi, dt[12]));
+          const V dwt = fmadd(dvv, dwr_ok, mul(vv, mul(g2, XdX)));
+          for (int a = 0; a < 3; ++a) {
+            V du = zr;
+            for (int b = 0; b < 3; ++b)
+              du = fmadd(add(col(qt, a * 3 + b, i), dt[a * 3 + b]), XX[b],
+                         fmadd(PL[a * 3 + b], dXX[b], du));
+            store(acc[t][a] + l, fmadd(dwt, u[a], fmadd(w, du, load(acc[t][a] + l))));
+          }
+        }
+      }
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i)
+        for (int a = 0; a < 3; ++a) df[t][i * 3 + a] = vref * acc[t][a][i - i0];
+  }
+
   // Row layout of the viscosity loop: x (0-2), v (3-5), m (6), X (7-9).
   static void pack_viscosity(const Packed& p, const float* x, const float* v, const float* m,
                              const float* X, int64_t i0, int64_t i1) {
@@ -550,6 +621,109 @@ struct Loops {
             }
         }
         for (int a = 0; a < 3; ++a) dA[t][i * 3 + a] = accA[t][a][o], dB[t][i * 3 + a] = accB[t][a][o];
+      }
+  }
+
+  // The tangent of grad_block16's sums (F and, with kVisc, the viscosity sums) in the reference
+  // geometry (X, V, L), for a traced reference update: the derivative of what that loop
+  // computes from X, V and L, the weights' tangents formed here and no stored weight tangent
+  // read. With XX = X_i - X_j, R = |XX|, dR = XX.dXX / R, s = V_j dW/dR / R, gw = s XX and
+  // M_i = sum_j (x_j - x_i) (x) gw (F_i = M_i L_i^T):
+  //   ds = dV_j dW/dR / R + V_j (d2W/dR2 - dW/dR / R) XX.dXX / R^2,  dgw = ds XX + s dXX,
+  //   dF_i = [sum_j (x_j - x_i) (x) dgw] L_i^T + M_i dL_i^T,
+  //   dA_i = -sum_j [on] m_j d2W/dR2 dR mu (x_j - x_i) / r,  dB_i the same with mu^2
+  // (the viscosity reads the reference slope dW/dR at the current direction: its tangent is
+  // the slope's). Rows p: pack_grad's (x 0-2, X 3-5, V 6, and with kVisc v 7-9, m 10); rows q:
+  // pack_geo4's, NT <= 4 directions of (dX, dV) in one row; dL: NT pointers to (n, 3, 3).
+  template <bool kVisc, int NT>
+  static void grad_viscosity_geo_jvp_block16(const Packed& p, const Packed& q,
+                                             const int32_t* __restrict j,
+                                             const float* __restrict L, const float* const* dL,
+                                             float h, float* const* dF, float* const* dA,
+                                             float* const* dB, int64_t n, int64_t K, int64_t i0,
+                                             int64_t i1) {
+    alignas(64) float M[9][kBlock] = {}, dM[NT][9][kBlock] = {},
+                      accA[kVisc ? NT : 1][3][kBlock] = {}, accB[kVisc ? NT : 1][3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), one = set1(1.f),
+            inv_vref = set1(1.f / vref);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], dr[W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        neighbour_cols(q.rows, jk + i, m, dr);
+        V XX[3], dx[3], R2 = zr;
+        for (int a = 0; a < 3; ++a) {
+          XX[a] = sub(col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
+          R2 = fmadd(XX[a], XX[a], R2);
+          dx[a] = sub(r[a], col(p, a, i));              // x_j - x_i
+        }
+        const Mask ok = real_pairs(R2, m);
+        const V R2s = safe_r2(ok, R2);
+        V dw, dw_r, d2w, inv_R;
+        spline16(S, R2s, dw, dw_r, nullptr, &d2w, &inv_R);
+        const V s = maskz_mul(ok, r[6], dw_r);          // gw = s XX
+        const V inv_R2 = maskz_div(ok, one, R2s);       // 0 off the real pairs
+        const V g2 = mul(sub(d2w, dw_r), inv_R2);       // d(dW/dR / R) = g2 XX.dXX
+        for (int b = 0; b < 3; ++b) {
+          const V gwb = mul(s, XX[b]);
+          for (int a = 0; a < 3; ++a)
+            store(M[a * 3 + b] + l, fmadd(dx[a], gwb, load(M[a * 3 + b] + l)));
+        }
+        V mu = zr, mu2 = zr, wv = zr;
+        if constexpr (kVisc) {      // as grad_block16<true>, with x_ij = -dx
+          V r2 = zr, vr = zr;
+          for (int a = 0; a < 3; ++a) {
+            r2 = fmadd(dx[a], dx[a], r2);
+            vr = fmadd(sub(r[7 + a], col(p, 7 + a, i)), dx[a], vr);
+          }
+          const Mask on = lt(vr, zr) & gt(r2, zr) & ok;
+          mu = div(mul(hv, vr), add(r2, eps2));
+          mu2 = mul(mu, mu);
+          // m_j d2W/dR2 / (r R): times XX.dXX it is the tangent of m_j dW/dR / r
+          wv = mul(maskz_div(on, mul(mul(r[10], d2w), inv_vref), sqrt(r2)), inv_R);
+        }
+        const V dwr_ok = maskz_mul(ok, one, dw_r);
+        for (int t = 0; t < NT; ++t) {
+          V dXX[3], XdX = zr;
+          for (int b = 0; b < 3; ++b) {
+            dXX[b] = sub(col(q, 4 * t + b, i), dr[4 * t + b]);
+            XdX = fmadd(XX[b], dXX[b], XdX);
+          }
+          const V ds = fmadd(dr[4 * t + 3], dwr_ok, mul(r[6], mul(g2, XdX)));
+          for (int b = 0; b < 3; ++b) {
+            const V dgwb = fmadd(ds, XX[b], mul(s, dXX[b]));
+            for (int a = 0; a < 3; ++a)
+              store(dM[t][a * 3 + b] + l, fmadd(dx[a], dgwb, load(dM[t][a * 3 + b] + l)));
+          }
+          if constexpr (kVisc) {
+            const V dwm = mul(mul(wv, XdX), mu), dwmm = mul(mul(wv, XdX), mu2);
+            for (int a = 0; a < 3; ++a) {
+              store(accA[t][a] + l, fnmadd(dwm, dx[a], load(accA[t][a] + l)));
+              store(accB[t][a] + l, fnmadd(dwmm, dx[a], load(accB[t][a] + l)));
+            }
+          }
+        }
+      }
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        const float *Li = L + i * 9, *dLi = dL[t] + i * 9;
+        const int64_t o = i - i0;
+        for (int a = 0; a < 3; ++a)
+          for (int b = 0; b < 3; ++b) {
+            float s = 0;
+            for (int c = 0; c < 3; ++c)
+              s += dM[t][a * 3 + c][o] * Li[b * 3 + c] + M[a * 3 + c][o] * dLi[b * 3 + c];
+            dF[t][i * 9 + a * 3 + b] = s;
+          }
+        if constexpr (kVisc)
+          for (int a = 0; a < 3; ++a)
+            dA[t][i * 3 + a] = accA[t][a][o], dB[t][i * 3 + a] = accB[t][a][o];
       }
   }
 

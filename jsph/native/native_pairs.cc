@@ -35,6 +35,9 @@
 //   jsph_grad_weights_jvp, jsph_viscosity_weights_jvp, jsph_grad_viscosity_weights_jvp,
 //   jsph_force_weights_jvp  the tangents of F, the viscosity sums (and F with them) and the force
 //                   in their pair weights (and V) after a traced reference update (portable)
+//   jsph_grad_geo_jvp, jsph_grad_viscosity_geo_jvp, jsph_force_geo_jvp  the same tangents on the
+//                   packed loops, in (dX, dV, dL): the recomputed weights' tangents formed in the
+//                   loop, with the spline's second derivative for the slope's
 //   (the tangent ops take every direction and sweep member of a vmap in one call: TangentBatch;
 //   the directions of one primal share one pass over the pairs, kDir at a time)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
@@ -1104,6 +1107,167 @@ ffi::Error HourglassEnergyGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ff
   return done ? *done : not_packed("hourglass_energy_geo_jvp");
 }
 
+// The reference tangents of the packed F (+ viscosity) and force loops in (X, V, L)
+// (grad_viscosity_geo_jvp_block16, force_geo_jvp_block16): the weights' tangents formed from dX,
+// dV (and dL) in the loop, not read. Packed loops only, as hourglass_energy_geo_jvp: per member
+// group the primal rows are packed once, then every chunk of directions packs its rows and runs
+// one pass.
+// grad_geo_jvp (kVisc false): x, j, X, vol, L, dX, dvol, dL -> dF;
+// grad_viscosity_geo_jvp (kVisc true): x, v, m, j, X, vol, L, dX, dvol, dL -> dF, dA, dB.
+template <ffi::DataType DT, bool kVisc>
+ffi::Error grad_geo_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>* v,
+                         ffi::Buffer<DT>* m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>& X,
+                         ffi::Buffer<DT>& vol, ffi::Buffer<DT>& L, ffi::Buffer<DT>& dX,
+                         ffi::Buffer<DT>& dvol, ffi::Buffer<DT>& dL, double h,
+                         ffi::ResultBuffer<DT>& dF, ffi::ResultBuffer<DT>* dA,
+                         ffi::ResultBuffer<DT>* dB) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sX[kA], sV[kA], sL[kA], sdX[kA], sdV[kA], sdL[kA], nd,
+      groups, n, K;
+  int D;
+  TangentBatch tb;
+  auto e = kVisc ? tangent_layout(dF->dimensions(), 3,
+                                  {{x.dimensions(), 2, sx, true}, {v->dimensions(), 2, sv, true},
+                                   {m->dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                                   {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
+                                   {L.dimensions(), 3, sL, true}, {dX.dimensions(), 2, sdX, false},
+                                   {dvol.dimensions(), 1, sdV, false},
+                                   {dL.dimensions(), 3, sdL, false}},
+                                  tb, nd, groups)
+                 : tangent_layout(dF->dimensions(), 3,
+                                  {{x.dimensions(), 2, sx, true}, {j.dimensions(), 2, sj, true},
+                                   {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
+                                   {L.dimensions(), 3, sL, true}, {dX.dimensions(), 2, sdX, false},
+                                   {dvol.dimensions(), 1, sdV, false},
+                                   {dL.dimensions(), 3, sdL, false}},
+                                  tb, nd, groups);
+  if (e.failure()) return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p, q;
+    if (!simd::packed(n, true, p, 0) || !simd::packed(n, true, q, 1)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *px = x.typed_data() + tb.offset(b0, sx), *pX = X.typed_data() + tb.offset(b0, sX),
+              *pV = vol.typed_data() + tb.offset(b0, sV), *pL = L.typed_data() + tb.offset(b0, sL);
+      const T* pv = kVisc ? v->typed_data() + tb.offset(b0, sv) : nullptr;
+      const T* pm = kVisc ? m->typed_data() + tb.offset(b0, sm) : nullptr;
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        impl.pack_grad(p, px, pX, pV, T(h), pv, pm, i0, i1);
+      });
+      simd::zero_tail(p, n);
+      for (int64_t c = 0; c < nd; c += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c));
+        const T *pdX[kDir] = {}, *pdV[kDir] = {}, *pdL[kDir] = {};
+        T *pdF[kDir] = {}, *pdA[kDir] = {}, *pdB[kDir] = {};
+        for (int t = 0; t < nt; ++t) {
+          const int64_t b = b0 + c + t;
+          pdX[t] = dX.typed_data() + tb.offset(b, sdX);
+          pdV[t] = dvol.typed_data() + tb.offset(b, sdV);
+          pdL[t] = dL.typed_data() + tb.offset(b, sdL);
+          pdF[t] = dF->typed_data() + b * n * 9;
+          if (kVisc) pdA[t] = (*dA)->typed_data() + b * n * 3, pdB[t] = (*dB)->typed_data() + b * n * 3;
+        }
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          impl.pack_geo4(q, pdX, pdV, nt, T(h), i0, i1);
+        });
+        simd::zero_tail(q, n);
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template grad_viscosity_geo_jvp_block16<kVisc, decltype(count)::value>(
+                p, q, pj, pL, pdL, T(h), pdF, pdA, pdB, n, K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  return done ? *done : not_packed(kVisc ? "grad_viscosity_geo_jvp" : "grad_geo_jvp");
+}
+
+template <ffi::DataType DT>
+ffi::Error GradGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
+                          ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                          ffi::Buffer<DT> dX, ffi::Buffer<DT> dvol, ffi::Buffer<DT> dL, double h,
+                          ffi::ResultBuffer<DT> dF) {
+  return grad_geo_call<DT, false>(pool, x, nullptr, nullptr, j, X, vol, L, dX, dvol, dL, h, dF,
+                                  nullptr, nullptr);
+}
+
+template <ffi::DataType DT>
+ffi::Error GradViscosityGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                                   ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j, ffi::Buffer<DT> X,
+                                   ffi::Buffer<DT> vol, ffi::Buffer<DT> L, ffi::Buffer<DT> dX,
+                                   ffi::Buffer<DT> dvol, ffi::Buffer<DT> dL, double h,
+                                   ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
+                                   ffi::ResultBuffer<DT> dB) {
+  return grad_geo_call<DT, true>(pool, x, &v, &m, j, X, vol, L, dX, dvol, dL, h, dF, &dA, &dB);
+}
+
+// force_geo_jvp: P, j, X, vol, L, dX, dvol, dL -> df. The direction tables are pack_force's rows
+// of (P, dL, dX, dV); a pass takes up to kDir directions (tables 1..kDir, table 0 the primal's).
+template <ffi::DataType DT>
+ffi::Error ForceGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
+                           ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                           ffi::Buffer<DT> dX, ffi::Buffer<DT> dvol, ffi::Buffer<DT> dL, double h,
+                           ffi::ResultBuffer<DT> df) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sP[kA], sj[kA], sX[kA], sV[kA], sL[kA], sdX[kA], sdV[kA], sdL[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(df->dimensions(), 2,
+                              {{P.dimensions(), 3, sP, true}, {j.dimensions(), 2, sj, true},
+                               {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
+                               {L.dimensions(), 3, sL, true}, {dX.dimensions(), 2, sdX, false},
+                               {dvol.dimensions(), 1, sdV, false},
+                               {dL.dimensions(), 3, sdL, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(X.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p, q[kDir];
+    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
+    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
+      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *pP = P.typed_data() + tb.offset(b0, sP), *pX = X.typed_data() + tb.offset(b0, sX),
+              *pV = vol.typed_data() + tb.offset(b0, sV), *pL = L.typed_data() + tb.offset(b0, sL);
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        impl.pack_force(p, pP, pL, pX, pV, T(h), i0, i1);
+      });
+      simd::zero_tail(p, n);
+      for (int64_t c = 0; c < nd; c += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c));
+        T* pdf[kDir] = {};
+        for (int t = 0; t < nt; ++t) pdf[t] = df->typed_data() + (b0 + c + t) * n * 3;
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          for (int t = 0; t < nt; ++t) {
+            const int64_t b = b0 + c + t;
+            impl.pack_force(q[t], pP, dL.typed_data() + tb.offset(b, sdL),
+                            dX.typed_data() + tb.offset(b, sdX),
+                            dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+          }
+        });
+        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template force_geo_jvp_block16<decltype(count)::value>(p, q, pj, T(h), pdf, n,
+                                                                         K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  return done ? *done : not_packed("force_geo_jvp");
+}
+
 // viscosity_weights_jvp (kGrad false): x, v, m, j, dwdr -> dA, dB; grad_viscosity_weights_jvp
 // (kGrad true): x, v, m, j, g, dwdr -> dF, dA, dB, with the weights' tangents in place of the
 // weights (viscosity_weights_jvp_block): the directions of one (x, v, m) in one pass.
@@ -1495,6 +1659,49 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradGeoJvp##SUFFIX, GradGeoJvpImpl<DT>,                   \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosityGeoJvp##SUFFIX, GradViscosityGeoJvpImpl<DT>, \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphForceGeoJvp##SUFFIX, ForceGeoJvpImpl<DT>,                 \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphViscosity##SUFFIX, ViscosityImpl<DT>,                     \
                                 ffi::Ffi::Bind()                                              \

@@ -103,7 +103,8 @@ inline Isa isa() {
 // The packed copy of one call: rows (n, 16) and columns (16, stride), stride = n rounded up to
 // 16 plus 16, so a 16-lane load at any i < n stays inside (the tail is zero). It lives in the
 // calling thread's buffer number `slot` (a call that packs several row sets, e.g. a tangent
-// kernel's primal and tangent rows, uses slots 0 to 3), grown and never shrunk (no allocation per step);
+// kernel's primal and tangent rows, uses slots 0 to 4: the force's reference tangent packs its
+// primal rows and four directions' tables), grown and never shrunk (no allocation per step);
 // the call packs it, then its blocks (on any pool thread) read it, and the call returns only
 // after they finish.
 struct Packed {
@@ -118,7 +119,7 @@ inline bool packed(int64_t n, bool with_cols, Packed& p, int slot = 0) {
     int64_t cap = 0;
     ~Buf() { std::free(ptr); }
   };
-  thread_local Buf bufs[4];
+  thread_local Buf bufs[5];
   Buf& buf = bufs[slot];
   p.stride = (n + W - 1) / W * W + W;
   const int64_t need = n * W + (with_cols ? W * p.stride : 0);
@@ -348,7 +349,10 @@ struct Spline16 {
         c_h(set1(float(unit / (3.14159265358979323846 * h * h * h * h)))) {}
 };
 
-inline void spline16(const Spline16& S, V R2, V& dw, V& dw_r, V* w) {
+// dw = dW/dR, dw_r = dW/dR / R and, where asked, w = W, d2w = d^2W/dR^2 (the reference tangent
+// loops: d(dW/dR) = d2w dR) and inv_r = 1/R, all from R2 = R^2.
+inline void spline16(const Spline16& S, V R2, V& dw, V& dw_r, V* w, V* d2w = nullptr,
+                     V* inv_r = nullptr) {
   V y = rsqrt_estimate(R2);                               // then one Newton step
   y = mul(y, fnmadd(mul(set1(0.5f), R2), mul(y, y), set1(1.5f)));
   const V q = mul(mul(R2, y), S.inv_h);
@@ -365,6 +369,11 @@ inline void spline16(const Spline16& S, V R2, V& dw, V& dw_r, V* w) {
     const V w_out = mul(mul(S.c, set1(0.25f)), mul(t, mul(t, t)));
     *w = blend(inner, w_out, w_in);
   }
+  if (d2w) {  // C/h^2 3/2 (3q - 2) inside, C/h^2 3/2 (2 - q) outside (continuous at q = 1)
+    const V c_hh = mul(mul(S.c_h, S.inv_h), set1(1.5f));
+    *d2w = blend(inner, mul(c_hh, t), mul(c_hh, fmadd(set1(3.f), q, set1(-2.f))));
+  }
+  if (inv_r) *inv_r = y;
 }
 
 }  // namespace jsph::simd::JSPH_SIMD_NS

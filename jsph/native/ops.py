@@ -64,6 +64,15 @@ OP_TABLE = {op.name: op for op in (
        ("dF", "dA", "dB"), batched=True),
     Op("force_weights_jvp", ("P", "j:i32", "c", "gsum", "vol", "dc", "dgsum", "dvol"), 8, (),
        ("df",), batched=True),
+    # The same tangents on the packed loops, in the reference geometry (X, V, L) from which they
+    # recompute the weights: the weights' tangents formed in the loop from (dX, dV, dL), the
+    # stored ones not read (packed loops only).
+    Op("grad_geo_jvp", ("x", "j:i32", "X", "vol", "L", "dX", "dvol", "dL"), 8, _H, ("dF",),
+       batched=True),
+    Op("grad_viscosity_geo_jvp", ("x", "v", "m", "j:i32", "X", "vol", "L", "dX", "dvol", "dL"),
+       10, _H, ("dF", "dA", "dB"), batched=True),
+    Op("force_geo_jvp", ("P", "j:i32", "X", "vol", "L", "dX", "dvol", "dL"), 8, _H, ("df",),
+       batched=True),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _HS, ("A", "B")),
     # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.
     Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv", "X"), 7, _H, ("dA", "dB"),

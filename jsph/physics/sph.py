@@ -224,7 +224,7 @@ def internal_force(model: Model, P):
     pr = model.pairs
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
                           native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                          parts=(_force_weights_part(),),
+                          parts=(_force_weights_part(model.h),),
                           transpose=("force_vjp", lambda cts, a: (cts[0], *a[1:5])))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
@@ -352,25 +352,58 @@ def _viscosity_tangent(model: Model, grad: bool):
     return (0, 1), part
 
 
+# The tangents in the reference data of F, F with the viscosity sums, and the internal force,
+# non-zero after a traced reference update (`jsph.physics.traced_reference`). Each op is read as
+# a function of its stored pair weights (the pure-JAX functions read them), which the packed
+# loops recompute from the reference geometry (X, V, L); so is its tangent:
+# - where `_geometry_live` (the packed loops run and the geometry has a tangent): the packed
+#   loop's own derivative in (X, V, L), the weights' tangents formed in the loop from the
+#   geometry's, the stored weights' tangents not read (`jsph_grad_geo_jvp`,
+#   `jsph_grad_viscosity_geo_jvp`, `jsph_force_geo_jvp`). A rollout's weights are always those of
+#   its geometry (`traced_reference.kernel_data`), so this is the same tangent, and the (K, n)
+#   weight tangents need be neither read nor (once nothing reads them) carried;
+# - elsewhere, the op on the stored weights' tangents (portable loops that read them).
+# Both are linear in the tangents, and both are transposed (reverse mode) as functions of the
+# stored weights, by the stored-weight transposes of native_adjoint.cc: the cotangent goes to
+# the weights, and from them through the update's own derivative to the geometry (the
+# geometry's cotangent from these ops is zero).
+def _geometry_part(stored, geo, group, n_weights: int, geometry: int, ref: int):
+    """(group, part, True) for `native.wrap`'s parts: `group` the positions of the op's
+    arguments with a tangent, the stored-weight part's `n_weights` first (the weights, and the
+    force's volumes), those of the geometry (X, V, L) from `geometry` on; `ref` the position of
+    X. stored(primals, tangents) and geo(*primals, *tangents) are the two kernels."""
+    def part(primals, dts):
+        lin = [native.instantiate(t, primals[i]) for t, i in zip(dts, group)]
+        if _geometry_live(primals[ref], dts[geometry:]):
+            return geo(*primals, *lin)
+        return stored(primals, lin[:n_weights])
+    return group, part, True
+
+
 def _grad_weights_part(h: float):
-    """The part of F's tangent in its stored pair weights g, non-zero after a traced reference
-    update (`jsph.physics.traced_reference`): F is linear in g, so the part is F's sum on the
-    weights' tangents, run by `jsph_grad_weights_jvp` (every direction of a vmap in one call;
-    the packed primal loop recomputes the weights and cannot read tangents)."""
-    tangent = native.linear("grad_weights_jvp", _grad_sum, lambda x, *_: _tensor(x), lin=(2,),
-                            h=h, transpose=("grad_weights_vjp", lambda cts, a: (a[0], a[1], *cts)))
-    return (2,), lambda primals, dts: tangent(primals[0], primals[1], *dts)
+    """The part of F's tangent in its stored pair weights g (see above): F is linear in g, so
+    the stored-weight part is F's sum on the weights' tangents (`jsph_grad_weights_jvp`, every
+    direction of a vmap in one call)."""
+    shapes = lambda x, *_: _tensor(x)
+    transpose = ("grad_weights_vjp", lambda cts, a: (a[0], a[1], *cts))
+    tangent = native.linear("grad_weights_jvp", _grad_sum, shapes, lin=(2,), h=h,
+                            transpose=transpose)
+    # (x, j, g, X, vol, L, dg, dX, dvol, dL)
+    geo = native.linear("grad_geo_jvp", lambda x, j, g, X, V, L, dg, *_: _grad_sum(x, j, dg),
+                        shapes, lin=(6, 7, 8, 9), h=h, transpose=transpose,
+                        call_args=lambda a: (a[0], a[1], *a[3:6], *a[7:10]))
+    return _geometry_part(lambda p, dts: tangent(p[0], p[1], *dts), geo, (2, 3, 4, 5), 1, 1, 3)
 
 
 def _viscosity_weights_part(model: Model, grad: bool):
     """The part of the viscosity sums' tangent (and of F with them, `grad`) in the stored pair
-    weights (dwdr, and g), non-zero after a traced reference update
-    (`jsph.physics.traced_reference`): the sums are linear in them, so the part is the sums on
-    the weights' tangents, run by `jsph_viscosity_weights_jvp` / `jsph_grad_viscosity_weights_jvp`
-    (native_pairs.cc), which form each pair's viscosity quantities once for every direction of a
-    vmap in one call; the packed primal loops recompute the weights and cannot read tangents.
-    Linear in the tangents; reverse mode transposes it natively (`jsph_viscosity_weights_vjp`,
-    `jsph_grad_viscosity_weights_vjp`, native_adjoint.cc)."""
+    weights (dwdr, and g; see above): the sums are linear in them, so the stored-weight part is
+    the sums on the weights' tangents, run by `jsph_viscosity_weights_jvp` /
+    `jsph_grad_viscosity_weights_jvp` (native_pairs.cc), which form each pair's viscosity
+    quantities once for every direction of a vmap in one call; with F (the step's fused op) the
+    geometry part is `jsph_grad_viscosity_geo_jvp`. Linear in the tangents; reverse mode
+    transposes it natively (`jsph_viscosity_weights_vjp`, `jsph_grad_viscosity_weights_vjp`,
+    native_adjoint.cc)."""
     h = model.h
     if grad:
         def pure(x, v, m, j, g, dwdr):
@@ -385,28 +418,37 @@ def _viscosity_weights_part(model: Model, grad: bool):
         op, group = "viscosity_weights_jvp", (4,)
         transpose = ("viscosity_weights_vjp", lambda cts, a: (*a[:4], *cts))
     tangent = native.linear(op, pure, shapes, lin=group, h=h, transpose=transpose)
+    stored = lambda primals, dts: tuple(tangent(*primals[:4], *dts))
+    if not grad:            # viscosity alone (not the step's op): the stored weights' part only
+        return group, lambda primals, dts: stored(primals, dts)
+    # (x, v, m, j, g, dwdr, X, vol, L, dg, ddwdr, dX, dvol, dL)
+    geo = native.linear("grad_viscosity_geo_jvp", lambda *a: pure(*a[:4], a[9], a[10]), shapes,
+                        lin=(9, 10, 11, 12, 13), h=h, transpose=transpose,
+                        call_args=lambda a: (*a[:4], *a[6:9], *a[11:14]))
+    return _geometry_part(stored, lambda *a: tuple(geo(*a)), (4, 5, 6, 7, 8), 2, 2, 6)
 
-    def part(primals, dts):
-        return tuple(tangent(*primals[:4], *dts))
-    return group, part
 
-
-def _force_weights_part():
-    """The part of the internal force's tangent in its pair weights and volumes (c, gsum, V),
-    non-zero after a traced reference update: f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is
-    bilinear in (c, gsum) and V, so the part is its own native op, `jsph_force_weights_jvp`
-    (native_pairs.cc: P_j read once per pair for every direction of a vmap in one call); linear
-    in the tangents, transposed by `jsph_force_weights_vjp` (native_adjoint.cc)."""
+def _force_weights_part(h: float):
+    """The part of the internal force's tangent in its pair weights and volumes (c, gsum, V;
+    see above): f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is bilinear in (c, gsum) and V, so the
+    stored-weight part is its own native op, `jsph_force_weights_jvp` (native_pairs.cc: P_j read
+    once per pair for every direction of a vmap in one call), and the geometry part
+    `jsph_force_geo_jvp`, whose dV is the volume's whole tangent (as a factor and in the
+    weights); linear in the tangents, transposed by `jsph_force_weights_vjp`
+    (native_adjoint.cc)."""
     def pure(P, j, c, gsum, vol, dc, dgsum, dvol):
         return jax.jvp(lambda c, gsum, vol: _force_sum(P, j, c, gsum, vol), (c, gsum, vol),
                        (dc, dgsum, dvol))[1]
-    tangent = native.linear("force_weights_jvp", pure, lambda P, j, c, gsum, *_: _like(gsum),
-                            lin=(5, 6, 7),
-                            transpose=("force_weights_vjp", lambda cts, a: (*a[:5], *cts)))
-
-    def part(primals, dts):
-        return tangent(*primals[:5], *dts)
-    return (2, 3, 4), part
+    shapes = lambda P, j, c, gsum, *_: _like(gsum)
+    transpose = ("force_weights_vjp", lambda cts, a: (*a[:5], *cts))
+    tangent = native.linear("force_weights_jvp", pure, shapes, lin=(5, 6, 7),
+                            transpose=transpose)
+    # (P, j, c, gsum, vol, X, L, dc, dgsum, dvol, dX, dL); force_geo_jvp takes
+    # (P, j, X, vol, L, dX, dvol, dL)
+    geo = native.linear("force_geo_jvp", lambda *a: pure(*a[:5], *a[7:10]), shapes,
+                        lin=(7, 8, 9, 10, 11), transpose=transpose, h=h,
+                        call_args=lambda a: (a[0], a[1], a[5], a[4], a[6], a[10], a[9], a[11]))
+    return _geometry_part(lambda p, dts: tangent(*p[:5], *dts), geo, (2, 3, 4, 5, 6), 3, 2, 5)
 
 
 def _hourglass_weights(X, vol, j, h: float):
