@@ -3,7 +3,7 @@ program `jsph calibrate` runs per iteration (the loss and its forward-mode deriv
 fitted parameters, every velocity a member of one vmapped batch, `calibrate.loss_function`)
 against the same batch program without the derivative (the loss alone: a forward sweep).
 
-    python benchmarks/calibrate_iteration.py --repeats 2 --warmup 1   # paper resolution, 10 velocities
+    python benchmarks/calibrate_iteration.py --repeats 3 --warmup 1   # paper resolution, 10 velocities
     python benchmarks/calibrate_iteration.py --quick --steps 300
 
 The scene's sphere (Johnson–Cook, contact, traced reference updates) with the bond law of
@@ -25,19 +25,27 @@ from _common import write
 from calibrate_window import LAW, QUICK
 
 
-def timed(fn, *args, repeats=2, warmup=1):
+def timed(programs: dict, args, repeats=2, warmup=1):
+    """{name: {compile_seconds, seconds (the fastest call), all_seconds}} of the programs, timed
+    interleaved: every round calls each program once, so a change in the shared machine's speed
+    during the run (tens of per cent within minutes here) falls on all of them alike."""
     import jax
-    t = time.perf_counter()
-    comp = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t
-    for _ in range(warmup):                 # compiled already: a warm-up call only allocates
-        jax.block_until_ready(comp(*args))
-    runs = []
-    for _ in range(repeats):
+    comps, out = {}, {}
+    for name, fn in programs.items():
         t = time.perf_counter()
-        jax.block_until_ready(comp(*args))
-        runs.append(time.perf_counter() - t)
-    return {"compile_seconds": compile_s, "seconds": min(runs), "all_seconds": runs}
+        comps[name] = jax.jit(fn).lower(*args).compile()
+        out[name] = {"compile_seconds": time.perf_counter() - t, "all_seconds": []}
+    for _ in range(warmup):                 # compiled already: a warm-up call only allocates
+        for comp in comps.values():
+            jax.block_until_ready(comp(*args))
+    for _ in range(repeats):
+        for name, comp in comps.items():
+            t = time.perf_counter()
+            jax.block_until_ready(comp(*args))
+            out[name]["all_seconds"].append(time.perf_counter() - t)
+    for o in out.values():
+        o["seconds"] = min(o["all_seconds"])
+    return out
 
 
 def main(argv=None):
@@ -74,13 +82,15 @@ def main(argv=None):
            "sets": sets, "velocities": vel, "fit": args.fit, "steps": int(n_max),
            "particles": int(sim.model.n), "load_average_start": os.getloadavg()}
     out["warmup_calls"] = args.warmup
-    out["forward_sweep"] = timed(lambda th, b: loss(th, b), theta, batch, repeats=args.repeats,
-                                 warmup=args.warmup)
+    out.update(timed({"forward_sweep": lambda th, b: loss(th, b),
+                      "iteration": calibrate.iteration(loss)}, (theta, batch),
+                     repeats=args.repeats, warmup=args.warmup))
     print("forward sweep", out["forward_sweep"], flush=True)
-    out["iteration"] = timed(calibrate.iteration(loss), theta, batch, repeats=args.repeats,
-                             warmup=args.warmup)
     print("iteration", out["iteration"], flush=True)
     out["iteration_over_forward_sweep"] = out["iteration"]["seconds"] / out["forward_sweep"]["seconds"]
+    # the same ratio round by round (each round's two calls a minute or two apart)
+    out["iteration_over_forward_sweep_per_round"] = [
+        i / f for i, f in zip(out["iteration"]["all_seconds"], out["forward_sweep"]["all_seconds"])]
     out["goal"] = 3.0
     out["load_average_end"] = os.getloadavg()
     print(out["iteration_over_forward_sweep"])

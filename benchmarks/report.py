@@ -515,6 +515,10 @@ def calibrate_iteration() -> str:
            f"in one vmapped batch, {d['particles']:,} particles, the first {d['steps']} steps; "
            f"`{d['command']}`; {cpu(d['machine'])}, shared: load average "
            f"{d['load_average_start'][0]:.0f} at the start, {d['load_average_end'][0]:.0f} at the end."]
+    rounds = d.get("iteration_over_forward_sweep_per_round")
+    if rounds:
+        out[-1] += (f" Fastest call of each over {len(rounds)} interleaved rounds; the ratio round by "
+                    f"round {min(rounds):.1f}–{max(rounds):.1f}×.")
     return "\n".join(out)
 
 

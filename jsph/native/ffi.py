@@ -242,6 +242,21 @@ def _native_transpose(t_op: str, args, attrs: dict):
     return transpose
 
 
+def _chained_transpose(rules, counts):
+    """The transpose of an op that is the sum of several linear maps in consecutive groups of
+    its linear arguments (a fused tangent kernel), from each map's own transpose: rule k gives
+    the cotangents of the next counts[k] linear arguments (the last one also the rest's zeros,
+    `_native_transpose`)."""
+    def transpose(cts, full, lin_avals):
+        got, at = [], 0
+        for r, (rule, c) in enumerate(zip(rules, counts)):
+            take = lin_avals[at:] if r == len(rules) - 1 else lin_avals[at:at + c]
+            got += rule(cts, full, take)
+            at += c
+        return got
+    return transpose
+
+
 _linear_p.def_impl(_linear_apply)
 _linear_p.def_abstract_eval(_linear_abstract)
 mlir.register_lowering(_linear_p, mlir.lower_fun(_linear_apply, multiple_results=True))
@@ -257,9 +272,10 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=
     on the tangents, its transpose (reverse mode) the native op `transpose = (t_op, args)`
     where given (native_adjoint.cc: `jsph_<t_op>` on the arrays args(cts, full), full the op's
     arguments with None at the linear positions, returns the cotangents of every linear
-    argument), else the pure-JAX transpose of `pure` (the first `n_pure` arrays). Used as the
-    tangent of `wrap`'s ops that are linear; callable on its own, e.g. for the linear part of a
-    fused op. `call_args(arrays)`, where given, picks the native op's arrays from the
+    argument), or a sequence of such pairs for the consecutive groups of linear arguments of a
+    fused kernel (`_chained_transpose`), else the pure-JAX transpose of `pure` (the first
+    `n_pure` arrays). Used as the tangent of `wrap`'s ops that are linear; callable on its own,
+    e.g. for the linear part of a fused op. `call_args(arrays)`, where given, picks the native op's arrays from the
     function's: a tangent op in the reference geometry takes the geometry's tangents and not
     the stored weights' (`sph._grad_weights_part`), which stay arguments for the transpose."""
     if call_args is None:
@@ -269,7 +285,13 @@ def linear(op: str, pure, out_shapes, lin, n_pure: int | None = None, transpose=
             shapes = out_shapes(*a)
             return _native_call(op, lambda *_: shapes, attrs)(*call_args(a))
     batched = OP_TABLE[op].batched
-    rule = None if transpose is None else _native_transpose(*transpose, attrs)
+    if transpose is None:
+        rule = None
+    elif isinstance(transpose[0], str):
+        rule = _native_transpose(*transpose, attrs)
+    else:
+        rule = _chained_transpose([_native_transpose(*t, attrs) for t in transpose],
+                                  [len(OP_TABLE[t[0]].rets) for t in transpose])
 
     def f(*arrays):
         spec = _LinearSpec(call, pure, lin, len(arrays), n_pure or len(arrays), out_shapes,

@@ -335,6 +335,91 @@ struct Loops {
       }
   }
 
+  // The whole tangent of hourglass_energy_block16's sums for a traced reference update, in the
+  // run's inputs (dx, dF) and in the reference geometry (dX, dV) at once: the sum of that loop on
+  // (dx, dF) and of hourglass_energy_geo_jvp_block16, in one pass. With
+  // ddelta = 1/2 [(dF_i + dF_j) X_ij + (F_i + F_j) dX_ij] - dx_ij,
+  //   ds_i = sum_j dhg delta + hg ddelta,  dPi_i = sum_j (dhg delta + hg ddelta) (x) X_ij
+  //                                              + hg delta (x) dX_ij.
+  // Rows p: pack_hourglass's (x, F, X, V); rows q[t], one table per direction, pack_hourglass's
+  // on the tangents (dx 0-2, dF 3-11, dX 12-14, dV 15): each pair's primal numbers (the spline,
+  // hg, F_i + F_j, delta) are formed once for all NT, and a direction costs its own row's
+  // transpose, where the two passes apart cost two primal transposes and splines besides.
+  template <int NT>
+  static void hourglass_energy_tangent_block16(const Packed& p, const Packed* q,
+                                               const int32_t* __restrict j, float h,
+                                               float* const* ds, float* const* dPi, int64_t n,
+                                               int64_t K, int64_t i0, int64_t i1) {
+    alignas(64) float acc[NT][3][kBlock] = {}, accP[NT][9][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), half = set1(0.5f), two = set1(2.f), vr = set1(vref), one = set1(1.f);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int t = 0; t < NT; ++t) neighbour_cols(q[t].rows, jk + i, m, d[t]);
+        V Xij[3], R2 = zr;
+        for (int b = 0; b < 3; ++b) {
+          Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
+          R2 = fmadd(Xij[b], Xij[b], R2);
+        }
+        const Mask ok = real_pairs(R2, m);
+        const V R2s = safe_r2(ok, R2);
+        V dw, dw_r, w;
+        spline16(S, R2s, dw, dw_r, &w);
+        const V inv_R2 = maskz_div(ok, one, R2s);           // 0 off the real pairs
+        const V wR = mul(w, inv_R2);                         // W / R^2
+        const V Vi = col(p, 15, i), vv = mul(Vi, r[15]);
+        const V hw = mul(mul(vv, wR), vr);                   // hg
+        const V slope = fnmadd(two, wR, dw_r);               // dW/dR / R - 2 W / R^2
+        V Fs[9], dl[3];
+        for (int a = 0; a < 3; ++a) {
+          V pred = zr;
+          for (int b = 0; b < 3; ++b) {
+            Fs[3 * a + b] = add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]);
+            pred = fmadd(Fs[3 * a + b], Xij[b], pred);
+          }
+          dl[a] = fmsub(half, pred, sub(r[a], col(p, a, i)));
+        }
+        for (int t = 0; t < NT; ++t) {
+          const Packed& qt = q[t];
+          const V* dt = d[t];
+          V dXij[3], XdX = zr;
+          for (int b = 0; b < 3; ++b) {
+            dXij[b] = sub(dt[12 + b], col(qt, 12 + b, i));
+            XdX = fmadd(Xij[b], dXij[b], XdX);
+          }
+          const V dvv = fmadd(col(qt, 15, i), r[15], mul(Vi, dt[15]));
+          const V dhw = mul(vr, fmadd(dvv, wR, mul(mul(vv, mul(XdX, inv_R2)), slope)));
+          for (int a = 0; a < 3; ++a) {
+            V dpred = zr;
+            for (int b = 0; b < 3; ++b)
+              dpred = fmadd(Fs[3 * a + b], dXij[b],
+                            fmadd(add(col(qt, 3 + 3 * a + b, i), dt[3 + 3 * a + b]), Xij[b],
+                                  dpred));
+            const V ddl = fmsub(half, dpred, sub(dt[a], col(qt, a, i)));
+            const V wt = fmadd(dhw, dl[a], mul(hw, ddl));
+            const V hd = mul(hw, dl[a]);
+            store(acc[t][a] + l, add(load(acc[t][a] + l), wt));
+            for (int b = 0; b < 3; ++b) {
+              float* o = accP[t][a * 3 + b] + l;
+              store(o, fmadd(hd, dXij[b], fmadd(wt, Xij[b], load(o))));
+            }
+          }
+        }
+      }
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        for (int a = 0; a < 3; ++a) ds[t][i * 3 + a] = acc[t][a][i - i0];
+        for (int c = 0; c < 9; ++c) dPi[t][i * 9 + c] = accP[t][c][i - i0];
+      }
+  }
+
   // Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
   // c_ij = L_j gw_ij and g_ij = L_i gw_ij the force is a sum of pair terms,
   //   f_i = V_i [P_i sum_j g_ij + sum_j P_j c_ij] = sum_j V_i V_j dW/dR / R (P_i L_i + P_j L_j) X_ij,
@@ -359,6 +444,29 @@ struct Loops {
         r[12] = V_[i] * inv_vref;
       }
       pack_row(p, i, r, 13);
+    }
+  }
+
+  // A direction's rows of force_geo_jvp_block16: P dL + dP L (0-8, dP null: P dL), dX (9-11),
+  // dV (12), as rows and columns.
+  static void pack_force_tangent(const Packed& q, const float* P, const float* L, const float* dP,
+                                 const float* dL, const float* dX, const float* dV, float h,
+                                 int64_t i0, int64_t i1) {
+    const float inv_vref = 1.f / volume_unit(h);
+    for (int64_t i = i0; i < i1; ++i) {
+      float r[16] = {};
+      const float *Pi = P + i * 9, *dLi = dL + i * 9;
+      for (int a = 0; a < 3; ++a)
+        for (int b = 0; b < 3; ++b) {
+          float s = 0;
+          for (int c = 0; c < 3; ++c) s += Pi[a * 3 + c] * dLi[c * 3 + b];
+          if (dP)
+            for (int c = 0; c < 3; ++c) s += dP[i * 9 + a * 3 + c] * L[i * 9 + c * 3 + b];
+          r[a * 3 + b] = s;
+        }
+      for (int a = 0; a < 3; ++a) r[9 + a] = dX[i * 3 + a];
+      r[12] = dV[i] * inv_vref;
+      pack_row(q, i, r, 13);
     }
   }
 
@@ -416,8 +524,11 @@ struct Loops {
   //   dw = (dV_i V_j + V_i dV_j) dW/dR / R + V_i V_j (d2W/dR2 - dW/dR / R) XX.dXX / R^2,
   //   df_i = sum_j dw (P_i L_i + P_j L_j) XX + w [(P_i dL_i + P_j dL_j) XX
   //                                              + (P_i L_i + P_j L_j) dXX].
-  // Rows p: pack_force's (P L, X, V); rows q[t], one table per direction, pack_force's with
-  // (dL, dX, dV) in place of (L, X, V): P dL (0-8), dX (9-11), dV (12).
+  // With a tangent dP of the stress too (the force's tangent in P and in the geometry in one
+  // pass), the first term's P_i dL_i + P_j dL_j becomes (P dL + dP L)_i + (P dL + dP L)_j: the
+  // force is linear in P L, whose tangent that is, so the pass costs the same with it.
+  // Rows p: pack_force's (P L, X, V); rows q[t], one table per direction, pack_force_tangent's:
+  // P dL + dP L (0-8), dX (9-11), dV (12).
   template <int NT>
   static void force_geo_jvp_block16(const Packed& p, const Packed* q,
                                     const int32_t* __restrict j, float h, float* const* df,

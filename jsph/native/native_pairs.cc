@@ -32,6 +32,7 @@
 //                   (dX, dhg): a traced reference update (portable loop, reads stored hg)
 //   jsph_hourglass_energy_geo_jvp  the same tangent in (dX, dV) on the packed loops, whose
 //                   weights are recomputed from X and V: their tangents formed, not read
+//   jsph_hourglass_energy_tangent  the whole tangent, in (dx, dF) and (dX, dV), in one packed pass
 //   jsph_grad_weights_jvp, jsph_viscosity_weights_jvp, jsph_grad_viscosity_weights_jvp,
 //   jsph_force_weights_jvp  the tangents of F, the viscosity sums (and F with them) and the force
 //                   in their pair weights (and V) after a traced reference update (portable)
@@ -1107,6 +1108,78 @@ ffi::Error HourglassEnergyGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ff
   return done ? *done : not_packed("hourglass_energy_geo_jvp");
 }
 
+// The whole tangent of the packed energy-form hourglass sums, in (dx, dF) and in (dX, dV) in one
+// pass (hourglass_energy_tangent_block16): x, F, j, X, vol, dx, dF, dX, dvol -> ds, dPi. Packed
+// loops only. Per member group the primal rows are packed once, then every chunk of up to kDir
+// directions packs one table per direction and runs one pass.
+template <ffi::DataType DT>
+ffi::Error HourglassEnergyTangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x,
+                                      ffi::Buffer<DT> F, ffi::Buffer<ffi::S32> j,
+                                      ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> dx,
+                                      ffi::Buffer<DT> dF, ffi::Buffer<DT> dX,
+                                      ffi::Buffer<DT> dvol, double h, ffi::ResultBuffer<DT> ds,
+                                      ffi::ResultBuffer<DT> dPi) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sF[kA], sj[kA], sX[kA], sV[kA], sdx[kA], sdF[kA], sdX[kA], sdV[kA], nd, groups,
+      n, K;
+  int D;
+  TangentBatch tb;
+  if (auto e = tangent_layout(ds->dimensions(), 2,
+                              {{x.dimensions(), 2, sx, true}, {F.dimensions(), 3, sF, true},
+                               {j.dimensions(), 2, sj, true}, {X.dimensions(), 2, sX, true},
+                               {vol.dimensions(), 1, sV, true}, {dx.dimensions(), 2, sdx, false},
+                               {dF.dimensions(), 3, sdF, false}, {dX.dimensions(), 2, sdX, false},
+                               {dvol.dimensions(), 1, sdV, false}},
+                              tb, nd, groups);
+      e.failure())
+    return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p, q[kDir];
+    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
+    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
+      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *px = x.typed_data() + tb.offset(b0, sx), *pF = F.typed_data() + tb.offset(b0, sF),
+              *pX = X.typed_data() + tb.offset(b0, sX),
+              *pV = vol.typed_data() + tb.offset(b0, sV);
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        impl.pack_hourglass(p, px, pF, pX, pV, T(h), i0, i1);
+      });
+      simd::zero_tail(p, n);
+      for (int64_t c = 0; c < nd; c += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c));
+        T *pds[kDir] = {}, *pdP[kDir] = {};
+        for (int t = 0; t < nt; ++t) {
+          pds[t] = ds->typed_data() + (b0 + c + t) * n * 3;
+          pdP[t] = dPi->typed_data() + (b0 + c + t) * n * 9;
+        }
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          for (int t = 0; t < nt; ++t) {
+            const int64_t b = b0 + c + t;
+            impl.pack_hourglass(q[t], dx.typed_data() + tb.offset(b, sdx),
+                                dF.typed_data() + tb.offset(b, sdF),
+                                dX.typed_data() + tb.offset(b, sdX),
+                                dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+          }
+        });
+        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template hourglass_energy_tangent_block16<decltype(count)::value>(
+                p, q, pj, T(h), pds, pdP, n, K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  return done ? *done : not_packed("hourglass_energy_tangent");
+}
+
 // The reference tangents of the packed F (+ viscosity) and force loops in (X, V, L)
 // (grad_viscosity_geo_jvp_block16, force_geo_jvp_block16): the weights' tangents formed from dX,
 // dV (and dL) in the loop, not read. Packed loops only, as hourglass_energy_geo_jvp: per member
@@ -1206,22 +1279,25 @@ ffi::Error GradViscosityGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi:
   return grad_geo_call<DT, true>(pool, x, &v, &m, j, X, vol, L, dX, dvol, dL, h, dF, &dA, &dB);
 }
 
-// force_geo_jvp: P, j, X, vol, L, dX, dvol, dL -> df. The direction tables are pack_force's rows
-// of (P, dL, dX, dV); a pass takes up to kDir directions (tables 1..kDir, table 0 the primal's).
+// force_geo_jvp: P, j, X, vol, L, dP, dX, dvol, dL -> df, the force's tangent in P and in the
+// geometry (X, V, L). The direction tables are pack_force_tangent's rows; a pass takes up to kDir
+// directions (tables 1..kDir, table 0 the primal's).
 template <ffi::DataType DT>
 ffi::Error ForceGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<ffi::S32> j,
                            ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
-                           ffi::Buffer<DT> dX, ffi::Buffer<DT> dvol, ffi::Buffer<DT> dL, double h,
-                           ffi::ResultBuffer<DT> df) {
+                           ffi::Buffer<DT> dP, ffi::Buffer<DT> dX, ffi::Buffer<DT> dvol,
+                           ffi::Buffer<DT> dL, double h, ffi::ResultBuffer<DT> df) {
   using T = ffi::NativeType<DT>;
   constexpr int kA = TangentBatch::kMaxAxes;
-  int64_t sP[kA], sj[kA], sX[kA], sV[kA], sL[kA], sdX[kA], sdV[kA], sdL[kA], nd, groups, n, K;
+  int64_t sP[kA], sj[kA], sX[kA], sV[kA], sL[kA], sdP[kA], sdX[kA], sdV[kA], sdL[kA], nd, groups,
+      n, K;
   int D;
   TangentBatch tb;
   if (auto e = tangent_layout(df->dimensions(), 2,
                               {{P.dimensions(), 3, sP, true}, {j.dimensions(), 2, sj, true},
                                {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
-                               {L.dimensions(), 3, sL, true}, {dX.dimensions(), 2, sdX, false},
+                               {L.dimensions(), 3, sL, true}, {dP.dimensions(), 3, sdP, false},
+                               {dX.dimensions(), 2, sdX, false},
                                {dvol.dimensions(), 1, sdV, false},
                                {dL.dimensions(), 3, sdL, false}},
                               tb, nd, groups);
@@ -1249,9 +1325,10 @@ ffi::Error ForceGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<
         parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
           for (int t = 0; t < nt; ++t) {
             const int64_t b = b0 + c + t;
-            impl.pack_force(q[t], pP, dL.typed_data() + tb.offset(b, sdL),
-                            dX.typed_data() + tb.offset(b, sdX),
-                            dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+            impl.pack_force_tangent(q[t], pP, pL, dP.typed_data() + tb.offset(b, sdP),
+                                    dL.typed_data() + tb.offset(b, sdL),
+                                    dX.typed_data() + tb.offset(b, sdX),
+                                    dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
           }
         });
         for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
@@ -1660,6 +1737,22 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Attr<double>("h")                                        \
                                     .Ret<ffi::Buffer<DT>>()                                   \
                                     .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphHourglassEnergyTangent##SUFFIX,                           \
+                                HourglassEnergyTangentImpl<DT>,                               \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradGeoJvp##SUFFIX, GradGeoJvpImpl<DT>,                   \
                                 ffi::Ffi::Bind()                                              \
                                     .Ctx<ffi::ThreadPool>()                                   \
@@ -1695,6 +1788,7 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Ctx<ffi::ThreadPool>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \

@@ -55,6 +55,10 @@ OP_TABLE = {op.name: op for op in (
     # so the weights' tangents are formed in the loop from (dX, dV) (packed loops only).
     Op("hourglass_energy_geo_jvp", ("x", "F", "j:i32", "X", "vol", "dX", "dvol"), 7, _H,
        ("ds", "dPi"), batched=True),
+    # Both tangents at once, in the run's inputs (dx, dF) and in (X, V): one packed pass where a
+    # traced reference update gives the geometry a tangent (packed loops only).
+    Op("hourglass_energy_tangent", ("x", "F", "j:i32", "X", "vol", "dx", "dF", "dX", "dvol"), 9,
+       _H, ("ds", "dPi"), batched=True),
     # The tangents of F, the viscosity sums (and F with them) and the internal force in their
     # pair weights (and volumes), portable loops on the weights' tangents, several per call.
     Op("grad_weights_jvp", ("x", "j:i32", "g"), 3, _H, ("dF",), batched=True),
@@ -71,7 +75,7 @@ OP_TABLE = {op.name: op for op in (
        batched=True),
     Op("grad_viscosity_geo_jvp", ("x", "v", "m", "j:i32", "X", "vol", "L", "dX", "dvol", "dL"),
        10, _H, ("dF", "dA", "dB"), batched=True),
-    Op("force_geo_jvp", ("P", "j:i32", "X", "vol", "L", "dX", "dvol", "dL"), 8, _H, ("df",),
+    Op("force_geo_jvp", ("P", "j:i32", "X", "vol", "L", "dP", "dX", "dvol", "dL"), 9, _H, ("df",),
        batched=True),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _HS, ("A", "B")),
     # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.

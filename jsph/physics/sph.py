@@ -222,9 +222,10 @@ def deformation_gradient(model: Model, x):
 def internal_force(model: Model, P):
     """Nodal internal forces (n, d) from the first Piola–Kirchhoff stress P (n, d, d) [Pa]."""
     pr = model.pairs
+    part, jvp = _force_weights_part(model.h)
     force = native.kernel(model, "force", _force_sum, lambda P, j, c, gsum, *_: _like(gsum),
                           native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                          parts=(_force_weights_part(model.h),),
+                          parts=(part,), jvp=jvp,
                           transpose=("force_vjp", lambda cts, a: (cts[0], *a[1:5])))
     return force(P, pr["j"], pr["c"], pr["gsum"], model.volume.astype(P.dtype),
                  model.X.astype(P.dtype), model.L.astype(P.dtype))
@@ -258,6 +259,7 @@ def hourglass_energy_split(model: Model, x, F, E, alpha):
                          lambda x, *_: (_like(x), _tensor(x)),
                          native_attrs={"h": model.h}, linear_in=(0, 1),
                          parts=(_hourglass_reference_part(model.h),),
+                         jvp=_hourglass_tangent(model.h),
                          transpose=("hourglass_energy_vjp", lambda cts, a: (*cts, *a[2:5])))
     s, Pi = sums(x, F, pr["j"], model.X.astype(x.dtype), pr["hg"], vol)
     return -(alpha * E) * s, (0.5 * alpha * E) * Pi / vol[:, None, None]
@@ -361,7 +363,7 @@ def _viscosity_tangent(model: Model, grad: bool):
 #   geometry's, the stored weights' tangents not read (`jsph_grad_geo_jvp`,
 #   `jsph_grad_viscosity_geo_jvp`, `jsph_force_geo_jvp`). A rollout's weights are always those of
 #   its geometry (`traced_reference.kernel_data`), so this is the same tangent, and the (K, n)
-#   weight tangents need be neither read nor (once nothing reads them) carried;
+#   weight tangents are not read;
 # - elsewhere, the op on the stored weights' tangents (portable loops that read them).
 # Both are linear in the tangents, and both are transposed (reverse mode) as functions of the
 # stored weights, by the stored-weight transposes of native_adjoint.cc: the cotangent goes to
@@ -429,26 +431,42 @@ def _viscosity_weights_part(model: Model, grad: bool):
 
 
 def _force_weights_part(h: float):
-    """The part of the internal force's tangent in its pair weights and volumes (c, gsum, V;
-    see above): f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is bilinear in (c, gsum) and V, so the
-    stored-weight part is its own native op, `jsph_force_weights_jvp` (native_pairs.cc: P_j read
-    once per pair for every direction of a vmap in one call), and the geometry part
-    `jsph_force_geo_jvp`, whose dV is the volume's whole tangent (as a factor and in the
-    weights); linear in the tangents, transposed by `jsph_force_weights_vjp`
-    (native_adjoint.cc)."""
+    """(part, jvp) for the internal force's kernel: the part of its tangent in its pair weights
+    and volumes (c, gsum, V; see above), and the rule (`native.wrap`'s `jvp`) that fuses it with
+    the tangent in P where the geometry kernel runs. f_i = V_i [P_i gsum_i + sum_j P_j c_ij] is
+    bilinear in (c, gsum) and V, so the stored-weight part is its own native op,
+    `jsph_force_weights_jvp` (native_pairs.cc: P_j read once per pair for every direction of a
+    vmap in one call), and the geometry part `jsph_force_geo_jvp`, whose dV is the volume's
+    whole tangent (as a factor and in the weights). That kernel takes dP as well: the force is
+    linear in P L, so with (P dL + dP L) in its rows the tangent in P costs it nothing, and a
+    rollout's step (P and the reference data both with tangents) runs one pass, not two. Linear
+    in the tangents; transposed by `jsph_force_vjp` in P and `jsph_force_weights_vjp` in the
+    weights (native_adjoint.cc)."""
     def pure(P, j, c, gsum, vol, dc, dgsum, dvol):
         return jax.jvp(lambda c, gsum, vol: _force_sum(P, j, c, gsum, vol), (c, gsum, vol),
                        (dc, dgsum, dvol))[1]
     shapes = lambda P, j, c, gsum, *_: _like(gsum)
-    transpose = ("force_weights_vjp", lambda cts, a: (*a[:5], *cts))
+    weights_t = ("force_weights_vjp", lambda cts, a: (*a[:5], *cts))
     tangent = native.linear("force_weights_jvp", pure, shapes, lin=(5, 6, 7),
-                            transpose=transpose)
-    # (P, j, c, gsum, vol, X, L, dc, dgsum, dvol, dX, dL); force_geo_jvp takes
-    # (P, j, X, vol, L, dX, dvol, dL)
-    geo = native.linear("force_geo_jvp", lambda *a: pure(*a[:5], *a[7:10]), shapes,
-                        lin=(7, 8, 9, 10, 11), transpose=transpose, h=h,
-                        call_args=lambda a: (a[0], a[1], a[5], a[4], a[6], a[10], a[9], a[11]))
-    return _geometry_part(lambda p, dts: tangent(*p[:5], *dts), geo, (2, 3, 4, 5, 6), 3, 2, 5)
+                            transpose=weights_t)
+    # (P, j, c, gsum, vol, X, L, dP, dc, dgsum, dvol, dX, dL); force_geo_jvp takes
+    # (P, j, X, vol, L, dP, dX, dvol, dL)
+    geo = native.linear(
+        "force_geo_jvp", lambda *a: _force_sum(a[7], *a[1:5]) + pure(*a[:5], *a[8:11]), shapes,
+        lin=(7, 8, 9, 10, 11, 12), h=h,
+        transpose=(("force_vjp", lambda cts, a: (cts[0], *a[1:5])), weights_t),
+        call_args=lambda a: (a[0], a[1], a[5], a[4], a[6], a[7], a[11], a[10], a[12]))
+    group = (2, 3, 4, 5, 6)
+    part = _geometry_part(lambda p, dts: tangent(*p[:5], *dts),
+                          lambda *a: geo(*a[:7], jnp.zeros_like(a[0]), *a[7:]), group, 3, 2, 5)
+
+    def jvp(primals, tangents, out):
+        dts = [tangents[i] for i in group]
+        if native.is_zero(tangents[0]) or not _geometry_live(primals[5], dts[2:]):
+            return None         # the parts: the tangent in P alone, or the weights' alone
+        return geo(*primals, tangents[0], *[native.instantiate(t, primals[i])
+                                            for t, i in zip(dts, group)])
+    return part, jvp
 
 
 def _hourglass_weights(X, vol, j, h: float):
@@ -516,6 +534,37 @@ def _hourglass_reference_part(h: float):
         return tuple(stored(x, F, j, X, hg, native.instantiate(dX, X),
                             native.instantiate(dhg, hg)))
     return (3, 4, 5), part, True
+
+
+def _hourglass_tangent(h: float):
+    """`native.wrap`'s `jvp` rule of the energy-form hourglass sums: where the run's inputs
+    (x, F) and the reference geometry (X, V) both have tangents and `_geometry_live` (a
+    rollout's step after a traced update, on the packed rows), the two parts in one packed pass,
+    `jsph_hourglass_energy_tangent` (the sum of the linear part and of
+    `jsph_hourglass_energy_geo_jvp`, each pair's primal numbers formed once); elsewhere None,
+    the parts. Transposed by the two parts' own transposes (`jsph_hourglass_energy_vjp` in
+    (x, F), `jsph_hourglass_energy_geo_vjp` in (X, V))."""
+    def pure(x, F, j, X, hg, vol, dx, dF, dX, dvol):
+        lin = _hourglass_energy_sums(dx, dF, j, X, hg)
+        sums = lambda X, vol: _hourglass_energy_sums(x, F, j, X, _hourglass_weights(X, vol, j, h))
+        ref = jax.jvp(sums, (X, vol), (dX, dvol))[1]
+        return tuple(a + b for a, b in zip(lin, ref))
+    # (x, F, j, X, hg, vol, dx, dF, dX, dvol); the op takes (x, F, j, X, vol, dx, dF, dX, dvol)
+    op = native.linear(
+        "hourglass_energy_tangent", pure, lambda x, *_: (_like(x), _tensor(x)),
+        lin=(6, 7, 8, 9), h=h,
+        transpose=(("hourglass_energy_vjp", lambda cts, a: (*cts, *a[2:5])),
+                   ("hourglass_energy_geo_vjp", lambda cts, a: (*a[:4], a[5], *cts))),
+        call_args=lambda a: (*a[:4], *a[5:]))
+
+    def jvp(primals, tangents, out):
+        dx, dF, dX, dvol = (tangents[i] for i in (0, 1, 3, 5))
+        if (native.is_zero(dx) and native.is_zero(dF)) or not _geometry_live(primals[0],
+                                                                              (dX, dvol)):
+            return None
+        return tuple(op(*primals, *[native.instantiate(t, primals[i])
+                                    for t, i in zip((dx, dF, dX, dvol), (0, 1, 3, 5))]))
+    return jvp
 
 
 def _viscosity_from_sums(mass, A, B, rho, c0, alpha, beta):
