@@ -243,6 +243,39 @@ struct Loops {
       }
   }
 
+  // The primal numbers of a pair that both reference tangents of the hourglass sums start from,
+  // on pack_hourglass's rows: X_ij = X_j - X_i, 1 / R^2 (0 off the real pairs), W / R^2, V_i,
+  // V_i V_j, hg, dW/dR / R - 2 W / R^2 (hg's slope in R^2, over V_i V_j), F_i + F_j and the
+  // pair's error delta = 1/2 (F_i + F_j) X_ij - x_ij.
+  struct HourglassPair16 {
+    V Xij[3], inv_R2, wR, Vi, vv, hw, slope, Fs[9], dl[3];
+    HourglassPair16(const Packed& p, const Spline16& S, V vr, int64_t i, int64_t m, const V* r) {
+      const V zr = zero(), half = set1(0.5f);
+      V R2 = zr;
+      for (int b = 0; b < 3; ++b) {
+        Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
+        R2 = fmadd(Xij[b], Xij[b], R2);
+      }
+      const Mask ok = real_pairs(R2, m);
+      const V R2s = safe_r2(ok, R2);
+      V dw, dw_r, w;
+      spline16(S, R2s, dw, dw_r, &w);
+      inv_R2 = maskz_div(ok, set1(1.f), R2s);
+      wR = mul(w, inv_R2);
+      Vi = col(p, 15, i), vv = mul(Vi, r[15]);
+      hw = mul(mul(vv, wR), vr);
+      slope = fnmadd(set1(2.f), wR, dw_r);
+      for (int a = 0; a < 3; ++a) {
+        V pred = zr;
+        for (int b = 0; b < 3; ++b) {
+          Fs[3 * a + b] = add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]);
+          pred = fmadd(Fs[3 * a + b], Xij[b], pred);
+        }
+        dl[a] = fmsub(half, pred, sub(r[a], col(p, a, i)));
+      }
+    }
+  };
+
   // The tangent of hourglass_energy_block16's sums in the reference geometry (X, V), for a
   // traced reference update: the derivative of what that loop computes, whose weight
   // hg = V_i V_j W(R) / R^2 is recomputed from X and V, so its tangent is formed here from theirs,
@@ -274,7 +307,7 @@ struct Loops {
     alignas(64) float acc[NT][3][kBlock] = {}, accP[NT][9][kBlock] = {};
     const float vref = volume_unit(h);
     const Spline16 S(h, vref);
-    const V zr = zero(), half = set1(0.5f), two = set1(2.f), vr = set1(vref), one = set1(1.f);
+    const V zr = zero(), half = set1(0.5f), vr = set1(vref);
     const int64_t Kb = block_slots(j, n, K, i0, i1);
     for (int64_t k = 0; k < Kb; ++k) {
       const int32_t* jk = j + k * n;
@@ -283,29 +316,10 @@ struct Loops {
         V r[W], dr[W];
         neighbour_cols(p.rows, jk + i, m, r);
         neighbour_cols(q.rows, jk + i, m, dr);
-        V Xij[3], R2 = zr;
-        for (int b = 0; b < 3; ++b) {
-          Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
-          R2 = fmadd(Xij[b], Xij[b], R2);
-        }
-        const Mask ok = real_pairs(R2, m);
-        const V R2s = safe_r2(ok, R2);
-        V dw, dw_r, w;
-        spline16(S, R2s, dw, dw_r, &w);
-        const V inv_R2 = maskz_div(ok, one, R2s);           // 0 off the real pairs
-        const V wR = mul(w, inv_R2);                         // W / R^2
-        const V Vi = col(p, 15, i), vv = mul(Vi, r[15]);
-        const V hw = mul(mul(vv, wR), vr);                   // hg
-        const V slope = fnmadd(two, wR, dw_r);               // dW/dR / R - 2 W / R^2
-        V Fs[9], dl[3];
-        for (int a = 0; a < 3; ++a) {
-          V pred = zr;
-          for (int b = 0; b < 3; ++b) {
-            Fs[3 * a + b] = add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]);
-            pred = fmadd(Fs[3 * a + b], Xij[b], pred);
-          }
-          dl[a] = fmsub(half, pred, sub(r[a], col(p, a, i)));
-        }
+        const HourglassPair16 hp(p, S, vr, i, m, r);
+        const V *Xij = hp.Xij, *Fs = hp.Fs, *dl = hp.dl;
+        const V inv_R2 = hp.inv_R2, wR = hp.wR, Vi = hp.Vi, vv = hp.vv, hw = hp.hw,
+                slope = hp.slope;
         for (int t = 0; t < NT; ++t) {
           V dXij[3], XdX = zr;
           for (int b = 0; b < 3; ++b) {
@@ -353,7 +367,7 @@ struct Loops {
     alignas(64) float acc[NT][3][kBlock] = {}, accP[NT][9][kBlock] = {};
     const float vref = volume_unit(h);
     const Spline16 S(h, vref);
-    const V zr = zero(), half = set1(0.5f), two = set1(2.f), vr = set1(vref), one = set1(1.f);
+    const V zr = zero(), half = set1(0.5f), vr = set1(vref);
     const int64_t Kb = block_slots(j, n, K, i0, i1);
     for (int64_t k = 0; k < Kb; ++k) {
       const int32_t* jk = j + k * n;
@@ -362,29 +376,10 @@ struct Loops {
         V r[W], d[NT][W];
         neighbour_cols(p.rows, jk + i, m, r);
         for (int t = 0; t < NT; ++t) neighbour_cols(q[t].rows, jk + i, m, d[t]);
-        V Xij[3], R2 = zr;
-        for (int b = 0; b < 3; ++b) {
-          Xij[b] = sub(r[12 + b], col(p, 12 + b, i));
-          R2 = fmadd(Xij[b], Xij[b], R2);
-        }
-        const Mask ok = real_pairs(R2, m);
-        const V R2s = safe_r2(ok, R2);
-        V dw, dw_r, w;
-        spline16(S, R2s, dw, dw_r, &w);
-        const V inv_R2 = maskz_div(ok, one, R2s);           // 0 off the real pairs
-        const V wR = mul(w, inv_R2);                         // W / R^2
-        const V Vi = col(p, 15, i), vv = mul(Vi, r[15]);
-        const V hw = mul(mul(vv, wR), vr);                   // hg
-        const V slope = fnmadd(two, wR, dw_r);               // dW/dR / R - 2 W / R^2
-        V Fs[9], dl[3];
-        for (int a = 0; a < 3; ++a) {
-          V pred = zr;
-          for (int b = 0; b < 3; ++b) {
-            Fs[3 * a + b] = add(col(p, 3 + 3 * a + b, i), r[3 + 3 * a + b]);
-            pred = fmadd(Fs[3 * a + b], Xij[b], pred);
-          }
-          dl[a] = fmsub(half, pred, sub(r[a], col(p, a, i)));
-        }
+        const HourglassPair16 hp(p, S, vr, i, m, r);
+        const V *Xij = hp.Xij, *Fs = hp.Fs, *dl = hp.dl;
+        const V inv_R2 = hp.inv_R2, wR = hp.wR, Vi = hp.Vi, vv = hp.vv, hw = hp.hw,
+                slope = hp.slope;
         for (int t = 0; t < NT; ++t) {
           const Packed& qt = q[t];
           const V* dt = d[t];
