@@ -245,8 +245,8 @@ struct Loops {
 
   // The primal numbers of a pair that both reference tangents of the hourglass sums start from,
   // on pack_hourglass's rows: X_ij = X_j - X_i, 1 / R^2 (0 off the real pairs), W / R^2, V_i,
-  // V_i V_j, hg, dW/dR / R - 2 W / R^2 (hg's slope in R^2, over V_i V_j), F_i + F_j and the
-  // pair's error delta = 1/2 (F_i + F_j) X_ij - x_ij.
+  // V_i V_j, hg, slope = dW/dR / R - 2 W / R^2 (so that d(W / R^2) = slope X_ij.dX_ij / R^2),
+  // F_i + F_j and the pair's error delta = 1/2 (F_i + F_j) X_ij - x_ij.
   struct HourglassPair16 {
     V Xij[3], inv_R2, wR, Vi, vv, hw, slope, Fs[9], dl[3];
     HourglassPair16(const Packed& p, const Spline16& S, V vr, int64_t i, int64_t m, const V* r) {
