@@ -12,16 +12,27 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 
 
 def machine() -> dict:
+    """The CPU model, its cores, whether it has AVX-512 (the model name does not say: "AMD EPYC"
+    is Zen 3 without it on one host and Zen 4 with it on another), the pair-loop variant jsph
+    runs there, and the software."""
     import jax
-    cpu = "unknown"
+    cpu, flags = "unknown", []
     try:
         for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
+            if line.startswith("model name") and cpu == "unknown":
                 cpu = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = line.split(":", 1)[1].split()
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(),
+    try:
+        from jsph import native
+        simd = native.simd_path()
+    except Exception as e:          # no native library: say why, and still record the rest
+        simd = f"unavailable ({e})"
+    return {"cpu": cpu, "cores": os.cpu_count(), "avx512": "avx512f" in flags,
+            "avx2": "avx2" in flags, "jsph_simd_path": simd, "platform": platform.platform(),
             "python": platform.python_version(), "jax": jax.__version__,
             "devices": [d.device_kind for d in jax.devices()],
             "date": time.strftime("%Y-%m-%d %H:%M:%S %Z")}

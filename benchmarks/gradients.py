@@ -3,7 +3,9 @@ directions in one batched pass (vmap of jvp), and a reverse-mode gradient (check
 the levels `gradients.checkpoint_levels` picks, or --levels), of the rebound velocity; each
 with the native tangents of the linear pair sums (the library's rule, jsph.native) and,
 interleaved on the same machine, with every tangent taken from the pure-JAX functions (the
-rule before native tangents), so that the two are compared under the same load. Also the
+rule before native tangents). Every program is compiled first, then all are called in rounds,
+one call each per round (`timed_interleaved`), so that they are compared under the same load
+and each ratio is also taken within a round (`ratios_per_round`). Also the
 compiled temporary memory of reverse mode against the step count, on one (a plain scan), two
 and three checkpoint levels, each with `gradients.estimated_memory`.
 
@@ -27,6 +29,7 @@ import argparse
 import contextlib
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -34,23 +37,39 @@ import time
 sys.path.insert(0, os.path.dirname(__file__))
 
 
-def timed(fn, *args, repeats=3):
+def compiled(fn, *args):
+    """(the compiled program, {compile_seconds, temp_bytes})."""
     import jax
     lowered = jax.jit(fn).lower(*args)
     t = time.perf_counter()
     comp = lowered.compile()
     compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    jax.block_until_ready(comp(*args))          # first call: buffers allocated
-    times = [] if repeats else [time.perf_counter() - t]
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(comp(*args))
-        times.append(time.perf_counter() - t)
     mem = comp.memory_analysis()
     temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
-    return {"compile_seconds": compile_s, "seconds": sorted(times)[len(times) // 2],
-            "all_seconds": times, "temp_bytes": temp}
+    return comp, {"compile_seconds": compile_s, "temp_bytes": temp}
+
+
+def timed_interleaved(programs: dict, repeats: int) -> dict:
+    """{name: {seconds (the median of the rounds), all_seconds}} of compiled programs {name: (comp, args)},
+    timed interleaved: each program's first call (buffers allocated; with repeats 0 it is the
+    time), then `repeats` rounds that call every program once, so that a change in the shared
+    machine's speed during the run (up to 2x within minutes here) falls on all of them alike and
+    the ratios are taken within a round."""
+    import jax
+    out = {name: {"all_seconds": []} for name in programs}
+    for name, (comp, args) in programs.items():
+        t = time.perf_counter()
+        jax.block_until_ready(comp(*args))
+        if not repeats:
+            out[name]["all_seconds"].append(time.perf_counter() - t)
+    for _ in range(repeats):
+        for name, (comp, args) in programs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(comp(*args))
+            out[name]["all_seconds"].append(time.perf_counter() - t)
+    for o in out.values():
+        o["seconds"] = statistics.median(o["all_seconds"])
+    return out
 
 
 @contextlib.contextmanager
@@ -100,6 +119,10 @@ def main():
         ["discretization.spacing=5e-6"] if args.quick else [])
     sets.append("numerics.precision=float32")
     sim = jsph.build(jsph.load_scene(args.scene, sets))
+    if sim.model.option("kernels") != "native":
+        raise SystemExit("gradients.py times the native tangents (against the pure-JAX ones), but "
+                         f"this model runs kernels={sim.model.option('kernels')!r}: the native "
+                         "library is unavailable (reinstall jsph after a C++ edit)")
     sim.n_steps = args.steps or sim.n_steps
     steps = sim.n_steps
     levels = args.levels or gradients.checkpoint_levels(sim, steps)
@@ -125,28 +148,41 @@ def main():
            "lscpu_model": model, "load_average_start": os.getloadavg()}
     log = lambda k, v: print(json.dumps({k: {"seconds": v["seconds"],
                                              "compile_seconds": v["compile_seconds"]}}), flush=True)
-    out["forward_run"] = timed(gradients.dict_fn(sim, of, one), xs1,
-                               repeats=3 if args.repeats else 0)
-    log("forward_run", out["forward_run"])
     progs = {"jvp_1": (sim, one, xs1, "forward"), "jvp_3": (sim, three, xs3, "forward"),
              "reverse": (sim, one, xs1, "reverse")}
     progs = {k: v for k, v in progs.items() if k in args.programs}
+    comps, info = {}, {}
+    comps["forward_run"], info["forward_run"] = compiled(gradients.dict_fn(sim, of, one), xs1)
     for name, (s, keys, xs, mode) in progs.items():
-        for rule in args.rules:                                 # interleaved: same load
-            with pure_tangents(rule == "pure_tangents"):
+        for rule in args.rules:
+            with pure_tangents(rule == "pure_tangents"):   # the rule applies while tracing
                 fn = gradients.derivative_fn(s, of, keys, mode, levels=levels)
-                out.setdefault(name, {})[rule] = timed(fn, xs, repeats=args.repeats)
-                if mode == "reverse":
-                    out[name][rule].update(
-                        checkpoint_levels=levels,
-                        checkpoint_lengths=list(gradients.checkpoint_lengths(steps, levels)),
-                        estimated_bytes=gradients.estimated_memory(sim, steps, levels))
-            log(f"{name}/{rule}", out[name][rule])
+                comps[f"{name}/{rule}"], info[f"{name}/{rule}"] = compiled(fn, xs)
+            if mode == "reverse":
+                info[f"{name}/{rule}"].update(
+                    checkpoint_levels=levels,
+                    checkpoint_lengths=list(gradients.checkpoint_lengths(steps, levels)),
+                    estimated_bytes=gradients.estimated_memory(sim, steps, levels))
+    xs_of = lambda key: xs3 if key.startswith("jvp_3") else xs1
+    times = timed_interleaved({k: (c, (xs_of(k),)) for k, c in comps.items()}, args.repeats)
+    for key, t in times.items():
+        res = {**info[key], **t}
+        log(key, res)
+        if key == "forward_run":
+            out[key] = res
+        else:
+            name, rule = key.split("/")
+            out.setdefault(name, {})[rule] = res
     fwd = out["forward_run"]["seconds"]
-    over = {"jvp_1": ("jvp_1_over_forward", fwd), "jvp_3": ("jvp_3_over_forward", fwd),
-            "reverse": ("reverse_over_forward", fwd)}
-    out["ratios"] = {rule: {over[k][0]: out[k][rule]["seconds"] / over[k][1] for k in progs}
+    over = {"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
+            "reverse": "reverse_over_forward"}
+    out["ratios"] = {rule: {over[k]: out[k][rule]["seconds"] / fwd for k in progs}
                      for rule in args.rules}
+    # within each round (the same load): the program's call over that round's forward run
+    out["ratios_per_round"] = {
+        rule: {over[k]: [a / b for a, b in zip(out[k][rule]["all_seconds"],
+                                               out["forward_run"]["all_seconds"])]
+               for k in progs} for rule in args.rules}
     out["goals"] = {"jvp_1_over_forward": 2.0, "jvp_3_over_forward": 3.0, "reverse_over_forward": 5.0}
     print(json.dumps(out["ratios"]), flush=True)
     if not args.no_memory:

@@ -537,19 +537,27 @@ def _gradients(name: str) -> str:
         goal = d["goals"][{"jvp_1": "jvp_1_over_forward", "jvp_3": "jvp_3_over_forward",
                            "reverse": "reverse_over_forward"}[key]]
         n = r["native_tangents"]["seconds"]
+        rounds = d.get("ratios_per_round", {})       # interleaved runs: the range within rounds
+        spread = lambda rule: (
+            f" ({min(v):.1f}–{max(v):.1f}× by round)"
+            if len(v := rounds.get(rule, {}).get(f"{key}_over_forward", [])) > 1 else "")
         pure = (f"{r['pure_tangents']['seconds']:.2f} | "
-                f"{r['pure_tangents']['seconds'] / base['seconds']:.1f}×"
+                f"{r['pure_tangents']['seconds'] / base['seconds']:.1f}×{spread('pure_tangents')}"
                 if "pure_tangents" in r else "not run | ")
-        out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}× | {pure} | ≤ {goal:g}× |")
+        out.append(f"| {label} | {n:.2f} | {n / base['seconds']:.1f}×{spread('native_tangents')} | "
+                   f"{pure} | ≤ {goal:g}× |")
     la, lb = d["load_average_start"], d["load_average_end"]
     kind = "elastic" if "material.plastic=false" in d["overrides"] else "Johnson–Cook"
     both = any("pure_tangents" in d[k] for k in ("jvp_1", "jvp_3", "reverse")
                if k in d)
     out += ["", f"d {d['of']} / d the parameters, {kind} {d['scene']} ({d['particles']} particles), "
             f"{d['steps']} steps; "
-            + ({0: "each program's first call timed", 1: "one timed run each"}.get(
-                d.get("repeats", 1), f"median of {d['repeats']} timed runs each"))
-            + (", native and pure interleaved; " if both else "; ")
+            + ({0: "each program's first call timed; ", 1: "one timed run each; "}.get(
+                d.get("repeats", 1),
+                f"median of {d['repeats']} rounds, each calling every program once, the forward "
+                f"run included (the ranges: the ratio within a round); " if "ratios_per_round" in d
+                else f"median of {d['repeats']} timed runs each"
+                + (", native and pure interleaved; " if both else "; ")))
             + f"{cpu(d['machine'])}, shared: load average {la[0]:.0f} at the start, {lb[0]:.0f} at the end."]
     rev = d.get("reverse", {}).get("native_tangents", {})
     if rev.get("temp_bytes"):

@@ -25,13 +25,6 @@ from _common import RESULTS, machine
 SCENES = ("cylinder", "sphere", "two-mass", "disc2d")
 
 
-def avx512() -> bool:
-    try:
-        return " avx512f" in open("/proc/cpuinfo").read()
-    except OSError:
-        return False
-
-
 def run(scene: str) -> dict:
     jsph = pathlib.Path(sys.executable).with_name("jsph")
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,7 +47,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     path = RESULTS / "scenes.json"
     doc = json.loads(path.read_text()) if path.exists() else {"scenes": {}}
-    m = {**machine(), "avx512": avx512()}
+    m = machine()
     for scene in a.scenes:
         doc["scenes"][scene] = {**run(scene), "machine": m}
         print(scene, doc["scenes"][scene]["process_seconds"], flush=True)

@@ -344,9 +344,9 @@ def test_packed_reference_tangents_equal_jax(name):
     (hg = V_i V_j W / R^2; g = L_i gw, c = L_j gw, gsum and dW/dR) from the reference geometry,
     so their tangent in the reference data is their derivative in (X, V, L), the weights'
     tangents formed in the loop (jsph_hourglass_energy_geo_jvp, jsph_grad_geo_jvp,
-    jsph_force_geo_jvp, jsph_grad_viscosity_geo_jvp; the force and the hourglass sums take the
-    tangent in the run's inputs in the same pass, jsph_force_geo_jvp and
-    jsph_hourglass_energy_tangent). On an irregular reference with tangents
+    jsph_force_geo_jvp, jsph_grad_viscosity_geo_jvp; each op takes the tangent in the run's
+    inputs in the same pass, jsph_force_geo_jvp, jsph_hourglass_energy_tangent,
+    jsph_grad_tangent and jsph_grad_viscosity_tangent). On an irregular reference with tangents
     as a traced update makes them (`_reference_inputs`: the weights' tangents those of
     kernel_data), together with tangents in the run's inputs and alone, it equals the pure-JAX JVP to
     float32 rounding (2e-5 of the largest entry, the forward loops' bound), for one direction
@@ -405,18 +405,24 @@ def test_packed_reference_tangents_equal_jax(name):
         lambda pr: g(M)(*P[:4], dict(r0, pairs=pr)), (r0["pairs"],), (d,))[1])(dr["pairs"])
     assert _max_rel(pairs_only(a), pairs_only(b)) < 2e-5, name
     # the reference data alone (the run's inputs without a tangent): the geometry kernel alone;
-    # with both, the force and the hourglass sums take them in one pass (their fused kernels)
+    # with both, each op takes them in one pass (its fused kernel)
     ref_only = lambda M: jax.jit(lambda d: jax.jvp(lambda ref: g(M)(*P[:4], ref), (r0,),
                                                     (d,))[1])(dr)
     assert _max_rel(ref_only(a), ref_only(b)) < 2e-5, name
-    fused = {"force": "jsph_force_geo_jvp", "hourglass_energy": "jsph_hourglass_energy_tangent"}
-    if packed and name in fused:
+    # (the fused kernel, the primal op, the two parts' kernels apart)
+    fused = {"force": ("force_geo_jvp", "force", ()),
+             "hourglass_energy": ("hourglass_energy_tangent", "hourglass_energy",
+                                  ("hourglass_energy_geo_jvp",)),
+             "F": ("grad_tangent", "grad", ("grad_geo_jvp",)),
+             "fused": ("grad_viscosity_tangent", "grad_viscosity",
+                       ("grad_viscosity_jvp", "grad_viscosity_geo_jvp"))}[name]
+    if packed:
         hlo = jax.jit(lambda: jax.jvp(g(b), P, T)[1]).lower().as_text()
-        assert f"@{fused[name]}_f32(" in hlo, name
+        assert f"@jsph_{fused[0]}_f32(" in hlo, name
         # no second pass for the tangent in the run's inputs (the primal call, where the
         # program keeps it, is the only one), nor the geometry kernel apart
-        assert hlo.count(f"@jsph_{name}_f32(") <= 1, name
-        assert "@jsph_hourglass_energy_geo_jvp_f32(" not in hlo, name
+        assert hlo.count(f"@jsph_{fused[1]}_f32(") <= 1, name
+        assert not any(f"@jsph_{apart}_f32(" in hlo for apart in fused[2]), name
 
 
 def test_linear_ops_take_the_native_tangent():

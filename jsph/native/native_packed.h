@@ -833,6 +833,131 @@ struct Loops {
       }
   }
 
+  // The whole tangent of grad_block16's sums (F and, with kVisc, the viscosity sums) for a
+  // traced reference update, in the run's inputs (dx, dv) and in the reference geometry
+  // (dX, dV, dL) at once: the sum of grad_viscosity_jvp_block16 (without kVisc, F's own loop on
+  // dx) and of grad_viscosity_geo_jvp_block16, in one pass. With the notation of those two, and
+  // dc = m_j d2W/dR2 dR the tangent of c = m_j dW/dR in the geometry:
+  //   dF_i = [sum_j (dx_j - dx_i) (x) gw + (x_j - x_i) (x) dgw] L_i^T + M_i dL_i^T,
+  //   dA_i = sum_j (c dmu + dc mu) e + c mu de,  dB_i = sum_j (2 c mu dmu + dc mu^2) e + c mu^2 de
+  // over the pairs that act. Rows p: pack_grad's (x, X, V, and with kVisc v, m); rows q[t], one
+  // table per direction, pack_grad's on the tangents (dx 0-2, dX 3-5, dV 6, dv 7-9): each pair's
+  // primal numbers (the spline and its slope, gw, mu, e, the mask) are formed once for all NT,
+  // where the two passes apart form them twice and transpose the primal rows twice.
+  template <bool kVisc, int NT>
+  static void grad_viscosity_tangent_block16(const Packed& p, const Packed* q,
+                                             const int32_t* __restrict j,
+                                             const float* __restrict L, const float* const* dL,
+                                             float h, float* const* dF, float* const* dA,
+                                             float* const* dB, int64_t n, int64_t K, int64_t i0,
+                                             int64_t i1) {
+    alignas(64) float M[9][kBlock] = {}, dM[NT][9][kBlock] = {},
+                      accA[kVisc ? NT : 1][3][kBlock] = {}, accB[kVisc ? NT : 1][3][kBlock] = {};
+    const float vref = volume_unit(h);
+    const Spline16 S(h, vref);
+    const V zr = zero(), hv = set1(h), eps2 = set1(0.01f * h * h), one = set1(1.f),
+            two = set1(2.f), inv_vref = set1(1.f / vref);
+    const int64_t Kb = block_slots(j, n, K, i0, i1);
+    for (int64_t k = 0; k < Kb; ++k) {
+      const int32_t* jk = j + k * n;
+      for (int64_t i = i0; i < i1; i += W) {
+        const int64_t m = i1 - i < W ? i1 - i : W, l = i - i0;
+        V r[W], d[NT][W];
+        neighbour_cols(p.rows, jk + i, m, r);
+        for (int t = 0; t < NT; ++t) neighbour_cols(q[t].rows, jk + i, m, d[t]);
+        V XX[3], dx[3], gw[3], R2 = zr;
+        for (int a = 0; a < 3; ++a) {
+          XX[a] = sub(col(p, 3 + a, i), r[3 + a]);      // X_i - X_j
+          R2 = fmadd(XX[a], XX[a], R2);
+          dx[a] = sub(r[a], col(p, a, i));              // x_j - x_i
+        }
+        const Mask ok = real_pairs(R2, m);
+        const V R2s = safe_r2(ok, R2);
+        V dw, dw_r, d2w, inv_R;
+        spline16(S, R2s, dw, dw_r, nullptr, &d2w, &inv_R);
+        const V s = maskz_mul(ok, r[6], dw_r);          // gw = s XX
+        const V g2 = mul(sub(d2w, dw_r), maskz_div(ok, one, R2s));   // d(dW/dR / R) = g2 XX.dXX
+        const V dwr_ok = maskz_mul(ok, one, dw_r);
+        for (int b = 0; b < 3; ++b) {
+          gw[b] = mul(s, XX[b]);
+          for (int a = 0; a < 3; ++a)
+            store(M[a * 3 + b] + l, fmadd(dx[a], gw[b], load(M[a * 3 + b] + l)));
+        }
+        // the viscosity's primal numbers, with x_ij = -dx: e = dx / r (= -x_ij / r), 0 off the
+        // pairs that act; c = m_j dW/dR, cd = m_j d2W/dR2 / R (dc = cd XX.dXX)
+        V vx[3], e[3], Pd = one, mu = zr, inv_r = zr, c = zr, cd = zr, cmu = zr, cmumu = zr;
+        if constexpr (kVisc) {
+          V r2 = zr, vr = zr;
+          for (int a = 0; a < 3; ++a) {
+            vx[a] = sub(r[7 + a], col(p, 7 + a, i));    // v_j - v_i
+            r2 = fmadd(dx[a], dx[a], r2);
+            vr = fmadd(vx[a], dx[a], vr);
+          }
+          const Mask on = lt(vr, zr) & gt(r2, zr) & ok;
+          Pd = add(r2, eps2);
+          mu = div(mul(hv, vr), Pd);
+          inv_r = maskz_div(on, one, sqrt(r2));
+          c = mul(mul(r[10], dw), inv_vref);
+          cd = mul(mul(mul(r[10], d2w), inv_vref), inv_R);
+          cmu = mul(c, mu), cmumu = mul(cmu, mu);
+          for (int a = 0; a < 3; ++a) e[a] = mul(dx[a], inv_r);
+        }
+        for (int t = 0; t < NT; ++t) {
+          const Packed& qt = q[t];
+          const V* dt = d[t];
+          V ddx[3], dXX[3], XdX = zr;
+          for (int b = 0; b < 3; ++b) {
+            dXX[b] = sub(col(qt, 3 + b, i), dt[3 + b]);
+            XdX = fmadd(XX[b], dXX[b], XdX);
+            ddx[b] = sub(dt[b], col(qt, b, i));         // dx_j - dx_i
+          }
+          const V ds = fmadd(dt[6], dwr_ok, mul(r[6], mul(g2, XdX)));
+          for (int b = 0; b < 3; ++b) {
+            const V dgwb = fmadd(ds, XX[b], mul(s, dXX[b]));
+            for (int a = 0; a < 3; ++a) {
+              float* o = dM[t][a * 3 + b] + l;
+              store(o, fmadd(ddx[a], gw[b], fmadd(dx[a], dgwb, load(o))));
+            }
+          }
+          if constexpr (kVisc) {
+            V dr2 = zr, dvr = zr, edx = zr;
+            for (int a = 0; a < 3; ++a) {
+              const V dvx = sub(dt[7 + a], col(qt, 7 + a, i));
+              dr2 = fmadd(dx[a], ddx[a], dr2);
+              dvr = fmadd(dvx, dx[a], fmadd(vx[a], ddx[a], dvr));
+              edx = fmadd(e[a], ddx[a], edx);
+            }
+            const V dmu = div(fnmadd(mu, mul(two, dr2), mul(hv, dvr)), Pd);
+            const V dc = mul(cd, XdX);
+            const V kA = fmadd(c, dmu, mul(dc, mu));
+            const V kB = fmadd(mul(two, mul(c, mu)), dmu, mul(dc, mul(mu, mu)));
+            for (int a = 0; a < 3; ++a) {
+              // the sums' e and de are those of x_ij = -dx: both enter with a minus
+              const V de = mul(fnmadd(e[a], edx, ddx[a]), inv_r);
+              store(accA[t][a] + l, sub(load(accA[t][a] + l), fmadd(kA, e[a], mul(cmu, de))));
+              store(accB[t][a] + l, sub(load(accB[t][a] + l), fmadd(kB, e[a], mul(cmumu, de))));
+            }
+          }
+        }
+      }
+    }
+    for (int t = 0; t < NT; ++t)
+      for (int64_t i = i0; i < i1; ++i) {
+        const float *Li = L + i * 9, *dLi = dL[t] + i * 9;
+        const int64_t o = i - i0;
+        for (int a = 0; a < 3; ++a)
+          for (int b = 0; b < 3; ++b) {
+            float s = 0;
+            for (int c = 0; c < 3; ++c)
+              s += dM[t][a * 3 + c][o] * Li[b * 3 + c] + M[a * 3 + c][o] * dLi[b * 3 + c];
+            dF[t][i * 9 + a * 3 + b] = s;
+          }
+        if constexpr (kVisc)
+          for (int a = 0; a < 3; ++a)
+            dA[t][i * 3 + a] = accA[t][a][o], dB[t][i * 3 + a] = accB[t][a][o];
+      }
+  }
+
   static void viscosity_block16(const Packed& p, const int32_t* __restrict j, float h,
                                 float* __restrict A, float* __restrict B, int64_t n, int64_t K,
                                 int64_t i0, int64_t i1) {

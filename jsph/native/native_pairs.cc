@@ -39,6 +39,8 @@
 //   jsph_grad_geo_jvp, jsph_grad_viscosity_geo_jvp, jsph_force_geo_jvp  the same tangents on the
 //                   packed loops, in (dX, dV, dL): the recomputed weights' tangents formed in the
 //                   loop, with the spline's second derivative for the slope's
+//   jsph_grad_tangent, jsph_grad_viscosity_tangent  the whole tangent of F (+ viscosity), in
+//                   (dx, dv) and (dX, dV, dL), in one packed pass
 //   (the tangent ops take every direction and sweep member of a vmap in one call: TangentBatch;
 //   the directions of one primal share one pass over the pairs, kDir at a time)
 //   jsph_viscosity_jvp, jsph_grad_viscosity_jvp  the tangents of jsph_viscosity (and of F) in
@@ -1279,6 +1281,117 @@ ffi::Error GradViscosityGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi:
   return grad_geo_call<DT, true>(pool, x, &v, &m, j, X, vol, L, dX, dvol, dL, h, dF, &dA, &dB);
 }
 
+// The whole tangent of the packed F (+ viscosity) loop for a traced reference update, in the
+// run's inputs (dx, and with the viscosity dv) and in the geometry (dX, dV, dL) in one pass
+// (grad_viscosity_tangent_block16). Packed loops only. Per member group the primal rows are
+// packed once, then every chunk of up to kDir directions packs one table per direction
+// (pack_grad's layout on the tangents) and runs one pass.
+// grad_tangent (kVisc false): x, j, X, vol, L, dx, dX, dvol, dL -> dF;
+// grad_viscosity_tangent (kVisc true): x, v, m, j, X, vol, L, dx, dv, dX, dvol, dL -> dF, dA, dB.
+template <ffi::DataType DT, bool kVisc>
+ffi::Error grad_tangent_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buffer<DT>* v,
+                             ffi::Buffer<DT>* m, ffi::Buffer<ffi::S32>& j, ffi::Buffer<DT>& X,
+                             ffi::Buffer<DT>& vol, ffi::Buffer<DT>& L, ffi::Buffer<DT>& dx,
+                             ffi::Buffer<DT>* dv, ffi::Buffer<DT>& dX, ffi::Buffer<DT>& dvol,
+                             ffi::Buffer<DT>& dL, double h, ffi::ResultBuffer<DT>& dF,
+                             ffi::ResultBuffer<DT>* dA, ffi::ResultBuffer<DT>* dB) {
+  using T = ffi::NativeType<DT>;
+  constexpr int kA = TangentBatch::kMaxAxes;
+  int64_t sx[kA], sv[kA], sm[kA], sj[kA], sX[kA], sV[kA], sL[kA], sdx[kA], sdv[kA], sdX[kA],
+      sdV[kA], sdL[kA], nd, groups, n, K;
+  int D;
+  TangentBatch tb;
+  auto e = kVisc ? tangent_layout(dF->dimensions(), 3,
+                                  {{x.dimensions(), 2, sx, true}, {v->dimensions(), 2, sv, true},
+                                   {m->dimensions(), 1, sm, true}, {j.dimensions(), 2, sj, true},
+                                   {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
+                                   {L.dimensions(), 3, sL, true}, {dx.dimensions(), 2, sdx, false},
+                                   {dv->dimensions(), 2, sdv, false},
+                                   {dX.dimensions(), 2, sdX, false},
+                                   {dvol.dimensions(), 1, sdV, false},
+                                   {dL.dimensions(), 3, sdL, false}},
+                                  tb, nd, groups)
+                 : tangent_layout(dF->dimensions(), 3,
+                                  {{x.dimensions(), 2, sx, true}, {j.dimensions(), 2, sj, true},
+                                   {X.dimensions(), 2, sX, true}, {vol.dimensions(), 1, sV, true},
+                                   {L.dimensions(), 3, sL, true}, {dx.dimensions(), 2, sdx, false},
+                                   {dX.dimensions(), 2, sdX, false},
+                                   {dvol.dimensions(), 1, sdV, false},
+                                   {dL.dimensions(), 3, sdL, false}},
+                                  tb, nd, groups);
+  if (e.failure()) return e;
+  if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
+  auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
+    simd::Packed p, q[kDir];
+    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
+    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
+      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
+    for (int64_t grp = 0; grp < groups; ++grp) {
+      const int64_t b0 = grp * nd;
+      const T *px = x.typed_data() + tb.offset(b0, sx), *pX = X.typed_data() + tb.offset(b0, sX),
+              *pV = vol.typed_data() + tb.offset(b0, sV), *pL = L.typed_data() + tb.offset(b0, sL);
+      const T* pv = kVisc ? v->typed_data() + tb.offset(b0, sv) : nullptr;
+      const T* pm = kVisc ? m->typed_data() + tb.offset(b0, sm) : nullptr;
+      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        impl.pack_grad(p, px, pX, pV, T(h), pv, pm, i0, i1);
+      });
+      simd::zero_tail(p, n);
+      for (int64_t c = 0; c < nd; c += kDir) {
+        const int nt = int(std::min<int64_t>(kDir, nd - c));
+        const T* pdL[kDir] = {};
+        T *pdF[kDir] = {}, *pdA[kDir] = {}, *pdB[kDir] = {};
+        for (int t = 0; t < nt; ++t) {
+          const int64_t b = b0 + c + t;
+          pdL[t] = dL.typed_data() + tb.offset(b, sdL);
+          pdF[t] = dF->typed_data() + b * n * 9;
+          if (kVisc) pdA[t] = (*dA)->typed_data() + b * n * 3, pdB[t] = (*dB)->typed_data() + b * n * 3;
+        }
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          for (int t = 0; t < nt; ++t) {
+            const int64_t b = b0 + c + t;
+            impl.pack_grad(q[t], dx.typed_data() + tb.offset(b, sdx),
+                           dX.typed_data() + tb.offset(b, sdX),
+                           dvol.typed_data() + tb.offset(b, sdV), T(h),
+                           kVisc ? dv->typed_data() + tb.offset(b, sdv) : nullptr, nullptr, i0,
+                           i1);
+          }
+        });
+        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
+        by_count(nt, [&](auto count) {
+          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+            impl.template grad_viscosity_tangent_block16<kVisc, decltype(count)::value>(
+                p, q, pj, pL, pdL, T(h), pdF, pdA, pdB, n, K, i0, i1);
+          });
+        });
+      }
+    }
+    return ffi::Error::Success();
+  });
+  return done ? *done : not_packed(kVisc ? "grad_viscosity_tangent" : "grad_tangent");
+}
+
+template <ffi::DataType DT>
+ffi::Error GradTangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> j,
+                           ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                           ffi::Buffer<DT> dx, ffi::Buffer<DT> dX, ffi::Buffer<DT> dvol,
+                           ffi::Buffer<DT> dL, double h, ffi::ResultBuffer<DT> dF) {
+  return grad_tangent_call<DT, false>(pool, x, nullptr, nullptr, j, X, vol, L, dx, nullptr, dX,
+                                      dvol, dL, h, dF, nullptr, nullptr);
+}
+
+template <ffi::DataType DT>
+ffi::Error GradViscosityTangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v,
+                                    ffi::Buffer<DT> m, ffi::Buffer<ffi::S32> j,
+                                    ffi::Buffer<DT> X, ffi::Buffer<DT> vol, ffi::Buffer<DT> L,
+                                    ffi::Buffer<DT> dx, ffi::Buffer<DT> dv, ffi::Buffer<DT> dX,
+                                    ffi::Buffer<DT> dvol, ffi::Buffer<DT> dL, double h,
+                                    ffi::ResultBuffer<DT> dF, ffi::ResultBuffer<DT> dA,
+                                    ffi::ResultBuffer<DT> dB) {
+  return grad_tangent_call<DT, true>(pool, x, &v, &m, j, X, vol, L, dx, &dv, dX, dvol, dL, h,
+                                     dF, &dA, &dB);
+}
+
 // force_geo_jvp: P, j, X, vol, L, dP, dX, dvol, dL -> df, the force's tangent in P and in the
 // geometry (X, V, L). The direction tables are pack_force_tangent's rows; a pass takes up to kDir
 // directions (tables 1..kDir, table 0 the primal's).
@@ -1773,6 +1886,39 @@ extern "C" const char* jsph_source_hash() { return JSPH_SOURCE_HASH; }
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>()                                   \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradTangent##SUFFIX, GradTangentImpl<DT>,                 \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Attr<double>("h")                                        \
+                                    .Ret<ffi::Buffer<DT>>());                                 \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(JsphGradViscosityTangent##SUFFIX, GradViscosityTangentImpl<DT>, \
+                                ffi::Ffi::Bind()                                              \
+                                    .Ctx<ffi::ThreadPool>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                             \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
+                                    .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \
                                     .Arg<ffi::Buffer<DT>>()                                   \

@@ -77,6 +77,12 @@ OP_TABLE = {op.name: op for op in (
        10, _H, ("dF", "dA", "dB"), batched=True),
     Op("force_geo_jvp", ("P", "j:i32", "X", "vol", "L", "dP", "dX", "dvol", "dL"), 9, _H, ("df",),
        batched=True),
+    # F (+ viscosity) in the run's inputs (dx, dv) and in the geometry (X, V, L) at once: one
+    # packed pass where a traced reference update gives the geometry a tangent (packed only).
+    Op("grad_tangent", ("x", "j:i32", "X", "vol", "L", "dx", "dX", "dvol", "dL"), 9, _H, ("dF",),
+       batched=True),
+    Op("grad_viscosity_tangent", ("x", "v", "m", "j:i32", "X", "vol", "L", "dx", "dv", "dX",
+                                  "dvol", "dL"), 12, _H, ("dF", "dA", "dB"), batched=True),
     Op("viscosity", ("x", "v", "m", "j:i32", "dwdr", "X"), 5, _HS, ("A", "B")),
     # The tangents of viscosity (and of F with it) in directions (dx, dv), several per call.
     Op("viscosity_jvp", ("x", "v", "m", "j:i32", "dwdr", "dx", "dv", "X"), 7, _H, ("dA", "dB"),

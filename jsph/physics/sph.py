@@ -213,7 +213,7 @@ def deformation_gradient(model: Model, x):
     pr = model.pairs
     grad = native.kernel(model, "grad", _grad_sum, lambda x, *_: _tensor(x),
                          native_attrs={"h": model.h, "stored": 0}, linear_in=(0,),
-                         parts=(_grad_weights_part(model.h),),
+                         parts=(_grad_weights_part(model.h),), jvp=_grad_tangent(model.h, False),
                          transpose=("grad_vjp", lambda cts, a: (cts[0], a[1], a[2])))
     return grad(x, pr["j"], pr["g"], model.X.astype(x.dtype), model.volume.astype(x.dtype),
                 model.L.astype(x.dtype))
@@ -430,6 +430,54 @@ def _viscosity_weights_part(model: Model, grad: bool):
     return _geometry_part(stored, lambda *a: tuple(geo(*a)), (4, 5, 6, 7, 8), 2, 2, 6)
 
 
+def _grad_tangent(h: float, visc: bool):
+    """`native.wrap`'s `jvp` rule of F (`visc` False) and of F with the viscosity sums (the
+    step's op, `visc`): where the run's inputs (x, and v) and the reference geometry (X, V, L)
+    both have tangents and `_geometry_live` (a rollout's step after a traced update, on the
+    packed rows), the two parts in one packed pass, `jsph_grad_tangent` /
+    `jsph_grad_viscosity_tangent` (the sum of the linear part, or of `jsph_grad_viscosity_jvp`,
+    and of the geometry kernel, each pair's primal numbers formed once); elsewhere None, the
+    parts (and a tangent in the masses, which no part covers, the pure rule). As the geometry
+    kernels, a function of the stored weights (see above): its pure reference is the tangent in
+    (x, v) and in the weights, and it is transposed by the two parts' own transposes, in (x, v)
+    (`jsph_grad_vjp`, `jsph_grad_viscosity_vjp`) and in the weights."""
+    if visc:
+        def pure(x, v, m, j, g, dwdr, X, vol, L, dx, dv, dg, ddwdr, dX, dvol, dL):
+            sums = lambda x, v, g, dwdr: (_grad_sum(x, j, g),
+                                          *_viscosity_sums(x, v, m, j, dwdr, h=h))
+            return jax.jvp(sums, (x, v, g, dwdr), (dx, dv, dg, ddwdr))[1]
+        # (x, v, m, j, g, dwdr, X, vol, L, dx, dv, dg, ddwdr, dX, dvol, dL); the op takes
+        # (x, v, m, j, X, vol, L, dx, dv, dX, dvol, dL)
+        op = native.linear(
+            "grad_viscosity_tangent", pure, lambda x, *_: (_tensor(x), _like(x), _like(x)),
+            lin=tuple(range(9, 16)), h=h,
+            transpose=(("grad_viscosity_vjp", lambda cts, a: (*a[:6], *cts)),
+                       ("grad_viscosity_weights_vjp", lambda cts, a: (*a[:4], *cts))),
+            call_args=lambda a: (*a[:4], *a[6:11], *a[13:16]))
+        run, weights, geometry = (0, 1), (4, 5), (6, 7, 8)
+    else:
+        def pure(x, j, g, X, vol, L, dx, dg, dX, dvol, dL):
+            return _grad_sum(dx, j, g) + _grad_sum(x, j, dg)
+        # (x, j, g, X, vol, L, dx, dg, dX, dvol, dL); the op takes (x, j, X, vol, L, dx, dX,
+        # dvol, dL)
+        op = native.linear(
+            "grad_tangent", pure, lambda x, *_: _tensor(x), lin=(6, 7, 8, 9, 10), h=h,
+            transpose=(("grad_vjp", lambda cts, a: (cts[0], a[1], a[2])),
+                       ("grad_weights_vjp", lambda cts, a: (a[0], a[1], *cts))),
+            call_args=lambda a: (*a[:2], *a[3:7], *a[8:11]))
+        run, weights, geometry = (0,), (2,), (3, 4, 5)
+
+    def jvp(primals, tangents, out):
+        if (all(native.is_zero(tangents[i]) for i in run)
+                or (visc and not native.is_zero(tangents[2]))
+                or not _geometry_live(primals[0], [tangents[i] for i in geometry])):
+            return None
+        got = op(*primals, *[native.instantiate(tangents[i], primals[i])
+                             for i in run + weights + geometry])
+        return tuple(got) if visc else got
+    return jvp
+
+
 def _force_weights_part(h: float):
     """(part, jvp) for the internal force's kernel: the part of its tangent in its pair weights
     and volumes (c, gsum, V; see above), and the rule (`native.wrap`'s `jvp`) that fuses it with
@@ -587,7 +635,8 @@ def deformation_gradient_and_viscosity(model: Model, x, v, mass, rho, c0, alpha,
                          lambda x, *_: (_tensor(x), _like(x), _like(x)), h=model.h,
                          native_attrs={"stored": 0},
                          parts=(_viscosity_tangent(model, grad=True),
-                                _viscosity_weights_part(model, grad=True)))
+                                _viscosity_weights_part(model, grad=True)),
+                         jvp=_grad_tangent(model.h, True))
     dt = x.dtype
     F, A, B = sums(x, v, mass.astype(dt), pr["j"], pr["g"], pr["dwdr"], model.X.astype(dt),
                    model.volume.astype(dt), model.L.astype(dt))
