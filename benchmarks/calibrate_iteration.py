@@ -12,7 +12,8 @@ parameters adhesion.G_c and adhesion.activation_threshold (two directions); 100 
 steps of 100 m/s. The runs are cut to --steps time steps (run.t_end = steps * dt), so that the
 paper's resolution fits in minutes: the ratio is per step, and the first steps (before and
 after the first reference updates, with contact) are the costly part of a differentiated step.
-Writes benchmarks/results/calibrate_iteration.json (or --out).
+Writes benchmarks/results/calibrate_iteration.json (or --out). `JSPH_SIMD=avx2` times the AVX2
+loops on a CPU that has AVX-512 (`calibrate_iteration_avx2.json`).
 """
 from __future__ import annotations
 
@@ -76,9 +77,12 @@ def main(argv=None):
     batch = {"params": P, "n_end": n_end, "target": target, "weight": weight}
     loss = calibrate.make_loss(sim, n_max, args.fit, "window", 1.0, "sticking_margin")
     theta = jnp.log(jnp.asarray([flat[k] for k in args.fit], sim.dtype))
-    out = {"command": "python benchmarks/calibrate_iteration.py"
+    simd = os.environ.get("JSPH_SIMD")          # a pair-loop variant chosen by hand
+    out = {"command": (f"JSPH_SIMD={simd} " if simd else "")
+           + "python benchmarks/calibrate_iteration.py"
            + (" --quick" if args.quick else "") + f" --steps {args.steps}"
-           + f" --repeats {args.repeats} --warmup {args.warmup}",
+           + f" --repeats {args.repeats} --warmup {args.warmup}"
+           + (f" --out {args.out}" if args.out else ""),
            "sets": sets, "velocities": vel, "fit": args.fit, "steps": int(n_max),
            "particles": int(sim.model.n), "load_average_start": os.getloadavg()}
     out["warmup_calls"] = args.warmup

@@ -505,20 +505,31 @@ def tangents_reference() -> str:
 
 
 def calibrate_iteration() -> str:
-    d = load("calibrate_iteration.json")
-    fw, it = d["forward_sweep"]["seconds"], d["iteration"]["seconds"]
-    out = ["| program | seconds | per step [s] | × forward sweep | goal |", "|---|---|---|---|---|",
-           f"| forward sweep (loss only) | {fw:.1f} | {fw / d['steps']:.2f} | 1 | |",
-           f"| calibration iteration (loss and d loss / d {', '.join(d['fit'])}) | {it:.1f} | "
-           f"{it / d['steps']:.2f} | {it / fw:.1f}× | ≤ {d['goal']:g}× |",
-           "", f"{len(d['velocities'])} velocities ({d['velocities'][0]:g}–{d['velocities'][-1]:g} m/s) "
-           f"in one vmapped batch, {d['particles']:,} particles, the first {d['steps']} steps; "
-           f"`{d['command']}`; {cpu(d['machine'])}, shared: load average "
-           f"{d['load_average_start'][0]:.0f} at the start, {d['load_average_end'][0]:.0f} at the end."]
-    rounds = d.get("iteration_over_forward_sweep_per_round")
-    if rounds:
-        out[-1] += (f" Fastest call of each over {len(rounds)} interleaved rounds; the ratio round by "
-                    f"round {min(rounds):.1f}–{max(rounds):.1f}×.")
+    """One row pair per pair-loop variant timed: calibrate_iteration.json (the CPU's own) and,
+    where present, calibrate_iteration_avx2.json (the AVX2 loops by JSPH_SIMD on the same CPU)."""
+    out = ["| pair loops | program | seconds | per step [s] | × forward sweep | goal |",
+           "|---|---|---|---|---|---|"]
+    notes = []
+    for name in ("calibrate_iteration.json", "calibrate_iteration_avx2.json"):
+        if not (RESULTS / name).exists():
+            continue
+        d = load(name)
+        simd = d["machine"].get("jsph_simd_path", "packed")
+        fw, it = d["forward_sweep"]["seconds"], d["iteration"]["seconds"]
+        out += [f"| {simd} | forward sweep (loss only) | {fw:.1f} | {fw / d['steps']:.2f} | 1 | |",
+                f"| {simd} | calibration iteration (loss and d loss / d {', '.join(d['fit'])}) | "
+                f"{it:.1f} | {it / d['steps']:.2f} | {it / fw:.1f}× | ≤ {d['goal']:g}× |"]
+        note = (f"{simd}: `{d['command']}`; {cpu(d['machine'])}, shared: load average "
+                f"{d['load_average_start'][0]:.0f} at the start, {d['load_average_end'][0]:.0f} at "
+                f"the end.")
+        rounds = d.get("iteration_over_forward_sweep_per_round")
+        if rounds:
+            note += (f" Fastest call of each over {len(rounds)} interleaved rounds; the ratio "
+                     f"round by round {min(rounds):.1f}–{max(rounds):.1f}×.")
+        notes.append(note)
+    out += ["", f"{len(d['velocities'])} velocities ({d['velocities'][0]:g}–{d['velocities'][-1]:g} "
+            f"m/s) in one vmapped batch, {d['particles']:,} particles, the first {d['steps']} steps. "
+            + " ".join(notes)]
     return "\n".join(out)
 
 
@@ -824,7 +835,7 @@ TABLES = {
     "gradients_plastic_quick": (gradients_plastic_quick, ["gradients_plastic_quick.json"]),
     "gradients_plastic_reverse": (gradients_plastic_reverse, ["gradients_plastic_reverse.json"]),
     "tangents_reference": (tangents_reference, ["tangents_reference.json"]),
-    "calibrate_iteration": (calibrate_iteration, ["calibrate_iteration.json"]),
+    "calibrate_iteration": (calibrate_iteration, ["calibrate_iteration.json"]),  # + _avx2
     "sweep": (sweep, ["sweep.json"]),
     "accuracy": (accuracy, ["accuracy.json"]),
     "scenes": (scenes, ["scenes.json"]),
