@@ -577,6 +577,40 @@ std::optional<ffi::Error> packed_call(ffi::ThreadPool& pool, int64_t n, int D, b
   });
 }
 
+// The skeleton of the packed tangent passes that read one table of rows per direction
+// (force_geo_jvp, hourglass_energy_tangent, grad_tangent, grad_viscosity_tangent), run inside
+// packed_variant: per member group (batch indices b0 .. b0 + nd - 1) the primal rows are packed
+// once, pack_primal(p, b0, i0, i1); then every chunk of up to kDir directions packs one table
+// per direction, pack_dir(q[t], b, i0, i1) for its batch index b, and runs one pass over the
+// blocks, pass(count, p, q, b0, first, i0, i1), count the chunk's number of directions as a
+// compile-time constant (by_count) and first its first direction's batch index.
+template <class PackPrimal, class PackDir, class Pass>
+ffi::Error direction_table_passes(ffi::ThreadPool& pool, int64_t n, int64_t nd, int64_t groups,
+                                  PackPrimal&& pack_primal, PackDir&& pack_dir, Pass&& pass) {
+  simd::Packed p, q[kDir];
+  if (!simd::packed(n, true, p, 0)) return no_packed_memory();
+  for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
+    if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
+  for (int64_t grp = 0; grp < groups; ++grp) {
+    const int64_t b0 = grp * nd;
+    parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) { pack_primal(p, b0, i0, i1); });
+    simd::zero_tail(p, n);
+    for (int64_t c = 0; c < nd; c += kDir) {
+      const int nt = int(std::min<int64_t>(kDir, nd - c));
+      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+        for (int t = 0; t < nt; ++t) pack_dir(q[t], b0 + c + t, i0, i1);
+      });
+      for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
+      by_count(nt, [&](auto count) {
+        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+          pass(count, p, q, b0, b0 + c, i0, i1);
+        });
+      });
+    }
+  }
+  return ffi::Error::Success();
+}
+
 // Shapes: x (n, D); j (K, n). D is taken from the last axis of x.
 ffi::Error Dims(ffi::AnyBuffer::Dimensions xd, ffi::AnyBuffer::Dimensions jd, int64_t& n,
                 int64_t& K, int& D) {
@@ -1138,46 +1172,31 @@ ffi::Error HourglassEnergyTangentImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x,
     return e;
   if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
   auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
-    simd::Packed p, q[kDir];
-    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
-    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
-      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
-    for (int64_t grp = 0; grp < groups; ++grp) {
-      const int64_t b0 = grp * nd;
-      const T *px = x.typed_data() + tb.offset(b0, sx), *pF = F.typed_data() + tb.offset(b0, sF),
-              *pX = X.typed_data() + tb.offset(b0, sX),
-              *pV = vol.typed_data() + tb.offset(b0, sV);
-      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-        impl.pack_hourglass(p, px, pF, pX, pV, T(h), i0, i1);
-      });
-      simd::zero_tail(p, n);
-      for (int64_t c = 0; c < nd; c += kDir) {
-        const int nt = int(std::min<int64_t>(kDir, nd - c));
-        T *pds[kDir] = {}, *pdP[kDir] = {};
-        for (int t = 0; t < nt; ++t) {
-          pds[t] = ds->typed_data() + (b0 + c + t) * n * 3;
-          pdP[t] = dPi->typed_data() + (b0 + c + t) * n * 9;
-        }
-        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    return direction_table_passes(
+        pool, n, nd, groups,
+        [&](const simd::Packed& p, int64_t b0, int64_t i0, int64_t i1) {
+          impl.pack_hourglass(p, x.typed_data() + tb.offset(b0, sx),
+                              F.typed_data() + tb.offset(b0, sF),
+                              X.typed_data() + tb.offset(b0, sX),
+                              vol.typed_data() + tb.offset(b0, sV), T(h), i0, i1);
+        },
+        [&](const simd::Packed& q, int64_t b, int64_t i0, int64_t i1) {
+          impl.pack_hourglass(q, dx.typed_data() + tb.offset(b, sdx),
+                              dF.typed_data() + tb.offset(b, sdF),
+                              dX.typed_data() + tb.offset(b, sdX),
+                              dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+        },
+        [&](auto count, const simd::Packed& p, const simd::Packed* q, int64_t b0, int64_t first,
+            int64_t i0, int64_t i1) {
+          constexpr int nt = decltype(count)::value;
+          T *pds[nt], *pdP[nt];
           for (int t = 0; t < nt; ++t) {
-            const int64_t b = b0 + c + t;
-            impl.pack_hourglass(q[t], dx.typed_data() + tb.offset(b, sdx),
-                                dF.typed_data() + tb.offset(b, sdF),
-                                dX.typed_data() + tb.offset(b, sdX),
-                                dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+            pds[t] = ds->typed_data() + (first + t) * n * 3;
+            pdP[t] = dPi->typed_data() + (first + t) * n * 9;
           }
+          impl.template hourglass_energy_tangent_block16<nt>(
+              p, q, j.typed_data() + tb.offset(b0, sj), T(h), pds, pdP, n, K, i0, i1);
         });
-        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
-        by_count(nt, [&](auto count) {
-          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-            impl.template hourglass_energy_tangent_block16<decltype(count)::value>(
-                p, q, pj, T(h), pds, pdP, n, K, i0, i1);
-          });
-        });
-      }
-    }
-    return ffi::Error::Success();
   });
   return done ? *done : not_packed("hourglass_energy_tangent");
 }
@@ -1322,51 +1341,36 @@ ffi::Error grad_tangent_call(ffi::ThreadPool& pool, ffi::Buffer<DT>& x, ffi::Buf
   if (e.failure()) return e;
   if (auto e = tangent_dims(x.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
   auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
-    simd::Packed p, q[kDir];
-    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
-    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
-      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
-    for (int64_t grp = 0; grp < groups; ++grp) {
-      const int64_t b0 = grp * nd;
-      const T *px = x.typed_data() + tb.offset(b0, sx), *pX = X.typed_data() + tb.offset(b0, sX),
-              *pV = vol.typed_data() + tb.offset(b0, sV), *pL = L.typed_data() + tb.offset(b0, sL);
-      const T* pv = kVisc ? v->typed_data() + tb.offset(b0, sv) : nullptr;
-      const T* pm = kVisc ? m->typed_data() + tb.offset(b0, sm) : nullptr;
-      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-        impl.pack_grad(p, px, pX, pV, T(h), pv, pm, i0, i1);
-      });
-      simd::zero_tail(p, n);
-      for (int64_t c = 0; c < nd; c += kDir) {
-        const int nt = int(std::min<int64_t>(kDir, nd - c));
-        const T* pdL[kDir] = {};
-        T *pdF[kDir] = {}, *pdA[kDir] = {}, *pdB[kDir] = {};
-        for (int t = 0; t < nt; ++t) {
-          const int64_t b = b0 + c + t;
-          pdL[t] = dL.typed_data() + tb.offset(b, sdL);
-          pdF[t] = dF->typed_data() + b * n * 9;
-          if (kVisc) pdA[t] = (*dA)->typed_data() + b * n * 3, pdB[t] = (*dB)->typed_data() + b * n * 3;
-        }
-        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
+    return direction_table_passes(
+        pool, n, nd, groups,
+        [&](const simd::Packed& p, int64_t b0, int64_t i0, int64_t i1) {
+          impl.pack_grad(p, x.typed_data() + tb.offset(b0, sx), X.typed_data() + tb.offset(b0, sX),
+                         vol.typed_data() + tb.offset(b0, sV), T(h),
+                         kVisc ? v->typed_data() + tb.offset(b0, sv) : nullptr,
+                         kVisc ? m->typed_data() + tb.offset(b0, sm) : nullptr, i0, i1);
+        },
+        [&](const simd::Packed& q, int64_t b, int64_t i0, int64_t i1) {
+          impl.pack_grad(q, dx.typed_data() + tb.offset(b, sdx),
+                         dX.typed_data() + tb.offset(b, sdX),
+                         dvol.typed_data() + tb.offset(b, sdV), T(h),
+                         kVisc ? dv->typed_data() + tb.offset(b, sdv) : nullptr, nullptr, i0, i1);
+        },
+        [&](auto count, const simd::Packed& p, const simd::Packed* q, int64_t b0, int64_t first,
+            int64_t i0, int64_t i1) {
+          constexpr int nt = decltype(count)::value;
+          const T* pdL[nt];
+          T *pdF[nt], *pdA[nt] = {}, *pdB[nt] = {};
           for (int t = 0; t < nt; ++t) {
-            const int64_t b = b0 + c + t;
-            impl.pack_grad(q[t], dx.typed_data() + tb.offset(b, sdx),
-                           dX.typed_data() + tb.offset(b, sdX),
-                           dvol.typed_data() + tb.offset(b, sdV), T(h),
-                           kVisc ? dv->typed_data() + tb.offset(b, sdv) : nullptr, nullptr, i0,
-                           i1);
+            pdL[t] = dL.typed_data() + tb.offset(first + t, sdL);
+            pdF[t] = dF->typed_data() + (first + t) * n * 9;
+            if (kVisc)
+              pdA[t] = (*dA)->typed_data() + (first + t) * n * 3,
+              pdB[t] = (*dB)->typed_data() + (first + t) * n * 3;
           }
+          impl.template grad_viscosity_tangent_block16<kVisc, nt>(
+              p, q, j.typed_data() + tb.offset(b0, sj), L.typed_data() + tb.offset(b0, sL), pdL,
+              T(h), pdF, pdA, pdB, n, K, i0, i1);
         });
-        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
-        by_count(nt, [&](auto count) {
-          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-            impl.template grad_viscosity_tangent_block16<kVisc, decltype(count)::value>(
-                p, q, pj, pL, pdL, T(h), pdF, pdA, pdB, n, K, i0, i1);
-          });
-        });
-      }
-    }
-    return ffi::Error::Success();
   });
   return done ? *done : not_packed(kVisc ? "grad_viscosity_tangent" : "grad_tangent");
 }
@@ -1418,42 +1422,30 @@ ffi::Error ForceGeoJvpImpl(ffi::ThreadPool pool, ffi::Buffer<DT> P, ffi::Buffer<
     return e;
   if (auto e = tangent_dims(X.dimensions(), j.dimensions(), tb.L, n, K, D); e.failure()) return e;
   auto done = packed_variant<DT>(D, [&](auto impl) -> ffi::Error {
-    simd::Packed p, q[kDir];
-    if (!simd::packed(n, true, p, 0)) return no_packed_memory();
-    for (int64_t u = 0; u < std::min<int64_t>(nd, kDir); ++u)
-      if (!simd::packed(n, true, q[u], u + 1)) return no_packed_memory();
-    for (int64_t grp = 0; grp < groups; ++grp) {
-      const int64_t b0 = grp * nd;
-      const T *pP = P.typed_data() + tb.offset(b0, sP), *pX = X.typed_data() + tb.offset(b0, sX),
-              *pV = vol.typed_data() + tb.offset(b0, sV), *pL = L.typed_data() + tb.offset(b0, sL);
-      const int32_t* pj = j.typed_data() + tb.offset(b0, sj);
-      parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-        impl.pack_force(p, pP, pL, pX, pV, T(h), i0, i1);
-      });
-      simd::zero_tail(p, n);
-      for (int64_t c = 0; c < nd; c += kDir) {
-        const int nt = int(std::min<int64_t>(kDir, nd - c));
-        T* pdf[kDir] = {};
-        for (int t = 0; t < nt; ++t) pdf[t] = df->typed_data() + (b0 + c + t) * n * 3;
-        parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-          for (int t = 0; t < nt; ++t) {
-            const int64_t b = b0 + c + t;
-            impl.pack_force_tangent(q[t], pP, pL, dP.typed_data() + tb.offset(b, sdP),
-                                    dL.typed_data() + tb.offset(b, sdL),
-                                    dX.typed_data() + tb.offset(b, sdX),
-                                    dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
-          }
+    return direction_table_passes(
+        pool, n, nd, groups,
+        [&](const simd::Packed& p, int64_t b0, int64_t i0, int64_t i1) {
+          impl.pack_force(p, P.typed_data() + tb.offset(b0, sP), L.typed_data() + tb.offset(b0, sL),
+                          X.typed_data() + tb.offset(b0, sX), vol.typed_data() + tb.offset(b0, sV),
+                          T(h), i0, i1);
+        },
+        [&](const simd::Packed& q, int64_t b, int64_t i0, int64_t i1) {
+          const int64_t b0 = b / nd * nd;      // the direction's member group: its P and L
+          impl.pack_force_tangent(q, P.typed_data() + tb.offset(b0, sP),
+                                  L.typed_data() + tb.offset(b0, sL),
+                                  dP.typed_data() + tb.offset(b, sdP),
+                                  dL.typed_data() + tb.offset(b, sdL),
+                                  dX.typed_data() + tb.offset(b, sdX),
+                                  dvol.typed_data() + tb.offset(b, sdV), T(h), i0, i1);
+        },
+        [&](auto count, const simd::Packed& p, const simd::Packed* q, int64_t b0, int64_t first,
+            int64_t i0, int64_t i1) {
+          constexpr int nt = decltype(count)::value;
+          T* pdf[nt];
+          for (int t = 0; t < nt; ++t) pdf[t] = df->typed_data() + (first + t) * n * 3;
+          impl.template force_geo_jvp_block16<nt>(p, q, j.typed_data() + tb.offset(b0, sj), T(h),
+                                                  pdf, n, K, i0, i1);
         });
-        for (int t = 0; t < nt; ++t) simd::zero_tail(q[t], n);
-        by_count(nt, [&](auto count) {
-          parallel_blocks(pool, n, [&](int64_t i0, int64_t i1) {
-            impl.template force_geo_jvp_block16<decltype(count)::value>(p, q, pj, T(h), pdf, n,
-                                                                         K, i0, i1);
-          });
-        });
-      }
-    }
-    return ffi::Error::Success();
   });
   return done ? *done : not_packed("force_geo_jvp");
 }
