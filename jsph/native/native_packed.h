@@ -192,6 +192,27 @@ struct Loops {
     }
   }
 
+  // A block's energy-form hourglass sums, 3 and 9 per particle, from their accumulators to
+  // (n, 3) and (n, 3, 3): the last step of every hourglass_energy loop below.
+  static void write_hourglass_sums(const float (*acc)[kBlock], const float (*accP)[kBlock],
+                                   float* s, float* Pi, int64_t i0, int64_t i1) {
+    for (int64_t i = i0; i < i1; ++i) {
+      for (int a = 0; a < 3; ++a) s[i * 3 + a] = acc[a][i - i0];
+      for (int c = 0; c < 9; ++c) Pi[i * 9 + c] = accP[c][i - i0];
+    }
+  }
+
+  // One pair's term in row a of a tangent of the hourglass sums: ds_a += wt and
+  // dPi_a. += wt X_ij + hd dX_ij, wt the tangent of hg delta_a and hd = hg delta_a.
+  static void add_hourglass_tangent(float (*acc)[kBlock], float (*accP)[kBlock], int64_t l, int a,
+                                    V wt, V hd, const V* Xij, const V* dXij) {
+    store(acc[a] + l, add(load(acc[a] + l), wt));
+    for (int b = 0; b < 3; ++b) {
+      float* o = accP[a * 3 + b] + l;
+      store(o, fmadd(hd, dXij[b], fmadd(wt, Xij[b], load(o))));
+    }
+  }
+
   // The energy-form hourglass sums of NT <= 4 members (x, F) on one reference geometry (X, V) in
   // one pass: member 0 in rows p (pack_hourglass's), members 1.. in q[0..] (pack_hourglass_xf's).
   // The pair weight hg is formed once for all of them: the sums are linear in (x, F), so the
@@ -236,11 +257,7 @@ struct Loops {
         }
       }
     }
-    for (int t = 0; t < NT; ++t)
-      for (int64_t i = i0; i < i1; ++i) {
-        for (int a = 0; a < 3; ++a) s[t][i * 3 + a] = acc[t][a][i - i0];
-        for (int c = 0; c < 9; ++c) Pi[t][i * 9 + c] = accP[t][c][i - i0];
-      }
+    for (int t = 0; t < NT; ++t) write_hourglass_sums(acc[t], accP[t], s[t], Pi[t], i0, i1);
   }
 
   // The primal numbers of a pair that both reference tangents of the hourglass sums start from,
@@ -333,20 +350,12 @@ struct Loops {
             for (int b = 0; b < 3; ++b) dpred = fmadd(Fs[3 * a + b], dXij[b], dpred);
             const V wt = fmadd(dhw, dl[a], mul(hw, mul(half, dpred)));
             const V hd = mul(hw, dl[a]);
-            store(acc[t][a] + l, add(load(acc[t][a] + l), wt));
-            for (int b = 0; b < 3; ++b) {
-              float* o = accP[t][a * 3 + b] + l;
-              store(o, fmadd(hd, dXij[b], fmadd(wt, Xij[b], load(o))));
-            }
+            add_hourglass_tangent(acc[t], accP[t], l, a, wt, hd, Xij, dXij);
           }
         }
       }
     }
-    for (int t = 0; t < NT; ++t)
-      for (int64_t i = i0; i < i1; ++i) {
-        for (int a = 0; a < 3; ++a) ds[t][i * 3 + a] = acc[t][a][i - i0];
-        for (int c = 0; c < 9; ++c) dPi[t][i * 9 + c] = accP[t][c][i - i0];
-      }
+    for (int t = 0; t < NT; ++t) write_hourglass_sums(acc[t], accP[t], ds[t], dPi[t], i0, i1);
   }
 
   // The whole tangent of hourglass_energy_block16's sums for a traced reference update, in the
@@ -399,20 +408,12 @@ struct Loops {
             const V ddl = fmsub(half, dpred, sub(dt[a], col(qt, a, i)));
             const V wt = fmadd(dhw, dl[a], mul(hw, ddl));
             const V hd = mul(hw, dl[a]);
-            store(acc[t][a] + l, add(load(acc[t][a] + l), wt));
-            for (int b = 0; b < 3; ++b) {
-              float* o = accP[t][a * 3 + b] + l;
-              store(o, fmadd(hd, dXij[b], fmadd(wt, Xij[b], load(o))));
-            }
+            add_hourglass_tangent(acc[t], accP[t], l, a, wt, hd, Xij, dXij);
           }
         }
       }
     }
-    for (int t = 0; t < NT; ++t)
-      for (int64_t i = i0; i < i1; ++i) {
-        for (int a = 0; a < 3; ++a) ds[t][i * 3 + a] = acc[t][a][i - i0];
-        for (int c = 0; c < 9; ++c) dPi[t][i * 9 + c] = accP[t][c][i - i0];
-      }
+    for (int t = 0; t < NT; ++t) write_hourglass_sums(acc[t], accP[t], ds[t], dPi[t], i0, i1);
   }
 
   // Row layout of the force loop: P L (0-8), X (9-11), V (12), as rows and columns. With
